@@ -1,0 +1,57 @@
+"""The ``vmnbench`` command line: one subcommand per module in ``eval/commands``.
+
+Each command module defines ``NAME``, ``HELP``, ``add_arguments(parser)`` and
+``run(args, config) -> int``. Every subcommand also takes ``--config``, ``--seed``
+and ``--set``. Bad input ends with a one-line reason and exit status 2; set
+``VMNBENCH_DEBUG=1`` to see the traceback instead.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+#: Implemented subcommands, in the order ``--help`` lists them.
+COMMAND_MODULES = [
+    "eval.commands.evaluate",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="vmnbench",
+        description="Score online vectorized HD maps by their effect on motion forecasting and driving.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for module_name in COMMAND_MODULES:
+        module = importlib.import_module(module_name)
+        command = sub.add_parser(module.NAME, help=module.HELP, description=module.HELP)
+        command.add_argument("--config", metavar="FILE", help="TOML config (see configs/)")
+        command.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+        command.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                             help="override a config value, e.g. --set forecast_train.epochs=2 (repeatable)")
+        module.add_arguments(command)
+        command.set_defaults(handler=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from eval.config import load_config
+
+    args = build_parser().parse_args(argv)
+    try:
+        config = load_config(args.config, args.overrides)
+        return int(args.handler(args, config) or 0)
+    except (ValueError, OSError) as err:
+        if os.environ.get("VMNBENCH_DEBUG"):
+            raise
+        print(f"vmnbench {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"vmnbench {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,78 @@
+"""Run configuration: a TOML file from ``configs/`` plus ``--set key=value`` overrides."""
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+from vmn.config import ConfigError
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+
+def load_config(path: str | Path | None, overrides: list[str] = ()) -> dict[str, Any]:
+    """The config as nested dicts. ``overrides`` are ``section.key=value`` with TOML values."""
+    config: dict[str, Any] = {}
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"{path}: no such config file")
+        try:
+            config = tomllib.loads(path.read_text(encoding="utf-8"))
+        except tomllib.TOMLDecodeError as err:
+            raise ConfigError(f"{path}: invalid TOML ({err})") from None
+    for override in overrides:
+        key, sep, raw = override.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {override!r}: expected key=value, e.g. map_train.epochs=3")
+        *parents, leaf = key.strip().split(".")
+        node = config
+        for part in parents:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {override!r}: {part!r} is a value, not a table")
+        node[leaf] = _parse_value(raw.strip())
+    return config
+
+
+def _parse_value(raw: str):
+    try:
+        return tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        return raw  # a bare word is taken as a string
+
+
+def write_run_info(out_dir: Path, config: dict[str, Any], seed: int, command: str) -> None:
+    """Record what produced a run: resolved config, seed, versions, git commit."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        package_version = version("vmnbench")
+    except PackageNotFoundError:
+        package_version = "unknown"
+    info = {
+        "command": command,
+        "seed": seed,
+        "config": config,
+        "vmnbench_version": package_version,
+        "git_commit": git_commit(),
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+    }
+    (out_dir / "run.json").write_text(json.dumps(info, indent=2, default=str) + "\n", encoding="utf-8")
+
+
+def git_commit() -> str | None:
+    try:
+        result = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                                cwd=Path(__file__).resolve().parent)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return result.stdout.strip() or None

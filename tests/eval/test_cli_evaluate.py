@@ -1,0 +1,86 @@
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from eval.cli import main
+from vmn.io import read_maps, write_maps
+from vmn.metrics import map_ap
+from vmn.types import MapElement, VectorMap
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+
+
+def test_evaluate_the_shipped_example(tmp_path, capsys):
+    assert main(["evaluate", "--pred", str(EXAMPLES / "pred.jsonl"), "--gt", str(EXAMPLES / "gt.jsonl"),
+                 "--out", str(tmp_path)]) == 0
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["schema_version"] == 1
+    expected = map_ap(read_maps(EXAMPLES / "pred.jsonl"), read_maps(EXAMPLES / "gt.jsonl"), "frechet")
+    assert metrics["map"]["frechet"]["mAP"] == pytest.approx(expected["mAP"])
+    chamfer = metrics["map"]["chamfer"]
+    assert chamfer["thresholds"] == [0.5, 1.0, 1.5]
+    assert set(chamfer["per_class"]) == {"ped_crossing", "divider", "boundary"}
+    assert set(chamfer["per_class"]["divider"]) >= {"0.5", "1.0", "1.5", "AP"}
+    printed = capsys.readouterr().out
+    assert f"{100 * chamfer['mAP']:.1f}" in printed  # the table shows percent
+
+
+def test_metric_and_threshold_options(tmp_path):
+    assert main(["evaluate", "--pred", str(EXAMPLES / "pred.jsonl"), "--gt", str(EXAMPLES / "gt.jsonl"),
+                 "--out", str(tmp_path), "--metric", "chamfer", "--thresholds", "0.2,2"]) == 0
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert list(metrics["map"]) == ["chamfer"]
+    assert set(metrics["map"]["chamfer"]["per_class"]["divider"]) >= {"0.2", "2.0"}
+
+
+def write(path, maps):
+    write_maps(path, maps)
+    return str(path)
+
+
+@pytest.mark.parametrize("case", ["unmatched", "empty", "malformed", "missing"])
+def test_bad_input_gives_a_one_line_error(tmp_path, capsys, case):
+    gt = write(tmp_path / "gt.jsonl", [VectorMap("s/0", [MapElement("divider", [[0, 0], [1, 0]])])])
+    pred = tmp_path / "pred.jsonl"
+    if case == "unmatched":
+        write(pred, [VectorMap("s/1", [])])
+    elif case == "empty":
+        pred.write_text("")
+    elif case == "malformed":
+        pred.write_text('{"schema_version": 1, "frame_id": "s/0", "elements": [{"label": "divider", '
+                        '"points": [[0, 0]]}]}\n')
+    assert main(["evaluate", "--pred", str(pred), "--gt", gt, "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("vmnbench evaluate: error:") and "\n" not in err
+    assert not (tmp_path / "out" / "metrics.json").exists()
+
+
+def test_console_script_help():
+    result = subprocess.run([sys.executable, "-m", "eval.cli", "--help"], capture_output=True, text=True)
+    assert result.returncode == 0 and "evaluate" in result.stdout
+    result = subprocess.run([sys.executable, "-m", "eval.cli", "evaluate", "--help"], capture_output=True, text=True)
+    assert "--thresholds" in result.stdout and "--set" in result.stdout
+
+
+def test_unknown_config_key_is_reported(tmp_path, capsys):
+    from vmn.config import ConfigError, from_dict
+    from dataclasses import dataclass
+
+    @dataclass
+    class Section:
+        epochs: int = 1
+        lr: float = 1e-3
+
+    assert from_dict(Section, {"lr": 1}, "train") == Section(1, 1.0)
+    with pytest.raises(ConfigError, match=r"\[train\] unknown key 'epoch'"):
+        from_dict(Section, {"epoch": 3}, "train")
+    with pytest.raises(ConfigError, match="train.epochs: expected int"):
+        from_dict(Section, {"epochs": "3"}, "train")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[x\n")
+    assert main(["evaluate", "--config", str(bad), "--pred", "p", "--gt", "g", "--out", str(tmp_path)]) == 2
+    assert "invalid TOML" in capsys.readouterr().err

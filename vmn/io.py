@@ -1,0 +1,72 @@
+"""File I/O: JSON Lines map files (one ``VectorMap`` per line, format in DESIGN.md) and atomic writes."""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+from typing import IO, Iterable, Iterator
+
+from vmn.types import VectorMap
+
+
+class MapFileError(ValueError):
+    """A map file that cannot be read; the message names the file, line and field."""
+
+
+@contextmanager
+def atomic_output(path: str | os.PathLike, mode: str = "w") -> Iterator[IO]:
+    """Open a temporary file beside ``path``; it replaces ``path`` only if the block succeeds.
+
+    A reader (or a resumed run) therefore never sees a half-written file.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle = tempfile.NamedTemporaryFile(mode, dir=path.parent, prefix=f".{path.name}.", delete=False,
+                                         **({} if "b" in mode else {"encoding": "utf-8"}))
+    try:
+        with handle:
+            yield handle
+        os.replace(handle.name, path)
+    except BaseException:
+        if os.path.exists(handle.name):
+            os.unlink(handle.name)
+        raise
+
+
+def write_json(path: str | os.PathLike, data) -> None:
+    """Write ``data`` as indented JSON, atomically; NaN and infinity are refused."""
+    with atomic_output(path) as handle:
+        json.dump(data, handle, indent=2, allow_nan=False)
+        handle.write("\n")
+
+
+def read_maps(path: str | os.PathLike) -> list[VectorMap]:
+    path = Path(path)
+    if not path.is_file():
+        raise MapFileError(f"{path}: no such file")
+    maps, seen = [], set()
+    with path.open(encoding="utf-8") as handle:
+        for number, line in enumerate(handle, start=1):
+            if not line.strip():
+                continue
+            try:
+                data = json.loads(line)
+            except json.JSONDecodeError as err:
+                raise MapFileError(f"{path}:{number}: invalid JSON ({err.msg} at column {err.colno})") from None
+            try:
+                vector_map = VectorMap.from_dict(data)
+            except ValueError as err:
+                raise MapFileError(f"{path}:{number}: {err}") from None
+            if vector_map.frame_id in seen:
+                raise MapFileError(f"{path}:{number}: frame_id: duplicate frame {vector_map.frame_id!r}")
+            seen.add(vector_map.frame_id)
+            maps.append(vector_map)
+    return maps
+
+
+def write_maps(path: str | os.PathLike, maps: Iterable[VectorMap]) -> None:
+    with atomic_output(path) as handle:
+        for vector_map in maps:
+            handle.write(json.dumps(vector_map.to_dict(), allow_nan=False) + "\n")
