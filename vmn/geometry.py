@@ -130,6 +130,9 @@ def clip_polyline(points: np.ndarray, window: Window = DEFAULT_WINDOW,
     inside = window.contains(points)
     if inside.all():
         return [points.copy()]
+    # Snapping to a nanometre grid spares GEOS near-coincident vertices, which it can
+    # turn into pieces that poke outside the window.
+    points = np.round(points, 9)
     region = box(window.xmin, window.ymin, window.xmax, window.ymax)
     closed = is_closed(points)
     if closed and closed_as_polygon:
@@ -149,7 +152,8 @@ def clip_polyline(points: np.ndarray, window: Window = DEFAULT_WINDOW,
         early, late = (line.project(piece.interpolate(f, normalized=True)) for f in (1 / 3, 2 / 3))
         coords = np.asarray(piece.coords)
         located.append((min(early, late), coords if early <= late else coords[::-1].copy()))
-    pieces = [coords for _, coords in sorted(located, key=lambda item: item[0])]
+    lower, upper = (window.xmin, window.ymin), (window.xmax, window.ymax)
+    pieces = [np.clip(coords, lower, upper) for _, coords in sorted(located, key=lambda item: item[0])]
     if (closed and len(pieces) > 1 and np.array_equal(pieces[0][0], points[0])
             and np.array_equal(pieces[-1][-1], points[-1])):
         # The ring's start vertex is inside: the last piece runs on into the first.

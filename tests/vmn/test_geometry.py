@@ -1,6 +1,6 @@
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -90,10 +90,11 @@ def test_clipping_keeps_closed_polylines_closed():
 
 
 @given(polylines)
+@example(np.array([[2.4e-76, 0], [0, 0], [0, 0], [1, 11], [0, 0]]))  # a spike GEOS once mis-clipped
 def test_clipped_pieces_lie_inside_the_window(points):
     window = Window(-20, 20, -10, 10)
     for piece in clip_polyline(points, window):
-        assert window.contains(piece + np.sign(-piece) * 1e-9).all()
+        assert window.contains(piece).all()
         assert len(piece) >= 2
 
 

@@ -1,0 +1,1 @@
+"""Dataset readers: Argoverse 2 adapters in ``vmn.datasets.av2``."""

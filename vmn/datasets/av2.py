@@ -1,0 +1,347 @@
+"""Argoverse 2 adapters: vector maps, LiDAR frames and agent tracks.
+
+Reads a sensor log folder (``city_SE3_egovehicle.feather``, ``sensors/lidar/*.feather``,
+``annotations.feather``, ``map/log_map_archive_*.json``) or a motion-forecasting
+scenario folder (``scenario_*.parquet`` + ``log_map_archive_*.json``). Only pandas,
+pyarrow and json are needed; with ``reader="av2"`` the map archive is parsed by the
+``av2`` package instead, and both readers give identical maps (tested).
+
+Map conversion (the rules MapTR uses for Argoverse 2):
+- ``ped_crossing``: edge1 followed by reversed edge2, closed;
+- ``divider``: lane-segment boundaries whose mark type is painted (not NONE or
+  UNKNOWN), de-duplicated where neighbouring lanes share a boundary, and dropped
+  where they lie on the drivable area's outline (those are road edges);
+- ``boundary``: the outline (exterior and holes) of the union of drivable areas;
+- ``centerline``: the midline of each lane segment.
+
+Elements are moved into the ego frame with the ego's planar pose (x, y, yaw; roll
+and pitch change BEV positions by millimetres at 30 m) and clipped to the window.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import shapely
+from shapely.geometry import Polygon
+
+from vmn.geometry import clip_polyline, resample_polyline
+from vmn.types import DEFAULT_WINDOW, LABELS, MAP_CLASSES, AgentTrack, Frame, MapElement, VectorMap, Window
+
+UNPAINTED = ("NONE", "UNKNOWN")
+ROAD_EDGE_TOLERANCE = 0.5  # m: a painted line this close to the drivable outline is a road edge
+CENTERLINE_SAMPLES = 20
+#: Annotation categories that move, and the suite's agent types for them.
+AGENT_TYPES = {
+    "REGULAR_VEHICLE": "car", "LARGE_VEHICLE": "truck", "BOX_TRUCK": "truck", "TRUCK": "truck",
+    "TRUCK_CAB": "truck", "VEHICULAR_TRAILER": "truck", "BUS": "bus", "SCHOOL_BUS": "bus",
+    "ARTICULATED_BUS": "bus", "MOTORCYCLE": "cyclist", "BICYCLE": "cyclist", "MOTORCYCLIST": "cyclist",
+    "BICYCLIST": "cyclist", "WHEELED_RIDER": "cyclist", "PEDESTRIAN": "pedestrian",
+    "WHEELCHAIR": "pedestrian", "STROLLER": "pedestrian",
+}
+SCENARIO_TYPES = {"vehicle": "car", "bus": "bus", "pedestrian": "pedestrian", "cyclist": "cyclist",
+                  "motorcyclist": "cyclist", "riderless_bicycle": "cyclist"}
+
+
+@dataclass
+class CityMap:
+    """A log's map in the city frame: polylines as [N, 2] arrays, plus the drivable area."""
+
+    ped_crossing: list[np.ndarray]
+    divider: list[np.ndarray]
+    boundary: list[np.ndarray]
+    centerline: list[np.ndarray]
+    drivable_area: shapely.Geometry
+
+    def elements(self, label: str) -> list[np.ndarray]:
+        return getattr(self, label)
+
+
+def find_map_archive(folder: str | Path) -> Path:
+    folder = Path(folder)
+    found = sorted(folder.glob("log_map_archive_*.json")) + sorted(folder.glob("map/log_map_archive_*.json"))
+    if not found:
+        raise FileNotFoundError(f"{folder}: no log_map_archive_*.json (looked in the folder and in map/)")
+    return found[0]
+
+
+def load_city_map(archive: str | Path, reader: str = "plain") -> CityMap:
+    """Parse a ``log_map_archive_*.json`` with the plain JSON reader or with ``av2``."""
+    archive = Path(archive)
+    if reader == "plain":
+        raw = _read_archive_plain(archive)
+    elif reader == "av2":
+        raw = _read_archive_av2(archive)
+    else:
+        raise ValueError(f"reader: expected 'plain' or 'av2', got {reader!r}")
+    return _build_city_map(*raw)
+
+
+def _read_archive_plain(archive: Path):
+    try:
+        data = json.loads(archive.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"{archive}: cannot read map archive ({err})") from None
+
+    def xy(points):
+        return np.array([[p["x"], p["y"]] for p in points], dtype=np.float64)
+
+    crossings = [(xy(c["edge1"]), xy(c["edge2"])) for c in data["pedestrian_crossings"].values()]
+    lanes = [(xy(s["left_lane_boundary"]), s["left_lane_mark_type"], xy(s["right_lane_boundary"]),
+              s["right_lane_mark_type"]) for s in data["lane_segments"].values()]
+    areas = [xy(a["area_boundary"]) for a in data["drivable_areas"].values()]
+    return crossings, lanes, areas
+
+
+def _read_archive_av2(archive: Path):
+    try:
+        from av2.map.map_api import ArgoverseStaticMap
+    except ImportError as err:
+        raise ImportError("reader='av2' needs the av2 package: pip install 'vmnbench[av2]'") from err
+    static_map = ArgoverseStaticMap.from_json(archive)
+    crossings = [(c.edge1.xyz[:, :2], c.edge2.xyz[:, :2]) for c in static_map.vector_pedestrian_crossings.values()]
+    lanes = [(s.left_lane_boundary.xyz[:, :2], s.left_mark_type.value, s.right_lane_boundary.xyz[:, :2],
+              s.right_mark_type.value) for s in static_map.vector_lane_segments.values()]
+    areas = [a.xyz[:, :2] for a in static_map.vector_drivable_areas.values()]
+    return crossings, lanes, areas
+
+
+def _build_city_map(crossings, lanes, areas) -> CityMap:
+    ped_crossing = [np.vstack([edge1, edge2[::-1], edge1[:1]]) for edge1, edge2 in crossings]
+    drivable = shapely.union_all([shapely.make_valid(Polygon(a)) for a in areas if len(a) >= 3])
+    polygons = [g for g in getattr(drivable, "geoms", [drivable]) if g.geom_type == "Polygon"]
+    boundary = [np.asarray(ring.coords) for p in polygons for ring in [p.exterior, *p.interiors]]
+    outline = shapely.MultiLineString([shapely.LineString(b) for b in boundary]) if boundary else None
+    divider, seen = [], set()
+    for left, left_mark, right, right_mark in lanes:
+        for line, mark in ((left, left_mark), (right, right_mark)):
+            if mark in UNPAINTED or len(line) < 2:
+                continue
+            key = _geometry_key(line)
+            if key in seen:
+                continue
+            seen.add(key)
+            if outline is not None and _lies_on(line, outline):
+                continue
+            divider.append(line)
+    centerline = [_midline(left, right) for left, _, right, _ in lanes if len(left) >= 2 and len(right) >= 2]
+    return CityMap(ped_crossing, divider, boundary, centerline, drivable)
+
+
+def _geometry_key(line: np.ndarray) -> tuple:
+    """The same key for a polyline and its reverse, at centimetre resolution."""
+    forward = tuple(map(tuple, np.round(line, 2)))
+    return min(forward, forward[::-1])
+
+
+def _lies_on(line: np.ndarray, outline) -> bool:
+    samples = shapely.points(resample_polyline(line, 10))
+    return float(np.mean(shapely.distance(samples, outline))) < ROAD_EDGE_TOLERANCE
+
+
+def _midline(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    return 0.5 * (resample_polyline(left, CENTERLINE_SAMPLES) + resample_polyline(right, CENTERLINE_SAMPLES))
+
+
+def city_to_ego_xy(points: np.ndarray, city_from_ego: np.ndarray) -> np.ndarray:
+    """[N, 2] city-frame points -> ego frame, with the pose's planar part (x, y, yaw)."""
+    yaw = np.arctan2(city_from_ego[1, 0], city_from_ego[0, 0])
+    cos, sin = np.cos(yaw), np.sin(yaw)
+    shifted = points - city_from_ego[:2, 3]
+    return np.stack([cos * shifted[:, 0] + sin * shifted[:, 1], -sin * shifted[:, 0] + cos * shifted[:, 1]], axis=1)
+
+
+def map_at_pose(city_map: CityMap, city_from_ego: np.ndarray, frame_id: str, window: Window = DEFAULT_WINDOW,
+                classes=MAP_CLASSES) -> VectorMap:
+    """The ``VectorMap`` an ego at ``city_from_ego`` (4 x 4) sees inside ``window``."""
+    unknown = [c for c in classes if c not in LABELS]
+    if unknown:
+        raise ValueError(f"classes: unknown label {unknown[0]!r}")
+    reach = np.hypot(max(abs(window.xmin), abs(window.xmax)), max(abs(window.ymin), abs(window.ymax)))
+    centre = city_from_ego[:2, 3]
+    elements = []
+    for label in classes:
+        for line in city_map.elements(label):
+            # Cheap rejection: a polyline whose box is out of reach cannot touch the window.
+            gap = np.maximum(0.0, np.maximum(line.min(axis=0) - centre, centre - line.max(axis=0)))
+            if np.hypot(*gap) > reach:
+                continue
+            local = city_to_ego_xy(line, city_from_ego)
+            for piece in clip_polyline(local, window, closed_as_polygon=(label == "ped_crossing")):
+                elements.append(MapElement(label, piece))
+    return VectorMap(frame_id, elements, window)
+
+
+def read_poses(log_dir: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """(timestamps_ns [T] int64, city_from_ego [T, 4, 4]) from ``city_SE3_egovehicle.feather``."""
+    table = _read_feather(Path(log_dir) / "city_SE3_egovehicle.feather")
+    poses = np.tile(np.eye(4), (len(table), 1, 1))
+    poses[:, :3, :3] = _quaternion_matrices(table[["qw", "qx", "qy", "qz"]].to_numpy())
+    poses[:, :3, 3] = table[["tx_m", "ty_m", "tz_m"]].to_numpy()
+    order = np.argsort(table["timestamp_ns"].to_numpy())
+    return table["timestamp_ns"].to_numpy()[order], poses[order]
+
+
+def pose_at(timestamps_ns: np.ndarray, poses: np.ndarray, t_ns: int) -> np.ndarray:
+    """The pose recorded nearest to ``t_ns`` (poses are logged far faster than sweeps)."""
+    index = int(np.clip(np.searchsorted(timestamps_ns, t_ns), 1, len(timestamps_ns) - 1))
+    if abs(timestamps_ns[index - 1] - t_ns) <= abs(timestamps_ns[index] - t_ns):
+        index -= 1
+    return poses[index]
+
+
+def read_lidar(path: str | Path) -> np.ndarray:
+    """[N, 4] float32 x, y, z, intensity in the ego frame (intensity scaled to [0, 1])."""
+    table = _read_feather(Path(path))
+    points = table[["x", "y", "z", "intensity"]].to_numpy(dtype=np.float32)
+    points[:, 3] /= 255.0
+    return points
+
+
+def log_frames(log_dir: str | Path, window: Window = DEFAULT_WINDOW, classes=MAP_CLASSES,
+               reader: str = "plain") -> list[Frame]:
+    """One ``Frame`` per LiDAR sweep of a sensor log, frame id ``<log id>/<timestamp ns>``."""
+    log_dir = Path(log_dir)
+    sweeps = sorted((log_dir / "sensors" / "lidar").glob("*.feather"))
+    if not sweeps:
+        raise FileNotFoundError(f"{log_dir}: no LiDAR sweeps in sensors/lidar/")
+    city_map = load_city_map(find_map_archive(log_dir), reader)
+    timestamps, poses = read_poses(log_dir)
+    tracks = annotation_tracks(log_dir) if (log_dir / "annotations.feather").exists() else []
+    frames = []
+    for sweep in sweeps:
+        t_ns = int(sweep.stem)
+        pose = pose_at(timestamps, poses, t_ns)
+        frame_id = f"{log_dir.name}/{t_ns}"
+        frames.append(Frame(frame_id, t_ns * 1e-9, [], read_lidar(sweep), pose,
+                            map_at_pose(city_map, pose, frame_id, window, classes), tracks))
+    return frames
+
+
+def annotation_tracks(log_dir: str | Path) -> list[AgentTrack]:
+    """Tracks of moving objects from ``annotations.feather`` in the city frame, plus the ego.
+
+    Every track shares the log's annotation timestamps; ``valid`` marks where it was
+    annotated. Speed is the finite difference of consecutive annotated positions.
+    """
+    log_dir = Path(log_dir)
+    table = _read_feather(log_dir / "annotations.feather")
+    pose_times, poses = read_poses(log_dir)
+    times = np.unique(table["timestamp_ns"].to_numpy())
+    frame_poses = np.stack([pose_at(pose_times, poses, t) for t in times])
+    seconds = times * 1e-9
+    step_of = {t: i for i, t in enumerate(times)}
+    tracks = []
+    for uuid, rows in table[table["category"].isin(list(AGENT_TYPES))].groupby("track_uuid", sort=True):
+        steps = np.array([step_of[t] for t in rows["timestamp_ns"].to_numpy()])
+        local = np.c_[rows[["tx_m", "ty_m", "tz_m"]].to_numpy(), np.ones(len(rows))]
+        world = np.einsum("nij,nj->ni", frame_poses[steps], local)[:, :2]
+        local_yaw = _yaw(rows[["qw", "qx", "qy", "qz"]].to_numpy())
+        ego_yaw = np.arctan2(frame_poses[steps, 1, 0], frame_poses[steps, 0, 0])
+        tracks.append(_track(str(uuid), AGENT_TYPES[rows["category"].iloc[0]], seconds, steps, world,
+                             local_yaw + ego_yaw, rows["length_m"].iloc[0], rows["width_m"].iloc[0]))
+    ego_yaw = np.arctan2(frame_poses[:, 1, 0], frame_poses[:, 0, 0])
+    tracks.append(_track("ego", "ego", seconds, np.arange(len(times)), frame_poses[:, :2, 3], ego_yaw,
+                         *_default_size("ego")))
+    return tracks
+
+
+def scenario_tracks(scenario_dir: str | Path) -> tuple[list[AgentTrack], str]:
+    """Tracks of a motion-forecasting scenario (city frame, 10 Hz) and its focal track id.
+
+    The autonomous vehicle (track ``AV``) becomes the suite's ``ego`` track; static
+    and unknown objects are left out.
+    """
+    files = sorted(Path(scenario_dir).glob("scenario_*.parquet"))
+    if not files:
+        raise FileNotFoundError(f"{scenario_dir}: no scenario_*.parquet")
+    import pandas as pd
+
+    table = pd.read_parquet(files[0])
+    num_steps = int(table["num_timestamps"].iloc[0])
+    times = table["start_timestamp"].iloc[0] * 1e-9 + 0.1 * np.arange(num_steps)
+    tracks = []
+    for track_id, rows in table.groupby("track_id", sort=True):
+        agent_type = "ego" if track_id == "AV" else SCENARIO_TYPES.get(rows["object_type"].iloc[0])
+        if agent_type is None:
+            continue
+        steps = rows["timestep"].to_numpy()
+        speed = np.hypot(rows["velocity_x"].to_numpy(), rows["velocity_y"].to_numpy())
+        tracks.append(_track("ego" if track_id == "AV" else str(track_id), agent_type, times, steps,
+                             rows[["position_x", "position_y"]].to_numpy(), rows["heading"].to_numpy(),
+                             *_default_size(agent_type), speed=speed))
+    return tracks, str(table["focal_track_id"].iloc[0])
+
+
+def scenario_frames(scenario_dir: str | Path, keyframe_steps=(49,), window: Window = DEFAULT_WINDOW,
+                    classes=MAP_CLASSES) -> list[Frame]:
+    """Sensorless ``Frame``s of a forecasting scenario at the given time steps, for forecasting.
+
+    The ego pose comes from the AV track; the ground-truth map from the scenario's
+    map archive. Step 49 is the last observed step of an Argoverse 2 scenario.
+    """
+    scenario_dir = Path(scenario_dir)
+    tracks, _ = scenario_tracks(scenario_dir)
+    ego = next(t for t in tracks if t.track_id == "ego")
+    city_map = load_city_map(find_map_archive(scenario_dir))
+    frames = []
+    for step in keyframe_steps:
+        if not ego.valid[step]:
+            raise ValueError(f"{scenario_dir}: the AV has no pose at step {step}")
+        pose = np.eye(4)
+        cos, sin = np.cos(ego.heading[step]), np.sin(ego.heading[step])
+        pose[:2, :2] = [[cos, -sin], [sin, cos]]
+        pose[:2, 3] = ego.x[step], ego.y[step]
+        frame_id = f"{scenario_dir.name}/{step:06d}"
+        frames.append(Frame(frame_id, float(ego.timestamps[step]), [], np.zeros((0, 4), np.float32), pose,
+                            map_at_pose(city_map, pose, frame_id, window, classes), tracks))
+    return frames
+
+
+def _track(track_id, agent_type, seconds, steps, xy, heading, length, width, speed=None):
+    seconds = np.asarray(seconds, dtype=np.float64)
+    n = len(seconds)
+    x, y, yaw, spd = (np.full(n, np.nan) for _ in range(4))
+    x[steps], y[steps], yaw[steps] = xy[:, 0], xy[:, 1], np.angle(np.exp(1j * heading))
+    valid = np.zeros(n, dtype=bool)
+    valid[steps] = True
+    if speed is None:
+        speed = np.zeros(len(steps))
+        if len(steps) > 1:
+            moved = np.hypot(np.diff(xy[:, 0]), np.diff(xy[:, 1])) / np.diff(seconds[steps])
+            speed = np.r_[moved[0], moved]
+    spd[steps] = speed
+    return AgentTrack(track_id, agent_type, seconds, np.nan_to_num(x), np.nan_to_num(y), np.nan_to_num(yaw),
+                      np.nan_to_num(spd), float(length), float(width), valid)
+
+
+def _default_size(agent_type: str) -> tuple[float, float]:
+    return {"car": (4.5, 1.9), "ego": (4.9, 2.0), "bus": (12.0, 2.6), "pedestrian": (0.6, 0.6),
+            "cyclist": (1.8, 0.7)}.get(agent_type, (4.5, 1.9))
+
+
+def _quaternion_matrices(q: np.ndarray) -> np.ndarray:
+    """[N, 4] (w, x, y, z) unit quaternions -> [N, 3, 3] rotation matrices."""
+    w, x, y, z = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1),
+    ], axis=1)
+
+
+def _yaw(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q.T
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def _read_feather(path: Path):
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        import pandas as pd
+    except ImportError as err:
+        raise ImportError("reading Argoverse 2 files needs pandas and pyarrow: pip install 'vmnbench[av2]'") from err
+    return pd.read_feather(path)
