@@ -15,6 +15,7 @@ import sys
 #: Implemented subcommands, in the order ``--help`` lists them.
 COMMAND_MODULES = [
     "eval.commands.evaluate",
+    "eval.commands.regress",
 ]
 
 

@@ -1,0 +1,157 @@
+"""The regression gate: compare a run's ``metrics.json`` with a committed baseline.
+
+A baseline file lists the tracked metrics by dotted path into ``metrics.json``,
+each with its baseline value, the direction that counts as better, and a
+tolerance::
+
+    {"schema_version": 1,
+     "metrics": {"forecasting.pred.minFDE": {"value": 1.52, "better": "lower",
+                                             "abs_tol": 0.05, "rel_tol": 0.03}}}
+
+A metric regresses when it moves the wrong way by more than
+``max(abs_tol, rel_tol * |value|)``; a tracked metric missing from the run is a
+regression too. Moves the right way beyond the tolerance are reported as
+improvements (update the baseline to lock them in).
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from vmn.io import write_json
+
+BASELINE_SCHEMA_VERSION = 1
+#: Metrics tracked when a baseline is first written, with their default tolerances.
+#: (pattern on the dotted path, better direction, abs_tol, rel_tol)
+DEFAULT_TRACKED = [
+    (r"map\.(chamfer|frechet)\.mAP", "higher", 0.02, 0.0),
+    (r"forecasting\.[a-z_0-9]+\.(minADE|minFDE|brier_minFDE)", "lower", 0.02, 0.03),
+    (r"forecasting\.[a-z_0-9]+\.(MR|MR_nuscenes)", "lower", 0.02, 0.0),
+    (r"closed_loop\.[a-z_0-9]+\.score", "higher", 0.03, 0.0),
+]
+
+
+class BaselineError(ValueError):
+    """A baseline or run file that cannot be used."""
+
+
+@dataclass
+class Comparison:
+    metric: str
+    baseline: float
+    current: float | None
+    tolerance: float
+    better: str
+
+    @property
+    def change(self) -> float | None:
+        return None if self.current is None else self.current - self.baseline
+
+    @property
+    def status(self) -> str:
+        if self.current is None or math.isnan(self.current):
+            return "MISSING"
+        worse = -self.change if self.better == "higher" else self.change
+        if worse > self.tolerance:
+            return "REGRESSED"
+        if -worse > self.tolerance:
+            return "improved"
+        return "ok"
+
+
+def flatten(metrics: dict, prefix: str = "") -> dict[str, float]:
+    """Numeric leaves of a nested dict as ``{"a.b.c": value}`` (lists and intervals are skipped)."""
+    out = {}
+    for key, value in metrics.items():
+        path = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flatten(value, path + "."))
+        elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            out[path] = float(value)
+    return out
+
+
+def read_run_metrics(path: str | Path) -> dict[str, float]:
+    """Flattened metrics of a run directory (its ``metrics.json``) or of a metrics file."""
+    path = Path(path)
+    file = path / "metrics.json" if path.is_dir() else path
+    if not file.is_file():
+        raise BaselineError(f"{file}: no such metrics file")
+    try:
+        return flatten(json.loads(file.read_text()))
+    except json.JSONDecodeError as err:
+        raise BaselineError(f"{file}: invalid JSON ({err.msg})") from None
+
+
+def read_baseline(path: str | Path) -> dict[str, dict]:
+    path = Path(path)
+    if not path.is_file():
+        raise BaselineError(f"{path}: no such baseline file")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise BaselineError(f"{path}: invalid JSON ({err.msg})") from None
+    if data.get("schema_version") != BASELINE_SCHEMA_VERSION:
+        raise BaselineError(f"{path}: schema_version: expected {BASELINE_SCHEMA_VERSION}, "
+                            f"got {data.get('schema_version')!r}")
+    metrics = data.get("metrics")
+    if not isinstance(metrics, dict) or not metrics:
+        raise BaselineError(f"{path}: metrics: expected a non-empty object")
+    for name, entry in metrics.items():
+        for field in ("value", "better"):
+            if field not in entry:
+                raise BaselineError(f"{path}: metrics.{name}.{field}: missing")
+        if entry["better"] not in ("higher", "lower"):
+            raise BaselineError(f"{path}: metrics.{name}.better: expected 'higher' or 'lower'")
+        unknown = set(entry) - {"value", "better", "abs_tol", "rel_tol"}
+        if unknown:
+            raise BaselineError(f"{path}: metrics.{name}.{sorted(unknown)[0]}: unknown field")
+    return metrics
+
+
+def compare(baseline: dict[str, dict], current: dict[str, float],
+            tolerance_scale: float = 1.0) -> list[Comparison]:
+    """One ``Comparison`` per tracked metric; ``tolerance_scale`` widens or narrows every tolerance."""
+    rows = []
+    for name, entry in sorted(baseline.items()):
+        value = float(entry["value"])
+        tolerance = max(entry.get("abs_tol", 0.0), entry.get("rel_tol", 0.0) * abs(value)) * tolerance_scale
+        rows.append(Comparison(name, value, current.get(name), tolerance, entry["better"]))
+    return rows
+
+
+def format_table(rows: list[Comparison]) -> str:
+    header = f"{'metric':<40} {'baseline':>10} {'current':>10} {'change':>10} {'tolerance':>10}  status"
+    lines = [header, "-" * len(header)]
+    for row in rows:
+        current = "-" if row.current is None else f"{row.current:.4f}"
+        change = "-" if row.change is None else f"{row.change:+.4f}"
+        lines.append(f"{row.metric:<40} {row.baseline:>10.4f} {current:>10} {change:>10} "
+                     f"{row.tolerance:>10.4f}  {row.status}")
+    return "\n".join(lines)
+
+
+def new_baseline(current: dict[str, float], previous: dict[str, dict] | None = None) -> dict:
+    """A baseline holding the current values: the previous file's metrics and tolerances
+    where there is one, else the ``DEFAULT_TRACKED`` metrics found in the run."""
+    metrics = {}
+    if previous:
+        for name, entry in previous.items():
+            if name in current:
+                metrics[name] = {**entry, "value": current[name]}
+    else:
+        for name, value in sorted(current.items()):
+            for pattern, better, abs_tol, rel_tol in DEFAULT_TRACKED:
+                if re.fullmatch(pattern, name):
+                    metrics[name] = {"value": value, "better": better, "abs_tol": abs_tol, "rel_tol": rel_tol}
+                    break
+    if not metrics:
+        raise BaselineError("the run has none of the tracked metrics; nothing to write")
+    return {"schema_version": BASELINE_SCHEMA_VERSION, "metrics": metrics}
+
+
+def write_baseline(path: str | Path, baseline: dict) -> None:
+    write_json(path, baseline)

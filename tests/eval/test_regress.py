@@ -1,0 +1,110 @@
+import json
+from importlib.metadata import entry_points
+
+import pytest
+
+from eval.cli import main
+from eval.pytest_plugin import check_regression
+from eval.regress import BaselineError, compare, new_baseline, read_baseline
+
+RUN = {"schema_version": 1,
+       "map": {"chamfer": {"mAP": 0.40, "per_class": {"divider": {"AP": 0.5}}}},
+       "forecasting": {"none": {"minFDE": 2.00, "MR": 0.30, "ci95": {"minFDE": [1.9, 2.1]}},
+                       "pred": {"minFDE": 1.60, "MR": 0.20}}}
+
+
+def write_run(tmp_path, metrics, name="run"):
+    run = tmp_path / name
+    run.mkdir()
+    (run / "metrics.json").write_text(json.dumps(metrics))
+    return run
+
+
+@pytest.fixture
+def baseline(tmp_path):
+    path = tmp_path / "baseline.json"
+    assert main(["regress", "--baseline", str(path), "--run", str(write_run(tmp_path, RUN)), "--update"]) == 0
+    return path
+
+
+def test_update_tracks_the_default_metrics(baseline):
+    tracked = read_baseline(baseline)
+    assert set(tracked) == {"map.chamfer.mAP", "forecasting.none.minFDE", "forecasting.none.MR",
+                            "forecasting.pred.minFDE", "forecasting.pred.MR"}
+    assert tracked["forecasting.pred.minFDE"] == {"value": 1.6, "better": "lower", "abs_tol": 0.02,
+                                                  "rel_tol": 0.03}
+    assert tracked["map.chamfer.mAP"]["better"] == "higher"
+
+
+def degraded(**changes):
+    run = json.loads(json.dumps(RUN))
+    for path, value in changes.items():
+        *parents, leaf = path.split("__")
+        node = run
+        for part in parents:
+            node = node[part]
+        node[leaf] = value
+    return run
+
+
+@pytest.mark.parametrize("changes, expected", [
+    ({}, 0),
+    ({"forecasting__pred__minFDE": 1.62}, 0),          # noise: within max(0.02, 3%)
+    ({"forecasting__pred__minFDE": 1.75}, 1),          # a real regression
+    ({"map__chamfer__mAP": 0.30}, 1),                  # higher is better here
+    ({"map__chamfer__mAP": 0.60}, 0),                  # an improvement passes
+])
+def test_gate_exit_status(tmp_path, baseline, capsys, changes, expected):
+    run = write_run(tmp_path, degraded(**changes), "candidate")
+    assert main(["regress", "--baseline", str(baseline), "--run", str(run)]) == expected
+    out = capsys.readouterr().out
+    assert "forecasting.pred.minFDE" in out
+    assert ("REGRESSION" in out) == (expected == 1)
+
+
+def test_missing_metric_fails_and_tolerance_scale_applies(tmp_path, baseline):
+    run = degraded()
+    del run["forecasting"]["pred"]
+    assert main(["regress", "--baseline", str(baseline), "--run", str(write_run(tmp_path, run, "a"))]) == 1
+    slightly_worse = write_run(tmp_path, degraded(forecasting__pred__minFDE=1.65), "b")
+    assert main(["regress", "--baseline", str(baseline), "--run", str(slightly_worse)]) == 1
+    assert main(["regress", "--baseline", str(baseline), "--run", str(slightly_worse), "--tolerance", "2"]) == 0
+
+
+def test_update_keeps_tolerances_of_an_existing_baseline(tmp_path, baseline):
+    data = json.loads(baseline.read_text())
+    data["metrics"]["forecasting.pred.minFDE"]["abs_tol"] = 0.5
+    baseline.write_text(json.dumps(data))
+    run = write_run(tmp_path, degraded(forecasting__pred__minFDE=1.7), "newer")
+    assert main(["regress", "--baseline", str(baseline), "--run", str(run), "--update"]) == 0
+    entry = read_baseline(baseline)["forecasting.pred.minFDE"]
+    assert entry["value"] == 1.7 and entry["abs_tol"] == 0.5
+
+
+def test_bad_baselines_are_refused(tmp_path, capsys):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps({"schema_version": 1, "metrics": {"x": {"value": 1, "better": "up"}}}))
+    with pytest.raises(BaselineError, match="better"):
+        read_baseline(path)
+    assert main(["regress", "--baseline", str(tmp_path / "none.json"), "--run", str(tmp_path)]) == 2
+    assert "no such" in capsys.readouterr().err
+    with pytest.raises(BaselineError, match="nothing to write"):
+        new_baseline({"unrelated.value": 1.0})
+
+
+def test_pytest_fixture_fails_on_regression(tmp_path, baseline):
+    good = write_run(tmp_path, degraded(), "good")
+    assert all(row.status == "ok" for row in check_regression(good, baseline))
+    bad = write_run(tmp_path, degraded(forecasting__none__MR=0.5), "bad")
+    with pytest.raises(pytest.fail.Exception, match="forecasting.none.MR"):
+        check_regression(bad, baseline)
+
+
+def test_plugin_is_registered_and_fixture_available(vmnbench_regression):
+    assert vmnbench_regression is check_regression
+    assert "eval.pytest_plugin" in {ep.value for ep in entry_points(group="pytest11")}
+
+
+def test_compare_direction():
+    rows = compare({"m": {"value": 1.0, "better": "lower", "abs_tol": 0.1}}, {"m": 0.5})
+    assert rows[0].status == "improved"
