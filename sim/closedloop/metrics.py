@@ -1,0 +1,230 @@
+"""Closed-loop metrics after nuPlan's closed-loop score (CLS), on recorded traces.
+
+score = (product of multipliers) x (weighted mean of the other terms), where
+- multipliers: no at-fault collision (0 with a vehicle or pedestrian, 0.5 with a
+  static object), drivable-area compliance (0 if any footprint corner is more
+  than 0.3 m outside the drivable area), driving-direction compliance (1, 0.5 or 0
+  for up to 2 m, up to 6 m, or more of progress against the route within 1 s),
+  making progress (0 when the progress ratio is below 0.2);
+- weighted terms: time-to-collision within bound (5), progress ratio (5),
+  speed-limit compliance (4), comfort (2).
+
+Thresholds are nuPlan's defaults, collected in ``ScoreConfig``. Everything is in
+the world frame, metres and seconds; traces are sampled at a fixed step.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import shapely
+
+
+@dataclass
+class ScoreConfig:
+    drivable_tolerance: float = 0.3            # m outside the drivable area still compliant
+    direction_window: float = 1.0              # s over which backward progress is summed
+    direction_minor: float = 2.0               # m backward: score 0.5
+    direction_major: float = 6.0               # m backward: score 0
+    min_progress_ratio: float = 0.2
+    ttc_threshold: float = 0.95                # s
+    ttc_horizon: float = 1.0                   # s of constant-velocity projection
+    ttc_step: float = 0.1                      # s
+    stopped_speed: float = 0.05                # m/s: a stopped ego is never at fault, nor in TTC
+    max_overspeed: float = 2.23                # m/s of mean overspeed that scores 0
+    max_lon_accel: float = 2.40                # m/s^2
+    min_lon_accel: float = -4.05
+    max_abs_lat_accel: float = 4.89
+    max_abs_lon_jerk: float = 4.13
+    max_abs_yaw_rate: float = 0.95             # rad/s
+    max_abs_yaw_accel: float = 1.93            # rad/s^2
+    weights: dict = field(default_factory=lambda: {"ttc": 5.0, "progress": 5.0, "speed_limit": 4.0,
+                                                   "comfort": 2.0})
+
+
+@dataclass
+class Trace:
+    """One vehicle's states over an episode: arrays of shape [T] (valid marks observed steps)."""
+
+    timestamps: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+    length: float
+    width: float
+    valid: np.ndarray | None = None
+    kind: str = "vehicle"                      # vehicle | pedestrian | static
+
+    def __post_init__(self):
+        self.timestamps = np.asarray(self.timestamps, dtype=np.float64)
+        for name in ("x", "y", "heading", "speed"):
+            setattr(self, name, np.asarray(getattr(self, name), dtype=np.float64))
+            if getattr(self, name).shape != self.timestamps.shape:
+                raise ValueError(f"{name}: expected shape {self.timestamps.shape} like timestamps")
+        self.valid = (np.ones(len(self.timestamps), bool) if self.valid is None
+                      else np.asarray(self.valid, dtype=bool))
+
+    def corners(self) -> np.ndarray:
+        """[T, 4, 2] footprint corners."""
+        return box_corners(self.x, self.y, self.heading, self.length, self.width)
+
+
+def box_corners(x, y, heading, length, width) -> np.ndarray:
+    """[T, 4, 2] corners of oriented boxes centred at (x, y)."""
+    half = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * [length / 2, width / 2]
+    cos, sin = np.cos(heading)[:, None], np.sin(heading)[:, None]
+    return np.stack([x[:, None] + cos * half[:, 0] - sin * half[:, 1],
+                     y[:, None] + sin * half[:, 0] + cos * half[:, 1]], axis=-1)
+
+
+def at_fault_collisions(ego: Trace, agents: list[Trace], cfg: ScoreConfig = ScoreConfig()) -> list[dict]:
+    """The first contact with each agent where the ego is at fault.
+
+    As in nuPlan, the ego is not at fault when stopped, or when the other party
+    hits it from behind (the contact lies behind the ego's rear axle region).
+    """
+    ego_boxes = shapely.polygons(ego.corners())
+    events = []
+    for agent in agents:
+        boxes = shapely.polygons(agent.corners())
+        touching = shapely.intersects(ego_boxes, boxes) & agent.valid & ego.valid
+        if not touching.any():
+            continue
+        t = int(np.argmax(touching))
+        contact = shapely.centroid(shapely.intersection(ego_boxes[t], boxes[t]))
+        dx, dy = shapely.get_x(contact) - ego.x[t], shapely.get_y(contact) - ego.y[t]
+        longitudinal = np.cos(ego.heading[t]) * dx + np.sin(ego.heading[t]) * dy
+        rear_ended = longitudinal < -ego.length / 4
+        if ego.speed[t] <= cfg.stopped_speed or rear_ended:
+            continue
+        events.append({"step": t, "time": float(ego.timestamps[t]), "kind": agent.kind})
+    return events
+
+
+def drivable_area_violation(ego: Trace, drivable_area) -> np.ndarray:
+    """[T] largest distance (m) of a footprint corner outside the drivable area."""
+    corners = ego.corners().reshape(-1, 2)
+    distance = shapely.distance(shapely.points(corners), drivable_area)
+    return distance.reshape(-1, 4).max(axis=1)
+
+
+def route_progress(ego: Trace, route: np.ndarray) -> np.ndarray:
+    """[T] arc length along the route polyline of the ego's projection."""
+    line = shapely.LineString(route)
+    return shapely.line_locate_point(line, shapely.points(np.c_[ego.x, ego.y]))
+
+
+def driving_direction_score(progress: np.ndarray, timestamps: np.ndarray, cfg: ScoreConfig) -> float:
+    step = float(np.median(np.diff(timestamps))) if len(timestamps) > 1 else cfg.direction_window
+    window = max(int(round(cfg.direction_window / step)), 1)
+    if len(progress) <= window:
+        backward = max(0.0, progress[0] - progress[-1])
+    else:
+        backward = max(0.0, float(np.max(progress[:-window] - progress[window:])))
+    if backward > cfg.direction_major:
+        return 0.0
+    return 0.5 if backward > cfg.direction_minor else 1.0
+
+
+def min_time_to_collision(ego: Trace, agents: list[Trace], cfg: ScoreConfig = ScoreConfig()) -> np.ndarray:
+    """[T] time (s) until the constant-velocity projections of the ego and some agent overlap
+    (inf when none within the horizon, or while the ego is stopped). Agents already in
+    contact or behind the ego are left out, as nuPlan does."""
+    horizons = np.arange(0.0, cfg.ttc_horizon + 1e-9, cfg.ttc_step)
+    ttc = np.full(len(ego.timestamps), np.inf)
+    moving = ego.speed > cfg.stopped_speed
+    for h in horizons[::-1]:
+        ego_boxes = shapely.polygons(_projected(ego, h))
+        hit = np.zeros(len(ttc), dtype=bool)
+        for agent in agents:
+            ahead = _ahead_of(ego, agent)
+            hit |= shapely.intersects(ego_boxes, shapely.polygons(_projected(agent, h))) & agent.valid & ahead
+        ttc = np.where(hit & moving, h, ttc)
+    return ttc
+
+
+def _projected(trace: Trace, horizon: float) -> np.ndarray:
+    x = trace.x + np.cos(trace.heading) * trace.speed * horizon
+    y = trace.y + np.sin(trace.heading) * trace.speed * horizon
+    return box_corners(x, y, trace.heading, trace.length, trace.width)
+
+
+def _ahead_of(ego: Trace, agent: Trace) -> np.ndarray:
+    dx, dy = agent.x - ego.x, agent.y - ego.y
+    return np.cos(ego.heading) * dx + np.sin(ego.heading) * dy > 0
+
+
+def speed_limit_score(ego: Trace, speed_limit, cfg: ScoreConfig) -> float:
+    overspeed = np.maximum(0.0, ego.speed - np.broadcast_to(speed_limit, ego.speed.shape))
+    return float(max(0.0, 1.0 - overspeed.mean() / cfg.max_overspeed))
+
+
+def comfort_terms(ego: Trace) -> dict[str, np.ndarray]:
+    """Longitudinal/lateral acceleration, jerk and yaw rates from the trace by finite differences."""
+    t = ego.timestamps
+    lon_accel = np.gradient(ego.speed, t)
+    yaw_rate = np.gradient(np.unwrap(ego.heading), t)
+    return {"lon_accel": lon_accel, "lat_accel": ego.speed * yaw_rate, "lon_jerk": np.gradient(lon_accel, t),
+            "yaw_rate": yaw_rate, "yaw_accel": np.gradient(yaw_rate, t)}
+
+
+def comfort_score(ego: Trace, cfg: ScoreConfig) -> float:
+    if len(ego.timestamps) < 3:
+        return 1.0
+    c = comfort_terms(ego)
+    within = (c["lon_accel"].min() >= cfg.min_lon_accel and c["lon_accel"].max() <= cfg.max_lon_accel
+              and np.abs(c["lat_accel"]).max() <= cfg.max_abs_lat_accel
+              and np.abs(c["lon_jerk"]).max() <= cfg.max_abs_lon_jerk
+              and np.abs(c["yaw_rate"]).max() <= cfg.max_abs_yaw_rate
+              and np.abs(c["yaw_accel"]).max() <= cfg.max_abs_yaw_accel)
+    return 1.0 if within else 0.0
+
+
+def closed_loop_score(ego: Trace, agents: list[Trace], drivable_area, route: np.ndarray,
+                      reference_progress: float, speed_limit, cfg: ScoreConfig = ScoreConfig()) -> dict:
+    """All terms of the closed-loop score for one episode, and the score itself.
+
+    Args:
+        ego: the ego's trace; agents: everyone else's.
+        drivable_area: shapely geometry of the drivable surface.
+        route: [N, 2] the ego's route centreline (progress and direction are measured on it).
+        reference_progress: metres a reference driver makes along the route in the episode.
+        speed_limit: m/s, a scalar or [T].
+    """
+    if not (np.isfinite(reference_progress) and reference_progress > 0):
+        raise ValueError(f"reference_progress: must be a positive distance, got {reference_progress}")
+    collisions = at_fault_collisions(ego, agents, cfg)
+    collision_multiplier = 1.0
+    for event in collisions:
+        collision_multiplier = min(collision_multiplier, 0.5 if event["kind"] == "static" else 0.0)
+    outside = drivable_area_violation(ego, drivable_area)
+    progress = route_progress(ego, route)
+    progress_ratio = float(np.clip((progress[-1] - progress[0]) / reference_progress, 0.0, 1.0))
+    ttc = min_time_to_collision(ego, agents, cfg)
+    multipliers = {
+        "no_at_fault_collisions": collision_multiplier,
+        "drivable_area_compliance": float(outside.max() <= cfg.drivable_tolerance),
+        "driving_direction_compliance": driving_direction_score(progress, ego.timestamps, cfg),
+        "making_progress": float(progress_ratio >= cfg.min_progress_ratio),
+    }
+    terms = {
+        "ttc": float(ttc.min() >= cfg.ttc_threshold),
+        "progress": progress_ratio,
+        "speed_limit": speed_limit_score(ego, speed_limit, cfg),
+        "comfort": comfort_score(ego, cfg),
+    }
+    weighted = sum(cfg.weights[k] * v for k, v in terms.items()) / sum(cfg.weights.values())
+    step = float(np.median(np.diff(ego.timestamps))) if len(ego.timestamps) > 1 else 0.0
+    distance_km = float(np.sum(np.hypot(np.diff(ego.x), np.diff(ego.y)))) / 1000.0
+    return {
+        "score": float(np.prod(list(multipliers.values())) * weighted),
+        **multipliers,
+        **terms,
+        "at_fault_collisions": len(collisions),
+        "collisions_per_km": len(collisions) / distance_km if distance_km > 0 else 0.0,
+        "off_road_time": float(np.sum(outside > cfg.drivable_tolerance) * step),
+        "min_ttc": float(ttc.min()),
+        "max_outside_drivable": float(outside.max()),
+        "progress_m": float(progress[-1] - progress[0]),
+    }

@@ -1,0 +1,87 @@
+"""Closed-loop metrics on hand-made traces."""
+import numpy as np
+import pytest
+import shapely
+
+from sim.closedloop.metrics import ScoreConfig, Trace, closed_loop_score, comfort_terms
+
+DT = 0.1
+ROAD = shapely.box(-10, -4, 500, 4)          # a straight road, 8 m wide, along +x
+ROUTE = np.array([[-10.0, 0.0], [500.0, 0.0]])
+LIMIT = 15.0
+
+
+def drive(speeds, y=0.0, heading=0.0, x0=0.0, length=4.5, width=2.0, kind="vehicle"):
+    speeds = np.broadcast_to(np.asarray(speeds, dtype=float), (50,)) if np.ndim(speeds) == 0 else np.asarray(speeds)
+    t = np.arange(len(speeds)) * DT
+    x = x0 + np.concatenate([[0.0], np.cumsum(speeds[:-1] * DT)]) * np.cos(heading)
+    ys = np.broadcast_to(np.asarray(y, dtype=float), t.shape)
+    return Trace(t, x, ys, np.full_like(t, heading), speeds, length, width, kind=kind)
+
+
+def score(ego, agents=(), reference=50.0):
+    return closed_loop_score(ego, list(agents), ROAD, ROUTE, reference, LIMIT)
+
+
+def test_a_clean_drive_scores_one():
+    result = score(drive(10.0))  # 10 m/s for 5 s: 49 m of the 50 m reference
+    assert result["at_fault_collisions"] == 0 and result["drivable_area_compliance"] == 1.0
+    assert result["progress"] == pytest.approx(0.98)
+    assert result["score"] == pytest.approx((5 * 1 + 5 * 0.98 + 4 * 1 + 2 * 1) / 16)
+
+
+def test_leaving_the_road_zeroes_the_score():
+    ego = drive(10.0, y=np.linspace(0.0, 6.0, 50))
+    ego.heading = np.full(50, np.arctan2(6.0, 49.0))
+    result = score(ego)
+    assert result["drivable_area_compliance"] == 0.0 and result["score"] == 0.0
+    assert result["max_outside_drivable"] > 2.0 and result["off_road_time"] > 0.5
+    # Within the 0.3 m tolerance is compliant: the footprint edge 0.2 m outside.
+    assert score(drive(10.0, y=3.2))["drivable_area_compliance"] == 1.0
+
+
+def test_rear_ending_a_stopped_car_is_an_at_fault_collision():
+    stopped = drive(np.zeros(50), x0=30.0)
+    result = score(drive(10.0), [stopped])
+    assert result["at_fault_collisions"] == 1 and result["score"] == 0.0
+    assert result["collisions_per_km"] > 0 and result["min_ttc"] < 0.95 and result["ttc"] == 0.0
+
+
+def test_being_rear_ended_while_stopped_is_not_at_fault():
+    follower = drive(10.0, x0=-40.0)
+    ego = drive(np.zeros(50))
+    result = closed_loop_score(ego, [follower], ROAD, ROUTE, 50.0, LIMIT)
+    assert result["at_fault_collisions"] == 0 and result["no_at_fault_collisions"] == 1.0
+    assert result["making_progress"] == 0.0  # but a stalled ego makes no progress
+
+
+def test_hitting_a_static_object_halves_the_score():
+    cone = drive(np.zeros(50), x0=30.0, length=0.5, width=0.5, kind="static")
+    result = score(drive(10.0), [cone])
+    assert result["no_at_fault_collisions"] == 0.5
+
+
+def test_a_stall_scores_zero():
+    result = score(drive(np.full(50, 0.5)))
+    assert result["making_progress"] == 0.0 and result["score"] == 0.0
+
+
+def test_driving_backwards_violates_direction():
+    ego = drive(np.full(50, -8.0), x0=100.0)
+    assert score(ego)["driving_direction_compliance"] == 0.0
+    slow_reverse = drive(np.full(50, -3.0), x0=100.0)  # 3 m per second backwards: minor
+    assert score(slow_reverse)["driving_direction_compliance"] == 0.5
+
+
+def test_speeding_and_harsh_braking_cost_their_terms():
+    assert score(drive(LIMIT + 2.23))["speed_limit"] == pytest.approx(0.0, abs=1e-9)
+    assert score(drive(LIMIT + 1.0))["speed_limit"] == pytest.approx(1 - 1 / 2.23)
+    braking = np.clip(15.0 - 8.0 * np.arange(50) * DT, 0, None)  # -8 m/s^2
+    assert comfort_terms(drive(braking))["lon_accel"].min() == pytest.approx(-8.0, abs=1e-6)
+    assert score(drive(braking), reference=10.0)["comfort"] == 0.0
+    assert ScoreConfig().weights == {"ttc": 5.0, "progress": 5.0, "speed_limit": 4.0, "comfort": 2.0}
+
+
+def test_bad_reference_progress_is_refused():
+    with pytest.raises(ValueError, match="reference_progress"):
+        score(drive(10.0), reference=0.0)
