@@ -16,6 +16,7 @@ import sys
 COMMAND_MODULES = [
     "eval.commands.evaluate",
     "eval.commands.regress",
+    "eval.commands.report",
 ]
 
 

@@ -1,0 +1,161 @@
+"""``report.md`` from a run's ``metrics.json``: the tables a person reads.
+
+Every section is rendered from the metrics file alone (plus the PNGs found in
+``figures/``), so ``vmnbench report`` can rebuild the report of any run. Sections
+whose metrics a run does not have are left out. AP values are fractions in the
+file and percentages here.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+#: The paper's nuScenes Table 4 (minADE, minFDE, MR %), for comparing the shape.
+PAPER_TABLE_4 = {
+    "none": {"minADE": 0.909, "minFDE": 1.577, "MR": 0.196},
+    "gt": {"minADE": 0.779, "minFDE": 1.390, "MR": 0.180},
+    "pred": {"minADE": 0.826, "minFDE": 1.477, "MR": 0.182},
+}
+PAPER_GAP_CLOSURE = {"minADE": 0.64, "minFDE": 0.53, "MR": 0.88}
+SETTING_NAMES = {"cv": "constant velocity (no learning)", "ctr": "constant turn rate (no learning)",
+                 "none": "trajectories only", "gt": "+ ground-truth map", "pred": "+ predicted map"}
+FORECAST_COLUMNS = ("minADE", "minFDE", "MR", "MR_nuscenes", "brier_minFDE")
+CLOSED_LOOP_COLUMNS = ("episodes", "score", "at_fault_collisions", "drivable_area_compliance",
+                       "progress", "min_ttc")
+
+
+def render_report(metrics: dict, run_dir: Path | None = None) -> str:
+    parts = ["# vmnbench report", ""]
+    run = metrics.get("run", {})
+    if run:
+        parts += [f"- config: `{run.get('config_path', '?')}`, seed {run.get('seed', '?')}, "
+                  f"git commit `{run.get('git_commit') or 'unknown'}`, vmnbench {run.get('vmnbench_version', '?')}",
+                  ""]
+    for section in (_map_section, _forecast_section, _paired_section, _sensitivity_section,
+                    _closed_loop_section, _timing_section):
+        lines = section(metrics)
+        if lines:
+            parts += lines + [""]
+    if run_dir is not None:
+        parts += _figures_section(Path(run_dir))
+    return "\n".join(parts).rstrip() + "\n"
+
+
+def _map_section(metrics: dict) -> list[str]:
+    results = metrics.get("map")
+    if not results:
+        return []
+    lines = ["## Map quality (AP, %)", ""]
+    for metric, result in results.items():
+        labels = list(result["per_class"])
+        lines += [f"**{metric.capitalize()}** (thresholds {', '.join(str(t) for t in result['thresholds'])} m)", "",
+                  "| " + " | ".join(labels + ["mAP"]) + " |", "|" + "---|" * (len(labels) + 1),
+                  "| " + " | ".join(_pct(result["per_class"][c]["AP"]) for c in labels)
+                  + f" | {_pct(result['mAP'])} |", ""]
+    return lines
+
+
+def _forecast_section(metrics: dict) -> list[str]:
+    settings = metrics.get("forecasting")
+    if not settings:
+        return []
+    some = next(iter(settings.values()))
+    columns = [c for c in FORECAST_COLUMNS if c in some]
+    lines = ["## Motion forecasting (the paper's Table 4 on this data)", "",
+             f"{some.get('num_samples', '?')} samples (the same for every setting); 95% bootstrap intervals "
+             "over samples in brackets; MR in %.", "",
+             "| setting | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
+    for name, values in settings.items():
+        cells = [_value_with_ci(values, c) for c in columns]
+        lines.append(f"| {SETTING_NAMES.get(name, name)} | " + " | ".join(cells) + " |")
+    closure = metrics.get("gap_closure")
+    if closure:
+        lines += ["", "Gap closure (traj - pred) / (traj - gt): "
+                  + ", ".join(f"{k} {_num(v, 2)} (paper {PAPER_GAP_CLOSURE.get(k, float('nan')):.2f})"
+                              for k, v in closure.items())]
+    lines += ["", "The paper's nuScenes numbers, for the shape: "
+              + "; ".join(f"{SETTING_NAMES[k]} {v['minADE']:.3f} / {v['minFDE']:.3f} / {100 * v['MR']:.1f}"
+                          for k, v in PAPER_TABLE_4.items()) + " (minADE / minFDE / MR%)."]
+    return lines
+
+
+def _paired_section(metrics: dict) -> list[str]:
+    paired = metrics.get("paired")
+    if not paired:
+        return []
+    lines = ["## Paired comparisons (same samples)", "",
+             "| comparison | metric | mean difference | 95% interval | p |", "|---|---|---|---|---|"]
+    for name, per_metric in paired.items():
+        for metric, result in per_metric.items():
+            lo, hi = result["ci95"]
+            lines.append(f"| {name.replace('_', ' ')} | {metric} | {result['mean_diff']:+.4f} | "
+                         f"[{lo:+.4f}, {hi:+.4f}] | {_p(result['p_value'])} |")
+    return lines
+
+
+def _sensitivity_section(metrics: dict) -> list[str]:
+    sweep = metrics.get("sensitivity")
+    if not sweep:
+        return []
+    lines = ["## Sensitivity: downstream error against map quality", "",
+             f"Spearman correlation between map mAP and minFDE over all perturbations: "
+             f"{_num(sweep.get('spearman_map_vs_minFDE'), 3)}", "",
+             "| perturbation | strength | map mAP (%) | minADE | minFDE | MR (%) |", "|---|---|---|---|---|---|"]
+    for family, points in sweep.get("curves", {}).items():
+        for point in points:
+            lines.append(f"| {family} | {point['strength']:g} | {_pct(point.get('mAP'))} | "
+                         f"{_num(point.get('minADE'), 3)} | {_num(point.get('minFDE'), 3)} | {_pct(point.get('MR'))} |")
+    return lines
+
+
+def _closed_loop_section(metrics: dict) -> list[str]:
+    settings = metrics.get("closed_loop")
+    if not settings:
+        return []
+    lines = ["## Closed loop (nuPlan-style score)", "",
+             "| map | " + " | ".join(CLOSED_LOOP_COLUMNS) + " |", "|---|" + "---|" * len(CLOSED_LOOP_COLUMNS)]
+    for name, values in settings.items():
+        lines.append(f"| {name} | " + " | ".join(_value_with_ci(values, c) for c in CLOSED_LOOP_COLUMNS) + " |")
+    return lines
+
+
+def _timing_section(metrics: dict) -> list[str]:
+    timings = metrics.get("timings")
+    if not timings:
+        return []
+    lines = ["## Stage timings", "", "| stage | seconds |", "|---|---|"]
+    lines += [f"| {stage} | {seconds:.1f} |" for stage, seconds in timings.items()]
+    return lines
+
+
+def _figures_section(run_dir: Path) -> list[str]:
+    figures = sorted((run_dir / "figures").glob("*.png"))
+    if not figures:
+        return []
+    lines = ["## Figures", ""]
+    for figure in figures:
+        lines += [f"![{figure.stem}](figures/{figure.name})", ""]
+    return lines
+
+
+def _value_with_ci(values: dict, column: str) -> str:
+    value = values.get(column)
+    if value is None:
+        return "-"
+    scale = 100.0 if column.startswith("MR") else 1.0
+    text = f"{value * scale:.3f}" if isinstance(value, float) else str(value)
+    interval = values.get("ci95", {}).get(column)
+    if interval:
+        text += f" [{interval[0] * scale:.3f}, {interval[1] * scale:.3f}]"
+    return text
+
+
+def _pct(value) -> str:
+    return "-" if value is None else f"{100 * value:.1f}"
+
+
+def _num(value, digits: int) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def _p(value: float) -> str:
+    return "< 0.001" if value < 0.001 else f"{value:.3f}"
