@@ -210,3 +210,31 @@ def keypoints(points: np.ndarray, kind: str = "bbox") -> np.ndarray:
     if kind == "extreme":
         return points[[points[:, 0].argmin(), points[:, 0].argmax(), points[:, 1].argmax(), points[:, 1].argmin()]]
     raise ValueError(f"kind: unknown keypoint representation {kind!r}; expected one of {', '.join(KEYPOINT_KINDS)}")
+
+
+def world_to_ego_xy(points: np.ndarray, world_from_ego: np.ndarray) -> np.ndarray:
+    """[N, 2] world points -> ego frame, with the pose's planar part (x, y, yaw).
+
+    Roll and pitch are left out: on a road they move BEV positions by millimetres
+    within the perception window.
+    """
+    yaw = np.arctan2(world_from_ego[1, 0], world_from_ego[0, 0])
+    cos, sin = np.cos(yaw), np.sin(yaw)
+    shifted = np.asarray(points, dtype=np.float64) - world_from_ego[:2, 3]
+    return np.stack([cos * shifted[:, 0] + sin * shifted[:, 1], -sin * shifted[:, 0] + cos * shifted[:, 1]], axis=1)
+
+
+def quaternion_matrices(q: np.ndarray) -> np.ndarray:
+    """[N, 4] (w, x, y, z) quaternions -> [N, 3, 3] rotation matrices (normalized first)."""
+    w, x, y, z = (np.asarray(q, dtype=np.float64) / np.linalg.norm(q, axis=1, keepdims=True)).T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1),
+    ], axis=1)
+
+
+def quaternion_yaw(q: np.ndarray) -> np.ndarray:
+    """[N, 4] (w, x, y, z) quaternions -> [N] rotation about z (radians)."""
+    w, x, y, z = np.asarray(q, dtype=np.float64).T
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))

@@ -27,7 +27,8 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
-from vmn.geometry import clip_polyline, resample_polyline
+from vmn.geometry import (clip_polyline, quaternion_matrices, quaternion_yaw, resample_polyline,
+                          world_to_ego_xy)
 from vmn.types import DEFAULT_WINDOW, LABELS, MAP_CLASSES, AgentTrack, Frame, MapElement, VectorMap, Window
 
 UNPAINTED = ("NONE", "UNKNOWN")
@@ -145,14 +146,6 @@ def _midline(left: np.ndarray, right: np.ndarray) -> np.ndarray:
     return 0.5 * (resample_polyline(left, CENTERLINE_SAMPLES) + resample_polyline(right, CENTERLINE_SAMPLES))
 
 
-def city_to_ego_xy(points: np.ndarray, city_from_ego: np.ndarray) -> np.ndarray:
-    """[N, 2] city-frame points -> ego frame, with the pose's planar part (x, y, yaw)."""
-    yaw = np.arctan2(city_from_ego[1, 0], city_from_ego[0, 0])
-    cos, sin = np.cos(yaw), np.sin(yaw)
-    shifted = points - city_from_ego[:2, 3]
-    return np.stack([cos * shifted[:, 0] + sin * shifted[:, 1], -sin * shifted[:, 0] + cos * shifted[:, 1]], axis=1)
-
-
 def map_at_pose(city_map: CityMap, city_from_ego: np.ndarray, frame_id: str, window: Window = DEFAULT_WINDOW,
                 classes=MAP_CLASSES) -> VectorMap:
     """The ``VectorMap`` an ego at ``city_from_ego`` (4 x 4) sees inside ``window``."""
@@ -168,7 +161,7 @@ def map_at_pose(city_map: CityMap, city_from_ego: np.ndarray, frame_id: str, win
             gap = np.maximum(0.0, np.maximum(line.min(axis=0) - centre, centre - line.max(axis=0)))
             if np.hypot(*gap) > reach:
                 continue
-            local = city_to_ego_xy(line, city_from_ego)
+            local = world_to_ego_xy(line, city_from_ego)
             for piece in clip_polyline(local, window, closed_as_polygon=(label == "ped_crossing")):
                 elements.append(MapElement(label, piece))
     return VectorMap(frame_id, elements, window)
@@ -178,7 +171,7 @@ def read_poses(log_dir: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """(timestamps_ns [T] int64, city_from_ego [T, 4, 4]) from ``city_SE3_egovehicle.feather``."""
     table = _read_feather(Path(log_dir) / "city_SE3_egovehicle.feather")
     poses = np.tile(np.eye(4), (len(table), 1, 1))
-    poses[:, :3, :3] = _quaternion_matrices(table[["qw", "qx", "qy", "qz"]].to_numpy())
+    poses[:, :3, :3] = quaternion_matrices(table[["qw", "qx", "qy", "qz"]].to_numpy())
     poses[:, :3, 3] = table[["tx_m", "ty_m", "tz_m"]].to_numpy()
     order = np.argsort(table["timestamp_ns"].to_numpy())
     return table["timestamp_ns"].to_numpy()[order], poses[order]
@@ -238,7 +231,7 @@ def annotation_tracks(log_dir: str | Path) -> list[AgentTrack]:
         steps = np.array([step_of[t] for t in rows["timestamp_ns"].to_numpy()])
         local = np.c_[rows[["tx_m", "ty_m", "tz_m"]].to_numpy(), np.ones(len(rows))]
         world = np.einsum("nij,nj->ni", frame_poses[steps], local)[:, :2]
-        local_yaw = _yaw(rows[["qw", "qx", "qy", "qz"]].to_numpy())
+        local_yaw = quaternion_yaw(rows[["qw", "qx", "qy", "qz"]].to_numpy())
         ego_yaw = np.arctan2(frame_poses[steps, 1, 0], frame_poses[steps, 0, 0])
         tracks.append(_track(str(uuid), AGENT_TYPES[rows["category"].iloc[0]], seconds, steps, world,
                              local_yaw + ego_yaw, rows["length_m"].iloc[0], rows["width_m"].iloc[0]))
@@ -320,21 +313,6 @@ def _track(track_id, agent_type, seconds, steps, xy, heading, length, width, spe
 def _default_size(agent_type: str) -> tuple[float, float]:
     return {"car": (4.5, 1.9), "ego": (4.9, 2.0), "bus": (12.0, 2.6), "pedestrian": (0.6, 0.6),
             "cyclist": (1.8, 0.7)}.get(agent_type, (4.5, 1.9))
-
-
-def _quaternion_matrices(q: np.ndarray) -> np.ndarray:
-    """[N, 4] (w, x, y, z) unit quaternions -> [N, 3, 3] rotation matrices."""
-    w, x, y, z = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1),
-    ], axis=1)
-
-
-def _yaw(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q.T
-    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
 def _read_feather(path: Path):
