@@ -1,0 +1,288 @@
+"""A PDM-Closed-style planner (Dauner et al. 2023) that sees only the map under test and forecasts.
+
+Every planning step, in the ego frame (x forward, y left):
+1. a reference path: the map's lane centre line nearest the ego (``centerline``
+   elements when the map has them, else centres of lanes found between
+   neighbouring dividers and boundaries); without a usable map, an arc that
+   continues the ego's own recent yaw rate;
+2. proposals: the path shifted by each lateral offset, driven by IDM towards
+   each fraction of the speed limit, behind the nearest forecast agent in the
+   corridor;
+3. each proposal is scored against the agents' most likely forecasts with the
+   closed-loop terms (at-fault collision and drivable-area multipliers; progress,
+   time to collision and comfort) and the best one is kept;
+4. pure pursuit turns it into a steering angle, its first IDM step into an
+   acceleration.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from sim.closedloop.metrics import ScoreConfig, Trace, at_fault_collisions, comfort_score, min_time_to_collision
+from vmn.geometry import resample_polyline
+from vmn.types import VectorMap
+
+
+@dataclass
+class PlannerConfig:
+    horizon: float = 4.0                       # s of each proposal
+    step: float = 0.1                          # s
+    lateral_offsets: tuple[float, ...] = (-1.0, 0.0, 1.0)
+    speed_fractions: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
+    min_lane_width: float = 2.5                # m between two lines that bound one lane
+    max_lane_width: float = 5.0
+    station_spacing: float = 2.0               # m between cross-sections when deriving lane centres
+    path_length: float = 80.0                  # m of reference path kept ahead
+    idm_accel: float = 1.5                     # m/s^2
+    idm_comfort_decel: float = 3.0
+    idm_time_headway: float = 1.5              # s
+    idm_min_gap: float = 2.0                   # m
+    idm_delta: float = 4.0
+    max_decel: float = 6.0                     # m/s^2 the rollout may brake with
+    corridor_margin: float = 0.5               # m beyond the two half-widths for an agent to count as ahead
+    drivable_half_width: float = 2.0           # m either side of a lane centre that is drivable
+    lookahead_min: float = 4.0                 # m, pure pursuit
+    lookahead_time: float = 0.8                # s, pure pursuit lookahead grows with speed
+    wheelbase: float = 2.5                     # m
+    ego_length: float = 4.6
+    ego_width: float = 1.9
+
+
+@dataclass
+class AgentForecast:
+    """One agent's forecast in the ego frame: its most likely trajectory [T, 2] from now
+    (t = 0 first) at the planner's step, and its size."""
+
+    trajectory: np.ndarray
+    length: float
+    width: float
+    kind: str = "vehicle"
+
+
+@dataclass
+class Plan:
+    trajectory: np.ndarray                     # [T, 2] ego frame
+    speeds: np.ndarray                         # [T]
+    acceleration: float                        # m/s^2 for the next step
+    steering: float                            # rad
+    score: float
+    offset: float
+    target_speed: float
+    used_map: bool
+
+
+def lane_centerlines(vector_map: VectorMap | None, cfg: PlannerConfig) -> list[np.ndarray]:
+    """Lane centre lines in the ego frame, each ordered forward (increasing x on average)."""
+    if vector_map is None:
+        return []
+    lines = [e.points for e in vector_map.elements if e.label == "centerline"]
+    if not lines:
+        lines = _centres_between_lines([e.points for e in vector_map.elements
+                                        if e.label in ("divider", "boundary")], vector_map, cfg)
+    forward = []
+    for line in lines:
+        if len(line) >= 2 and np.linalg.norm(line[-1] - line[0]) > 1.0:
+            forward.append(line if line[-1, 0] >= line[0, 0] else line[::-1])
+    return forward
+
+
+def _centres_between_lines(lines: list[np.ndarray], vector_map: VectorMap, cfg: PlannerConfig) -> list[np.ndarray]:
+    """Cross-sections every ``station_spacing`` metres along x: consecutive line crossings a lane
+    width apart bound a lane; the lane centres of neighbouring stations are chained into lines."""
+    if len(lines) < 2:
+        return []
+    window = vector_map.window
+    stations = np.arange(window.xmin, window.xmax + 1e-9, cfg.station_spacing)
+    chains: list[list[tuple[float, float]]] = []
+    open_chains: list[int] = []
+    for x in stations:
+        crossings = sorted(y for line in lines for y in _crossings_at(line, x))
+        centres = [0.5 * (a + b) for a, b in zip(crossings[:-1], crossings[1:])
+                   if cfg.min_lane_width <= b - a <= cfg.max_lane_width]
+        still_open = []
+        for y in centres:
+            match = next((c for c in open_chains if abs(chains[c][-1][1] - y) < 1.0
+                          and x - chains[c][-1][0] <= 1.5 * cfg.station_spacing), None)
+            if match is None:
+                chains.append([(x, y)])
+                match = len(chains) - 1
+            else:
+                chains[match].append((x, y))
+                open_chains.remove(match)
+            still_open.append(match)
+        open_chains = still_open
+    return [np.array(chain) for chain in chains if len(chain) >= 3]
+
+
+def _crossings_at(line: np.ndarray, x: float) -> list[float]:
+    x0, x1 = line[:-1, 0], line[1:, 0]
+    hit = (np.minimum(x0, x1) <= x) & (np.maximum(x0, x1) > x)
+    t = (x - x0[hit]) / (x1[hit] - x0[hit])
+    return list(line[:-1, 1][hit] + t * (line[1:, 1][hit] - line[:-1, 1][hit]))
+
+
+def reference_path(centerlines: list[np.ndarray], yaw_rate: float, speed: float,
+                   cfg: PlannerConfig) -> tuple[np.ndarray, bool]:
+    """The centre line the ego drives on (nearest to it and pointing its way), from the ego on;
+    else an arc continuing its yaw rate. Returns ``(path [N, 2], from_map)``."""
+    best, best_distance = None, 2.0  # a lane centre more than 2 m away is not the ego's lane
+    for line in centerlines:
+        dense = resample_polyline(line, max(int(np.ceil(_length(line))) + 1, 2))
+        nearest = int(np.argmin(np.hypot(dense[:, 0], dense[:, 1])))
+        if nearest == len(dense) - 1:
+            continue
+        tangent = dense[nearest + 1] - dense[nearest]
+        aligned = tangent[0] / (np.linalg.norm(tangent) + 1e-9) > 0.7
+        distance = float(np.hypot(*dense[nearest]))
+        if aligned and distance < best_distance:
+            best, best_distance = dense[nearest:], distance
+    if best is not None and _length(best) > 5.0:
+        return _extended(best, cfg.path_length), True
+    curvature = yaw_rate / max(speed, 1.0)
+    s = np.linspace(0.0, cfg.path_length, int(cfg.path_length) + 1)
+    heading = curvature * s
+    arc = np.stack([np.cumsum(np.r_[0, np.diff(s)] * np.cos(heading)),
+                    np.cumsum(np.r_[0, np.diff(s)] * np.sin(heading))], axis=1)
+    return arc, False
+
+
+def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float, speed_limit: float,
+         yaw_rate: float = 0.0, cfg: PlannerConfig = PlannerConfig()) -> Plan:
+    """Choose the best proposal for the next ``cfg.horizon`` seconds."""
+    centerlines = lane_centerlines(vector_map, cfg)
+    path, from_map = reference_path(centerlines, yaw_rate, speed, cfg)
+    drivable = _drivable_area(centerlines, cfg) if from_map else None
+    times = np.arange(0.0, cfg.horizon + 1e-9, cfg.step)
+    agents = [AgentForecast(_padded(a.trajectory, len(times)), a.length, a.width, a.kind) for a in agents]
+    agent_traces = [_agent_trace(a, times) for a in agents]
+    score_cfg = ScoreConfig()
+    best = None
+    for offset in cfg.lateral_offsets:
+        shifted = _offset_path(path, offset)
+        for fraction in cfg.speed_fractions:
+            target = fraction * speed_limit
+            s, v, accel = _idm_rollout(shifted, agents, speed, target, times, cfg)
+            xy, heading = _along(shifted, s)
+            ego = Trace(times, xy[:, 0], xy[:, 1], heading, v, cfg.ego_length, cfg.ego_width)
+            collided = bool(at_fault_collisions(ego, agent_traces, score_cfg))
+            outside = 0.0 if drivable is None else float(np.max(shapely.distance(
+                shapely.points(ego.corners().reshape(-1, 2)), drivable)))
+            multiplier = float(not collided) * float(outside <= score_cfg.drivable_tolerance)
+            ttc_ok = float(min_time_to_collision(ego, agent_traces, score_cfg).min() >= score_cfg.ttc_threshold)
+            progress = s[-1] / max(speed_limit * cfg.horizon, 1e-6)
+            weighted = (5 * min(progress, 1.0) + 5 * ttc_ok + 2 * comfort_score(ego, score_cfg)) / 12
+            # Prefer the lane centre on ties: PDM-Closed scores offsets the same way.
+            score = multiplier * weighted - 1e-3 * abs(offset)
+            if best is None or score > best[0]:
+                best = (score, offset, target, xy, v, accel[0])
+    score, offset, target, xy, v, acceleration = best
+    return Plan(xy, v, float(acceleration), _pure_pursuit(xy, speed, cfg), float(score), offset, target, from_map)
+
+
+def _idm_rollout(path, agents, speed, target, times, cfg):
+    """Arc length, speed and acceleration along ``path`` under IDM behind the corridor's leader."""
+    s, v = np.zeros(len(times)), np.zeros(len(times))
+    accel = np.zeros(len(times))
+    v[0] = speed
+    line = shapely.LineString(path)
+    stations = [_project(line, a.trajectory) for a in agents]
+    for k in range(len(times) - 1):
+        gap, leader_speed = np.inf, 0.0
+        for agent, (along, lateral) in zip(agents, stations):
+            half = (cfg.ego_width + agent.width) / 2 + cfg.corridor_margin
+            ahead = along[k] - s[k]
+            if abs(lateral[k]) < half and ahead > 0:
+                distance = ahead - (cfg.ego_length + agent.length) / 2
+                if distance < gap:
+                    gap = distance
+                    leader_speed = (along[min(k + 1, len(along) - 1)] - along[k]) / cfg.step
+        free = 1.0 - (v[k] / max(target, 0.1)) ** cfg.idm_delta
+        interaction = 0.0
+        if np.isfinite(gap):
+            desired = cfg.idm_min_gap + max(0.0, v[k] * cfg.idm_time_headway + v[k] * (v[k] - leader_speed)
+                                            / (2 * np.sqrt(cfg.idm_accel * cfg.idm_comfort_decel)))
+            interaction = (desired / max(gap, 0.1)) ** 2
+        accel[k] = np.clip(cfg.idm_accel * (free - interaction), -cfg.max_decel, cfg.idm_accel)
+        v[k + 1] = max(0.0, v[k] + accel[k] * cfg.step)
+        s[k + 1] = s[k] + 0.5 * (v[k] + v[k + 1]) * cfg.step
+    accel[-1] = accel[-2] if len(times) > 1 else 0.0
+    return s, v, accel
+
+
+def _project(line, trajectory: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    points = shapely.points(trajectory)
+    along = shapely.line_locate_point(line, points)
+    nearest = shapely.line_interpolate_point(line, along)
+    lateral = shapely.distance(points, nearest)
+    return along, lateral
+
+
+def _along(path: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+    xy = np.stack([np.interp(s, arc, path[:, 0]), np.interp(s, arc, path[:, 1])], axis=1)
+    tangent = np.stack([np.interp(s + 0.5, arc, path[:, 0]) - np.interp(s - 0.5, arc, path[:, 0]),
+                        np.interp(s + 0.5, arc, path[:, 1]) - np.interp(s - 0.5, arc, path[:, 1])], axis=1)
+    return xy, np.arctan2(tangent[:, 1], tangent[:, 0])
+
+
+def _extended(line: np.ndarray, length: float) -> np.ndarray:
+    """The line continued straight along its last direction until it is ``length`` metres long:
+    the map ends at the window, the rollouts go further."""
+    missing = length - _length(line)
+    if missing <= 0:
+        return line
+    direction = line[-1] - line[-2]
+    direction = direction / (np.linalg.norm(direction) + 1e-9)
+    extra = line[-1] + direction * np.arange(1.0, np.ceil(missing) + 1)[:, None]
+    return np.vstack([line, extra])
+
+
+def _offset_path(path: np.ndarray, offset: float) -> np.ndarray:
+    if offset == 0.0:
+        return path
+    tangent = np.gradient(path, axis=0)
+    normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1) / (np.linalg.norm(tangent, axis=1, keepdims=True)
+                                                                  + 1e-9)
+    return path + offset * normal
+
+
+def _drivable_area(centerlines: list[np.ndarray], cfg: PlannerConfig):
+    return shapely.union_all([shapely.LineString(_extended(c, _length(c) + cfg.path_length))
+                              .buffer(cfg.drivable_half_width, cap_style="flat") for c in centerlines])
+
+
+def _padded(trajectory: np.ndarray, n: int) -> np.ndarray:
+    """The first n points, extended past a short forecast by its last velocity."""
+    trajectory = np.asarray(trajectory, dtype=np.float64)[:n]
+    if len(trajectory) < n:
+        velocity = trajectory[-1] - trajectory[-2] if len(trajectory) > 1 else np.zeros(2)
+        extra = trajectory[-1] + velocity * np.arange(1, n - len(trajectory) + 1)[:, None]
+        trajectory = np.vstack([trajectory, extra])
+    return trajectory
+
+
+def _agent_trace(agent: AgentForecast, times: np.ndarray) -> Trace:
+    trajectory = agent.trajectory
+    delta = np.gradient(trajectory, axis=0)
+    heading = np.arctan2(delta[:, 1], delta[:, 0])
+    speed = np.hypot(delta[:, 0], delta[:, 1]) / (times[1] - times[0])
+    return Trace(times, trajectory[:, 0], trajectory[:, 1], heading, speed, agent.length, agent.width,
+                 kind=agent.kind)
+
+
+def _pure_pursuit(trajectory: np.ndarray, speed: float, cfg: PlannerConfig) -> float:
+    lookahead = max(cfg.lookahead_min, cfg.lookahead_time * speed)
+    distance = np.hypot(trajectory[:, 0], trajectory[:, 1])
+    ahead = np.flatnonzero(distance >= lookahead)
+    target = trajectory[ahead[0]] if len(ahead) else trajectory[-1]
+    if np.hypot(*target) < 1e-3:
+        return 0.0
+    alpha = np.arctan2(target[1], target[0])
+    return float(np.arctan2(2 * cfg.wheelbase * np.sin(alpha), max(np.hypot(*target), 1e-3)))
+
+
+def _length(line: np.ndarray) -> float:
+    return float(np.sum(np.hypot(*np.diff(line, axis=0).T)))

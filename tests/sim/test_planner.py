@@ -1,0 +1,63 @@
+"""The planner in the ego frame on hand-made maps and forecasts."""
+import numpy as np
+import pytest
+
+from sim.closedloop.planner import AgentForecast, PlannerConfig, lane_centerlines, plan
+from vmn.types import MapElement, VectorMap
+
+LANE = 3.5
+LIMIT = 15.0
+
+
+def straight_road(lanes=(-1, 0, 1), shift=0.0, with_centerlines=False):
+    """Lanes centred at y = k * LANE + shift; dividers between them, boundaries outside."""
+    xs = np.array([-30.0, 30.0])
+    edges = [min(lanes) * LANE - LANE / 2 + shift + k * LANE for k in range(len(lanes) + 1)]
+    elements = []
+    for i, y in enumerate(edges):
+        label = "boundary" if i in (0, len(edges) - 1) else "divider"
+        elements.append(MapElement(label, np.stack([xs, [y, y]], axis=1)))
+    if with_centerlines:
+        elements += [MapElement("centerline", np.stack([xs, [k * LANE + shift] * 2], axis=1)) for k in lanes]
+    return VectorMap("test/000000", elements)
+
+
+def stopped_car(x, y=0.0, steps=41):
+    return AgentForecast(np.tile([x, y], (steps, 1)), 4.5, 1.9)
+
+
+def test_centres_are_derived_from_dividers_and_boundaries():
+    centres = lane_centerlines(straight_road(), PlannerConfig())
+    assert len(centres) == 3
+    np.testing.assert_allclose(sorted(c[:, 1].mean() for c in centres), [-LANE, 0.0, LANE], atol=1e-9)
+    assert all(c[-1, 0] > c[0, 0] for c in centres)
+
+
+def test_free_road_accelerates_along_the_lane():
+    result = plan(straight_road(), [], speed=8.0, speed_limit=LIMIT)
+    assert result.used_map and result.acceleration > 0 and result.target_speed == LIMIT
+    np.testing.assert_allclose(result.trajectory[:, 1], 0.0, atol=1e-6)
+    assert abs(result.steering) < 1e-6
+
+
+@pytest.mark.parametrize("source", ["derived", "centerline", "none"])
+def test_brakes_for_a_stopped_car_ahead(source):
+    road = None if source == "none" else straight_road(with_centerlines=source == "centerline")
+    result = plan(road, [stopped_car(20.0)], speed=10.0, speed_limit=LIMIT)
+    assert result.acceleration < -1.0
+    assert result.speeds[-1] < 1.0
+    assert result.trajectory[:, 0].max() < 20.0 - (4.6 + 4.5) / 2  # stops short of the car
+    assert result.used_map == (source != "none")
+
+
+def test_steers_back_to_the_lane_centre():
+    result = plan(straight_road(shift=1.0), [], speed=10.0, speed_limit=LIMIT)  # the lane centre is 1 m left
+    assert result.steering > 0.0 and result.offset == 0.0
+    np.testing.assert_allclose(result.trajectory[:, 1], 1.0, atol=1e-6)  # the plan runs on the centre line
+
+
+def test_a_map_without_the_ego_lane_falls_back_to_its_own_heading():
+    far_lanes = straight_road(lanes=(3, 4))  # lanes 10 m to the left only
+    result = plan(far_lanes, [], speed=10.0, speed_limit=LIMIT, yaw_rate=0.05)
+    assert not result.used_map
+    assert result.trajectory[-1, 1] > 0  # it keeps turning left with its own yaw rate
