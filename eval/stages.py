@@ -1,0 +1,66 @@
+"""Stages of a benchmark run that are skipped when their inputs have not changed.
+
+A stage is named, keyed by a JSON-able description of everything it depends on
+(config tables, seeds, the hashes of upstream outputs), and produces files. Its
+stamp (``<run>/stages/<name>.json``) records the key's hash and the time it took;
+a later run with the same key and all outputs present skips it. An interrupted
+stage leaves no stamp, so it runs again.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from pathlib import Path
+from typing import Callable
+
+from vmn.io import write_json
+
+
+def key_hash(key) -> str:
+    """A short, stable hash of a JSON-able key."""
+    text = json.dumps(key, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+def file_hash(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()[:16]
+
+
+class Stages:
+    def __init__(self, run_dir: str | Path, force: bool = False, log: Callable[[str], None] = print):
+        self.stamp_dir = Path(run_dir) / "stages"
+        self.force = force
+        self.log = log
+        self.timings: dict[str, float] = {}
+        self.skipped: list[str] = []
+
+    def run(self, name: str, key, outputs: list[Path], work: Callable[[], None]) -> bool:
+        """Run ``work`` unless a stamp with the same key exists and every output does.
+
+        Returns True when the stage ran, False when it was skipped.
+        """
+        digest = key_hash(key)
+        stamp = self.stamp_dir / f"{name}.json"
+        if not self.force and stamp.is_file() and all(Path(p).exists() for p in outputs):
+            recorded = json.loads(stamp.read_text())
+            if recorded.get("key_hash") == digest:
+                self.log(f"[{name}] inputs unchanged: skipped (took {recorded['seconds']:.1f} s when it ran)")
+                self.skipped.append(name)
+                self.timings[name] = 0.0
+                return False
+        self.log(f"[{name}] running")
+        start = time.perf_counter()
+        work()
+        seconds = time.perf_counter() - start
+        missing = [str(p) for p in outputs if not Path(p).exists()]
+        if missing:
+            raise RuntimeError(f"stage {name} finished without writing {missing[0]}")
+        write_json(stamp, {"key_hash": digest, "key": key, "seconds": seconds})
+        self.timings[name] = seconds
+        self.log(f"[{name}] done in {seconds:.1f} s")
+        return True

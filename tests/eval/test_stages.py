@@ -1,0 +1,40 @@
+import pytest
+
+from eval.stages import Stages, key_hash
+
+
+def test_a_stage_with_unchanged_inputs_is_skipped(tmp_path):
+    calls = []
+    out = tmp_path / "out.txt"
+
+    def work():
+        calls.append(1)
+        out.write_text("x")
+
+    stages = Stages(tmp_path, log=lambda _: None)
+    assert stages.run("make", {"a": 1}, [out], work) is True
+    assert stages.run("make", {"a": 1}, [out], work) is False
+    assert stages.run("make", {"a": 2}, [out], work) is True       # a changed input reruns
+    out.unlink()
+    assert stages.run("make", {"a": 2}, [out], work) is True       # a lost output reruns
+    assert Stages(tmp_path, force=True, log=lambda _: None).run("make", {"a": 2}, [out], work) is True
+    assert len(calls) == 4
+
+
+def test_an_interrupted_stage_runs_again(tmp_path):
+    out = tmp_path / "out.txt"
+
+    def broken():
+        out.write_text("half")
+        raise KeyboardInterrupt
+
+    stages = Stages(tmp_path, log=lambda _: None)
+    with pytest.raises(KeyboardInterrupt):
+        stages.run("make", {}, [out], broken)
+    assert stages.run("make", {}, [out], lambda: out.write_text("whole")) is True
+    with pytest.raises(RuntimeError, match="without writing"):
+        stages.run("other", {}, [tmp_path / "never"], lambda: None)
+
+
+def test_key_hash_is_order_independent():
+    assert key_hash({"a": 1, "b": [1, 2]}) == key_hash({"b": [1, 2], "a": 1}) != key_hash({"a": 2, "b": [1, 2]})
