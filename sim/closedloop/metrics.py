@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import shapely
+from scipy.signal import savgol_filter
 
 
 @dataclass
@@ -160,13 +161,24 @@ def speed_limit_score(ego: Trace, speed_limit, cfg: ScoreConfig) -> float:
     return float(max(0.0, 1.0 - overspeed.mean() / cfg.max_overspeed))
 
 
-def comfort_terms(ego: Trace) -> dict[str, np.ndarray]:
-    """Longitudinal/lateral acceleration, jerk and yaw rates from the trace by finite differences."""
+def comfort_terms(ego: Trace, window_s: float = 1.5) -> dict[str, np.ndarray]:
+    """Longitudinal/lateral acceleration, jerk and yaw rates, as nuPlan computes them: derivatives
+    of a Savitzky-Golay fit (order 2, ``window_s`` long) rather than raw finite differences,
+    which at 10 Hz would turn centimetre jitter into jerk violations."""
     t = ego.timestamps
-    lon_accel = np.gradient(ego.speed, t)
-    yaw_rate = np.gradient(np.unwrap(ego.heading), t)
-    return {"lon_accel": lon_accel, "lat_accel": ego.speed * yaw_rate, "lon_jerk": np.gradient(lon_accel, t),
-            "yaw_rate": yaw_rate, "yaw_accel": np.gradient(yaw_rate, t)}
+    dt = float(np.median(np.diff(t)))
+    window = min(int(round(window_s / dt)) | 1, len(t) if len(t) % 2 else len(t) - 1)
+    heading = np.unwrap(ego.heading)
+    if window < 5:
+        lon_accel, yaw_rate = np.gradient(ego.speed, t), np.gradient(heading, t)
+        lon_jerk, yaw_accel = np.gradient(lon_accel, t), np.gradient(yaw_rate, t)
+    else:
+        def derivative(values, order):
+            return savgol_filter(values, window, 2, deriv=order, delta=dt, mode="interp")
+        lon_accel, lon_jerk = derivative(ego.speed, 1), derivative(ego.speed, 2)
+        yaw_rate, yaw_accel = derivative(heading, 1), derivative(heading, 2)
+    return {"lon_accel": lon_accel, "lat_accel": ego.speed * yaw_rate, "lon_jerk": lon_jerk,
+            "yaw_rate": yaw_rate, "yaw_accel": yaw_accel}
 
 
 def comfort_score(ego: Trace, cfg: ScoreConfig) -> float:

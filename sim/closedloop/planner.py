@@ -60,6 +60,7 @@ class AgentForecast:
     length: float
     width: float
     kind: str = "vehicle"
+    history: np.ndarray | None = None          # [H, 2] observed positions, oldest first
 
 
 @dataclass
@@ -154,13 +155,18 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
     """Choose the best proposal for the next ``cfg.horizon`` seconds."""
     centerlines = lane_centerlines(vector_map, cfg)
     path, from_map = reference_path(centerlines, yaw_rate, speed, cfg)
+    if not from_map:
+        leader_path = _follow_leader(agents, cfg)
+        path = path if leader_path is None else leader_path
     drivable = _drivable_area(centerlines, cfg) if from_map else None
+    # Without a map there is no lane to be offset from: a shifted path would drift further each replan.
+    offsets = cfg.lateral_offsets if from_map else (0.0,)
     times = np.arange(0.0, cfg.horizon + 1e-9, cfg.step)
     agents = [AgentForecast(_padded(a.trajectory, len(times)), a.length, a.width, a.kind) for a in agents]
     agent_traces = [_agent_trace(a, times) for a in agents]
     score_cfg = ScoreConfig()
     best = None
-    for offset in cfg.lateral_offsets:
+    for offset in offsets:
         shifted = _offset_path(path, offset)
         for fraction in cfg.speed_fractions:
             target = fraction * speed_limit
@@ -180,6 +186,24 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
                 best = (score, offset, target, xy, v, accel[0])
     score, offset, target, xy, v, acceleration = best
     return Plan(xy, v, float(acceleration), _pure_pursuit(xy, speed, cfg), float(score), offset, target, from_map)
+
+
+def _follow_leader(agents: list[AgentForecast], cfg: PlannerConfig) -> np.ndarray | None:
+    """Without a map: the path the vehicle ahead in the ego's lane took and will take (its
+    observed positions ahead of the ego, then its forecast), if there is such a vehicle."""
+    best, nearest = None, 40.0  # m: a farther leader says little about the ego's lane
+    for agent in agents:
+        if agent.history is None or agent.kind != "vehicle":
+            continue
+        now = agent.trajectory[0]
+        if 0.0 < now[0] < nearest and abs(now[1]) < cfg.ego_width:
+            trail = agent.history[agent.history[:, 0] > 1.0]
+            best, nearest = np.vstack([[0.0, 0.0], trail, agent.trajectory]), now[0]
+    if best is None:
+        return None
+    steps = np.linalg.norm(np.diff(best, axis=0), axis=1)
+    best = best[np.r_[True, steps > 0.1]]
+    return _extended(best, cfg.path_length) if len(best) >= 2 else None
 
 
 def _idm_rollout(path, agents, speed, target, times, cfg):

@@ -1,0 +1,304 @@
+"""``vmnbench/MapClosedLoop-v0``: highway-env driving where the policy sees only the map under test.
+
+Each step (10 Hz) the environment extracts the ground-truth map around the ego,
+turns it into the map under test (``gt``, ``perturbed`` by a named perturbation,
+or ``none``), forecasts the agents around the ego from their observed histories
+and that map, and returns
+
+    observation = {"ego": [speed, yaw_rate, x, y, heading] (world frame, y up),
+                   "map": VectorMap | None (ego frame), "forecasts": {track_id: Forecast} (world frame),
+                   "tracks": [AgentTrack] (observed histories, world frame), "ego_pose": 4 x 4}
+
+The action is ``[acceleration m/s^2, steering rad]`` in the suite's frame (left
+turns positive); it is converted once to highway-env's normalized, y-down
+``ContinuousAction``. When the episode ends, ``info["metrics"]`` holds the
+closed-loop score and all its terms (``sim.closedloop.metrics``), with the
+progress of an IDM driver in the same scenario as the reference.
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+from sim.closedloop.metrics import Trace, closed_loop_score
+from sim.gt_map import MapExtractor
+from sim.roads import RoadScene
+from sim.static_map import build_static_map
+from vmn.types import AgentTrack, Forecast, VectorMap, Window
+
+#: highway-env scenarios the loop drives in, with their speed limits (m/s).
+SCENARIOS = {"highway": ("highway-v0", 30.0), "merge": ("merge-v0", 30.0), "racetrack": ("racetrack-v0", 10.0)}
+HISTORY_STEPS = 11
+ROUTE_LENGTH = 1500.0        # m of the ego's lane chain kept as its route
+
+
+@dataclass
+class ClosedLoopConfig:
+    scenarios: tuple[str, ...] = ("highway", "merge")
+    duration_s: float = 15.0
+    hz: float = 10.0
+    lanes: int = 3
+    vehicles_count: int = 20
+    vehicles_density: float = 1.5
+    map_source: str = "gt"                   # gt | perturbed | none
+    perturbation: str = "lateral_shift"      # with map_source = perturbed
+    strength: float = 0.0
+    window_x: tuple[float, float] = (-30.0, 30.0)
+    window_y: tuple[float, float] = (-15.0, 15.0)
+    simplify_tolerance: float = 0.1
+    perception_radius: float = 100.0         # m around the ego in which agents are tracked and forecast
+
+
+class ConstantVelocity:
+    """A forecaster with ``forecasting.load_model``'s ``predict`` signature that extrapolates."""
+
+    uses_map = False
+
+    def __init__(self, horizon_s: float = 3.0, dt: float = 0.1):
+        self.steps = np.arange(1, int(round(horizon_s / dt)) + 1) * dt
+
+    def predict(self, tracks, vector_map=None, ego_pose=None) -> list[Forecast]:
+        out = []
+        for track in tracks:
+            last = np.flatnonzero(track.valid)[-1]
+            direction = np.array([np.cos(track.heading[last]), np.sin(track.heading[last])])
+            points = np.array([track.x[last], track.y[last]]) + track.speed[last] * self.steps[:, None] * direction
+            out.append(Forecast(points[None], np.ones(1), track.timestamps[last] + self.steps))
+        return out
+
+
+class MapClosedLoopEnv(gym.Env):
+    metadata = {"render_modes": []}
+
+    def __init__(self, config: ClosedLoopConfig = ClosedLoopConfig(), forecaster=None):
+        self.config = config
+        self.forecaster = forecaster or ConstantVelocity()
+        if config.map_source not in ("gt", "perturbed", "none"):
+            raise ValueError(f"map_source: expected gt, perturbed or none, got {config.map_source!r}")
+        unknown = [s for s in config.scenarios if s not in SCENARIOS]
+        if unknown:
+            raise ValueError(f"scenarios: unknown {unknown[0]!r}; expected some of {', '.join(SCENARIOS)}")
+        self.window = Window(*config.window_x, *config.window_y)
+        self.action_space = gym.spaces.Box(np.array([-5.0, -np.pi / 4]), np.array([5.0, np.pi / 4]), dtype=np.float64)
+        self.observation_space = gym.spaces.Dict({"ego": gym.spaces.Box(-np.inf, np.inf, (5,), np.float64)})
+        self.highway = None
+
+    def reset(self, *, seed: int | None = None, options=None):
+        super().reset(seed=seed)
+        seed = int(self.np_random.integers(0, 2**31 - 1)) if seed is None else seed
+        self.scenario = self.config.scenarios[seed % len(self.config.scenarios)]
+        self.highway = _make_highway(self.scenario, self.config, seed)
+        self.sim_rng = np.random.default_rng(seed)
+        env = self.highway.unwrapped
+        if options and options.get("stopped_car_ahead"):
+            _place_stopped_car(env, float(options["stopped_car_ahead"]))
+        scene = RoadScene(self.scenario, env.road.network, SCENARIOS[self.scenario][1])
+        self.static = build_static_map(scene, np.random.default_rng(seed), 0.0, 0.0, 0.0)
+        self.extractor = MapExtractor(self.static, self.window, self.config.simplify_tolerance)
+        self.drivable = self.static.drivable()
+        self.route = _route(env)
+        self.reference_progress = _idm_reference_progress(self.scenario, self.config, seed, self.route)
+        self.step_index, self.time = 0, 0.0
+        self.records: dict[int, list] = {}
+        self._record()
+        return self._observation(), {"scenario": self.scenario}
+
+    def step(self, action):
+        acceleration, steering = np.clip(np.asarray(action, dtype=np.float64), self.action_space.low,
+                                         self.action_space.high)
+        normalized = np.array([acceleration / 5.0, -steering / (np.pi / 4)])  # highway-env: y down
+        env = self.highway.unwrapped
+        # Stepping the road directly, as highway-env's own step does, without its task rewards
+        # (some of which assume discrete actions).
+        env.action_type.act(normalized)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            env.road.act()
+            env.road.step(1.0 / self.config.hz)
+        crashed = env.vehicle.crashed
+        self.step_index += 1
+        self.time = self.step_index / self.config.hz
+        self._record()
+        done = bool(crashed) or self.time >= self.config.duration_s - 1e-9
+        info = {"scenario": self.scenario}
+        if done:
+            info["metrics"] = self.metrics()
+        return self._observation(), 0.0, bool(crashed), done and not crashed, info
+
+    def metrics(self) -> dict:
+        ego, agents = self._traces()
+        return closed_loop_score(ego, agents, self.drivable, self.route, self.reference_progress,
+                                 SCENARIOS[self.scenario][1])
+
+    def ego_pose(self) -> np.ndarray:
+        vehicle = self.highway.unwrapped.vehicle
+        return _pose(vehicle.position[0], -vehicle.position[1], -vehicle.heading)
+
+    def ground_truth_map(self) -> VectorMap:
+        return self.extractor.extract(self.ego_pose(), f"{self.scenario}/{self.step_index:06d}")
+
+    def _observation(self) -> dict:
+        pose = self.ego_pose()
+        vector_map = self._map_under_test(self.ground_truth_map())
+        tracks = self._tracks(pose)
+        forecasts = {}
+        if tracks:
+            usable = vector_map if getattr(self.forecaster, "uses_map", False) else None
+            for track, forecast in zip(tracks, self.forecaster.predict(tracks, usable, pose)):
+                forecasts[track.track_id] = forecast
+        vehicle = self.highway.unwrapped.vehicle
+        yaw_rate = self._yaw_rate()
+        ego = np.array([vehicle.speed, yaw_rate, pose[0, 3], pose[1, 3], np.arctan2(pose[1, 0], pose[0, 0])])
+        return {"ego": ego, "map": vector_map, "forecasts": forecasts, "tracks": tracks, "ego_pose": pose}
+
+    def _map_under_test(self, gt: VectorMap) -> VectorMap | None:
+        if self.config.map_source == "none":
+            return None
+        if self.config.map_source == "perturbed":
+            from forecasting.perturb import perturb
+
+            return perturb(gt, self.config.perturbation, self.config.strength, self.sim_rng)
+        return gt
+
+    def _record(self) -> None:
+        env = self.highway.unwrapped
+        for vehicle in env.road.vehicles:
+            self.records.setdefault(id(vehicle), []).append(
+                (self.time, vehicle.position[0], -vehicle.position[1], -vehicle.heading, vehicle.speed,
+                 vehicle.LENGTH, vehicle.WIDTH, vehicle is env.vehicle))
+
+    def _tracks(self, pose: np.ndarray) -> list[AgentTrack]:
+        """Observed histories (last ``HISTORY_STEPS``) of the agents near the ego, world frame."""
+        tracks = []
+        ego_xy = pose[:2, 3]
+        for key, rows in self.records.items():
+            last = rows[-1]
+            if last[7] or last[0] < self.time - 1e-9 or np.hypot(last[1] - ego_xy[0], last[2] - ego_xy[1]) > \
+                    self.config.perception_radius or len(rows) < 2:
+                continue
+            recent = np.array([r[:5] for r in rows[-HISTORY_STEPS:]])
+            tracks.append(AgentTrack(f"veh-{key}", "car", recent[:, 0], recent[:, 1], recent[:, 2], recent[:, 3],
+                                     recent[:, 4], last[5], last[6], np.ones(len(recent), dtype=bool)))
+        return tracks
+
+    def _yaw_rate(self) -> float:
+        rows = next(r for r in self.records.values() if r[-1][7])
+        if len(rows) < 2:
+            return 0.0
+        return float(np.angle(np.exp(1j * (rows[-1][3] - rows[-2][3]))) * self.config.hz)
+
+    def _traces(self) -> tuple[Trace, list[Trace]]:
+        times = np.arange(self.step_index + 1) / self.config.hz
+        ego, agents = None, []
+        for rows in self.records.values():
+            table = np.full((len(times), 5), np.nan)
+            for row in rows:
+                table[int(round(row[0] * self.config.hz))] = row[:5]
+            valid = ~np.isnan(table[:, 0])
+            table = np.nan_to_num(table)
+            trace = Trace(times, table[:, 1], table[:, 2], table[:, 3], table[:, 4], rows[0][5], rows[0][6], valid)
+            if rows[0][7]:
+                ego = trace
+            else:
+                agents.append(trace)
+        return ego, agents
+
+    def close(self):
+        if self.highway is not None:
+            self.highway.close()
+
+
+def _make_highway(scenario: str, config: ClosedLoopConfig, seed: int):
+    """The scenario after its own reset, with the ego swapped for a plain kinematic vehicle
+    driven by ``ContinuousAction`` (some stock tasks cannot reset with continuous actions)."""
+    import highway_env  # noqa: F401  (registers the environments)
+    from highway_env.envs.common.action import ContinuousAction
+    from highway_env.vehicle.kinematics import Vehicle
+
+    env_id, _ = SCENARIOS[scenario]
+    settings = {"simulation_frequency": int(config.hz), "policy_frequency": int(config.hz),
+                "duration": config.duration_s + 1.0, "offscreen_rendering": True}
+    if scenario == "highway":
+        settings.update(lanes_count=config.lanes, vehicles_count=config.vehicles_count,
+                        vehicles_density=config.vehicles_density)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = gym.make(env_id, config=settings)
+        env.reset(seed=seed)
+    inner = env.unwrapped
+    old = inner.vehicle
+    ego = Vehicle(inner.road, old.position, old.heading, old.speed)
+    inner.road.vehicles[inner.road.vehicles.index(old)] = ego
+    inner.controlled_vehicles = [ego]
+    inner.action_type = ContinuousAction(inner, longitudinal=True, lateral=True)
+    inner.action_type.controlled_vehicle = ego
+    return env
+
+
+def _place_stopped_car(env, distance: float) -> None:
+    """A stopped car ``distance`` metres ahead in the ego's lane (a test scenario)."""
+    from highway_env.vehicle.kinematics import Vehicle
+
+    lane = env.road.network.get_lane(env.vehicle.lane_index)
+    s, _ = lane.local_coordinates(env.vehicle.position)
+    car = Vehicle(env.road, lane.position(s + distance, 0.0), lane.heading_at(s + distance), 0.0)
+    env.road.vehicles = [v for v in env.road.vehicles if v is env.vehicle
+                         or np.linalg.norm(v.position - car.position) > 15.0] + [car]
+
+
+def _route(env) -> np.ndarray:
+    """The ego's lane followed through its successors, world frame (y up)."""
+    network, lane_index = env.road.network, env.vehicle.lane_index
+    points, length = [], 0.0
+    while lane_index is not None and length < ROUTE_LENGTH:
+        lane = network.get_lane(lane_index)
+        s = np.arange(0.0, lane.length, 1.0)
+        points += [lane.position(v, 0.0) for v in s]
+        length += lane.length
+        try:
+            successor = network.next_lane(lane_index, position=lane.position(lane.length, 0.0))
+        except (KeyError, IndexError, ValueError):
+            break
+        if successor is None or successor == lane_index or successor[0] == lane_index[0] == successor[1]:
+            break
+        lane_index = successor
+        if len(points) > ROUTE_LENGTH * 2:
+            break
+    route = np.array(points)
+    return np.stack([route[:, 0], -route[:, 1]], axis=1)
+
+
+def _idm_reference_progress(scenario: str, config: ClosedLoopConfig, seed: int, route: np.ndarray) -> float:
+    """Metres along the route that an IDM ego makes in the same scenario and time."""
+    import shapely
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    env = _make_highway(scenario, config, seed).unwrapped
+    road = env.road
+    ego = IDMVehicle(road, env.vehicle.position, env.vehicle.heading, env.vehicle.speed)
+    ego.target_speed = SCENARIOS[scenario][1]
+    road.vehicles[road.vehicles.index(env.vehicle)] = ego
+    line = shapely.LineString(route)
+    start = line.project(shapely.Point(ego.position[0], -ego.position[1]))
+    dt = 1.0 / config.hz
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for _ in range(int(round(config.duration_s * config.hz))):
+            road.act()
+            road.step(dt)
+    end = line.project(shapely.Point(ego.position[0], -ego.position[1]))
+    env.close()
+    return max(end - start, 1.0)
+
+
+def _pose(x: float, y: float, heading: float) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:2, :2] = [[np.cos(heading), -np.sin(heading)], [np.sin(heading), np.cos(heading)]]
+    pose[:2, 3] = x, y
+    return pose
+
+
+gym.register("vmnbench/MapClosedLoop-v0", entry_point=MapClosedLoopEnv, disable_env_checker=True)

@@ -1,0 +1,73 @@
+"""The suite's driver for ``MapClosedLoopEnv``: the planner as one client of the environment."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+from tqdm import tqdm
+
+from sim.closedloop.env import SCENARIOS, ClosedLoopConfig, MapClosedLoopEnv
+from sim.closedloop.planner import AgentForecast, PlannerConfig, plan
+from vmn.geometry import world_to_ego_xy
+
+SUMMARY_KEYS = ("score", "at_fault_collisions", "drivable_area_compliance", "progress", "min_ttc",
+                "collisions_per_km", "off_road_time", "ttc", "comfort", "speed_limit",
+                "driving_direction_compliance", "making_progress")
+
+
+def agents_in_ego_frame(observation: dict, step: float) -> list[AgentForecast]:
+    """Each forecast agent's most likely future, from its current position, in the ego frame."""
+    pose = observation["ego_pose"]
+    tracks = {t.track_id: t for t in observation["tracks"]}
+    agents = []
+    for track_id, forecast in observation["forecasts"].items():
+        track = tracks[track_id]
+        now = np.array([track.x[-1], track.y[-1]])
+        history = world_to_ego_xy(np.c_[track.x, track.y][track.valid], pose)
+        best = forecast.trajectories[int(np.argmax(forecast.probabilities))]
+        world = np.vstack([now, best])
+        times = np.r_[0.0, forecast.timestamps - forecast.timestamps[0] + step] \
+            if forecast.timestamps is not None else np.arange(len(world)) * step
+        samples = np.arange(0.0, times[-1] + 1e-9, step)
+        resampled = np.stack([np.interp(samples, times, world[:, 0]), np.interp(samples, times, world[:, 1])], axis=1)
+        agents.append(AgentForecast(world_to_ego_xy(resampled, pose), track.length, track.width, history=history))
+    return agents
+
+
+def drive_episode(env: MapClosedLoopEnv, seed: int, planner: PlannerConfig = PlannerConfig(),
+                  options: dict | None = None) -> dict:
+    """One episode with the suite's planner; returns the episode's metrics (plus ``used_map``,
+    the fraction of steps planned on a lane from the map, and the ego's final speed)."""
+    observation, info = env.reset(seed=seed, options=options)
+    used_map = []
+    step = 1.0 / env.config.hz
+    speed_limit = SCENARIOS[info["scenario"]][1]
+    while True:
+        speed, yaw_rate = observation["ego"][0], observation["ego"][1]
+        chosen = plan(observation["map"], agents_in_ego_frame(observation, step), speed, speed_limit, yaw_rate,
+                      planner)
+        used_map.append(chosen.used_map)
+        observation, _, crashed, finished, info = env.step([chosen.acceleration, chosen.steering])
+        if crashed or finished:
+            return {"scenario": info["scenario"], "seed": seed, **info["metrics"],
+                    "used_map": float(np.mean(used_map)), "final_speed": float(observation["ego"][0])}
+
+
+def run_closed_loop(config: ClosedLoopConfig, episodes: int, seed: int = 0, forecaster=None,
+                    planner: PlannerConfig = PlannerConfig(), progress: bool = True) -> dict:
+    """Episodes ``seed .. seed + episodes - 1``; returns per-episode metrics and their means."""
+    env = MapClosedLoopEnv(config, forecaster)
+    results = [drive_episode(env, seed + k, planner)
+               for k in tqdm(range(episodes), desc=f"closed loop ({config.map_source})", disable=not progress)]
+    env.close()
+    summary = {key: float(np.mean([r[key] for r in results])) for key in SUMMARY_KEYS}
+    summary["at_fault_collisions"] = int(sum(r["at_fault_collisions"] for r in results))
+    summary["episodes"] = len(results)
+    return {"summary": summary, "episodes": results}
+
+
+def sweep_map_sources(config: ClosedLoopConfig, settings: dict[str, dict], episodes: int, seed: int = 0,
+                      forecaster=None, progress: bool = True) -> dict:
+    """``run_closed_loop`` for each named setting (overrides of ``config``) on the same episodes."""
+    return {name: run_closed_loop(replace(config, **overrides), episodes, seed, forecaster, progress=progress)
+            for name, overrides in settings.items()}

@@ -1,0 +1,48 @@
+"""Closed-loop episodes in highway-env with the suite's planner."""
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from sim.closedloop.env import ClosedLoopConfig, MapClosedLoopEnv
+from sim.closedloop.runner import drive_episode
+
+# The ego starts at 25 m/s; at the 5 m/s^2 highway-env allows, it needs ~63 m to stop.
+SHORT = dict(scenarios=("highway",), duration_s=8.0, vehicles_count=4, lanes=2)
+
+
+def test_brakes_for_a_stopped_car_with_the_ground_truth_map():
+    env = MapClosedLoopEnv(ClosedLoopConfig(map_source="gt", **SHORT))
+    result = drive_episode(env, seed=3, options={"stopped_car_ahead": 90.0})
+    assert result["at_fault_collisions"] == 0
+    assert result["final_speed"] < 1.0
+    assert result["used_map"] == 1.0 and result["drivable_area_compliance"] == 1.0
+
+
+def test_a_map_without_the_ego_lane_is_recorded():
+    # Dropout of every element: the planner gets an empty map and must fall back.
+    env = MapClosedLoopEnv(ClosedLoopConfig(map_source="perturbed", perturbation="dropout", strength=1.0, **SHORT))
+    result = drive_episode(env, seed=3, options={"stopped_car_ahead": 90.0})
+    assert result["used_map"] == 0.0
+    for key in ("score", "at_fault_collisions", "drivable_area_compliance", "progress", "min_ttc"):
+        assert key in result
+
+
+def test_episodes_are_deterministic_under_a_seed():
+    config = ClosedLoopConfig(map_source="gt", **{**SHORT, "duration_s": 3.0})
+    first = drive_episode(MapClosedLoopEnv(config), seed=5)
+    second = drive_episode(MapClosedLoopEnv(config), seed=5)
+    assert first == second
+
+
+def test_registered_environment_and_bad_config():
+    env = gym.make("vmnbench/MapClosedLoop-v0", config=ClosedLoopConfig(**{**SHORT, "duration_s": 0.5}))
+    observation, info = env.reset(seed=0)
+    assert set(observation) == {"ego", "map", "forecasts", "tracks", "ego_pose"}
+    assert observation["map"].of_class("divider") or observation["map"].of_class("boundary")
+    done = False
+    while not done:
+        observation, _, crashed, finished, info = env.step(np.zeros(2))
+        done = crashed or finished
+    assert 0.0 <= info["metrics"]["score"] <= 1.0
+    with pytest.raises(ValueError, match="map_source"):
+        MapClosedLoopEnv(ClosedLoopConfig(map_source="pred-ish"))
