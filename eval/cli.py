@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "eval.commands.evaluate",
     "eval.commands.regress",
     "eval.commands.report",
+    "eval.commands.closed_loop",
 ]
 
 

@@ -50,6 +50,9 @@ class ClosedLoopConfig:
     window_y: tuple[float, float] = (-15.0, 15.0)
     simplify_tolerance: float = 0.1
     perception_radius: float = 100.0         # m around the ego in which agents are tracked and forecast
+    # The classes the map under test keeps: the mapper's, so that gt and pred maps compare like
+    # for like (the planner derives lane centres when there are no centerline elements).
+    map_classes: tuple[str, ...] = ("ped_crossing", "divider", "boundary")
 
 
 class ConstantVelocity:
@@ -157,6 +160,7 @@ class MapClosedLoopEnv(gym.Env):
     def _map_under_test(self, gt: VectorMap) -> VectorMap | None:
         if self.config.map_source == "none":
             return None
+        gt = VectorMap(gt.frame_id, [e for e in gt.elements if e.label in self.config.map_classes], gt.window)
         if self.config.map_source == "perturbed":
             from forecasting.perturb import perturb
 

@@ -236,7 +236,7 @@ def closed_loop_score(ego: Trace, agents: list[Trace], drivable_area, route: np.
         "at_fault_collisions": len(collisions),
         "collisions_per_km": len(collisions) / distance_km if distance_km > 0 else 0.0,
         "off_road_time": float(np.sum(outside > cfg.drivable_tolerance) * step),
-        "min_ttc": float(ttc.min()),
+        "min_ttc": float(min(ttc.min(), cfg.ttc_horizon)),  # capped: beyond the projection nothing is known
         "max_outside_drivable": float(outside.max()),
         "progress_m": float(progress[-1] - progress[0]),
     }

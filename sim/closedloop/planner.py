@@ -33,7 +33,7 @@ class PlannerConfig:
     lateral_offsets: tuple[float, ...] = (-1.0, 0.0, 1.0)
     speed_fractions: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
     min_lane_width: float = 2.5                # m between two lines that bound one lane
-    max_lane_width: float = 5.0
+    max_lane_width: float = 6.0                # highway-env racetrack lanes are 5 m wide
     station_spacing: float = 2.0               # m between cross-sections when deriving lane centres
     path_length: float = 80.0                  # m of reference path kept ahead
     idm_accel: float = 1.5                     # m/s^2
@@ -91,31 +91,46 @@ def lane_centerlines(vector_map: VectorMap | None, cfg: PlannerConfig) -> list[n
 
 
 def _centres_between_lines(lines: list[np.ndarray], vector_map: VectorMap, cfg: PlannerConfig) -> list[np.ndarray]:
-    """Cross-sections every ``station_spacing`` metres along x: consecutive line crossings a lane
-    width apart bound a lane; the lane centres of neighbouring stations are chained into lines."""
-    if len(lines) < 2:
-        return []
-    window = vector_map.window
-    stations = np.arange(window.xmin, window.xmax + 1e-9, cfg.station_spacing)
-    chains: list[list[tuple[float, float]]] = []
-    open_chains: list[int] = []
-    for x in stations:
-        crossings = sorted(y for line in lines for y in _crossings_at(line, x))
-        centres = [0.5 * (a + b) for a, b in zip(crossings[:-1], crossings[1:])
-                   if cfg.min_lane_width <= b - a <= cfg.max_lane_width]
-        still_open = []
-        for y in centres:
-            match = next((c for c in open_chains if abs(chains[c][-1][1] - y) < 1.0
-                          and x - chains[c][-1][0] <= 1.5 * cfg.station_spacing), None)
-            if match is None:
-                chains.append([(x, y)])
-                match = len(chains) - 1
-            else:
-                chains[match].append((x, y))
-                open_chains.remove(match)
-            still_open.append(match)
-        open_chains = still_open
-    return [np.array(chain) for chain in chains if len(chain) >= 3]
+    """Lane centres from the lines that cross the ego's cross-section (x = 0): two neighbouring
+    lines a lane width apart bound a lane, whose centre runs midway between them, each point
+    of one line paired with its nearest point on the other (so the centre follows curves)."""
+    crossings = sorted((y, k) for k, line in enumerate(lines) for y in _crossings_at(line, 0.0))
+    centres = []
+    for (y_a, a), (y_b, b) in zip(crossings[:-1], crossings[1:]):
+        if a != b and cfg.min_lane_width <= y_b - y_a <= cfg.max_lane_width:
+            centre = _midline(lines[a], lines[b], cfg)
+            if centre is not None:
+                centres.append(centre)
+    return centres
+
+
+def _midline(line_a: np.ndarray, line_b: np.ndarray, cfg: PlannerConfig) -> np.ndarray | None:
+    """Midpoints between ``line_a`` (sampled every ``station_spacing`` m, forward of x = 0 and a
+    little behind) and its nearest points on ``line_b``, while they stay a lane width apart."""
+    a, b = shapely.LineString(line_a), shapely.LineString(line_b)
+    at_ego = a.project(shapely.Point(0.0, float(np.interp(0.0, *_sorted_xy(line_a)))))
+    ahead = a.interpolate(min(at_ego + 1.0, a.length))
+    forward = shapely.get_x(ahead) >= shapely.get_x(a.interpolate(at_ego))
+    stations = np.arange(at_ego - 10.0, a.length, cfg.station_spacing) if forward else \
+        np.arange(at_ego + 10.0, 0.0, -cfg.station_spacing)
+    stations = stations[(stations >= 0.0) & (stations <= a.length)]
+    points_a = shapely.line_interpolate_point(a, stations)
+    points_b = shapely.line_interpolate_point(b, shapely.line_locate_point(b, points_a))
+    gap = shapely.distance(points_a, points_b)
+    inside = (gap >= 0.8 * cfg.min_lane_width) & (gap <= 1.2 * cfg.max_lane_width)
+    if not inside.any():
+        return None
+    stop = int(np.argmin(inside[np.argmax(inside):])) if not inside[np.argmax(inside):].all() else None
+    keep = slice(int(np.argmax(inside)), None if stop is None else int(np.argmax(inside)) + stop)
+    xy_a = shapely.get_coordinates(points_a[keep])
+    xy_b = shapely.get_coordinates(points_b[keep])
+    centre = 0.5 * (xy_a + xy_b)
+    return centre if len(centre) >= 3 else None
+
+
+def _sorted_xy(line: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    order = np.argsort(line[:, 0])
+    return line[order, 0], line[order, 1]
 
 
 def _crossings_at(line: np.ndarray, x: float) -> list[float]:
@@ -165,6 +180,7 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
     agents = [AgentForecast(_padded(a.trajectory, len(times)), a.length, a.width, a.kind) for a in agents]
     agent_traces = [_agent_trace(a, times) for a in agents]
     score_cfg = ScoreConfig()
+    reference = shapely.LineString(path)
     best = None
     for offset in offsets:
         shifted = _offset_path(path, offset)
@@ -178,7 +194,9 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
                 shapely.points(ego.corners().reshape(-1, 2)), drivable)))
             multiplier = float(not collided) * float(outside <= score_cfg.drivable_tolerance)
             ttc_ok = float(min_time_to_collision(ego, agent_traces, score_cfg).min() >= score_cfg.ttc_threshold)
-            progress = s[-1] / max(speed_limit * cfg.horizon, 1e-6)
+            # Progress along the unshifted path: an offset to the outside of a curve is longer,
+            # not further.
+            progress = reference.project(shapely.Point(xy[-1])) / max(speed_limit * cfg.horizon, 1e-6)
             weighted = (5 * min(progress, 1.0) + 5 * ttc_ok + 2 * comfort_score(ego, score_cfg)) / 12
             # Prefer the lane centre on ties: PDM-Closed scores offsets the same way.
             score = multiplier * weighted - 1e-3 * abs(offset)

@@ -10,6 +10,7 @@ from sim.closedloop.env import SCENARIOS, ClosedLoopConfig, MapClosedLoopEnv
 from sim.closedloop.planner import AgentForecast, PlannerConfig, plan
 from vmn.geometry import world_to_ego_xy
 
+TRACE_MAP_EVERY = 20  # steps between the maps a trace plot keeps
 SUMMARY_KEYS = ("score", "at_fault_collisions", "drivable_area_compliance", "progress", "min_ttc",
                 "collisions_per_km", "off_road_time", "ttc", "comfort", "speed_limit",
                 "driving_direction_compliance", "making_progress")
@@ -35,11 +36,17 @@ def agents_in_ego_frame(observation: dict, step: float) -> list[AgentForecast]:
 
 
 def drive_episode(env: MapClosedLoopEnv, seed: int, planner: PlannerConfig = PlannerConfig(),
-                  options: dict | None = None) -> dict:
+                  options: dict | None = None, trace: dict | None = None) -> dict:
     """One episode with the suite's planner; returns the episode's metrics (plus ``used_map``,
-    the fraction of steps planned on a lane from the map, and the ego's final speed)."""
+    the fraction of steps planned on a lane from the map, and the ego's final speed).
+
+    ``trace``, if given, is filled for plotting: the ego's world positions, the maps it
+    saw (world frame, every ``TRACE_MAP_EVERY`` steps) and the scene's true static map.
+    """
     observation, info = env.reset(seed=seed, options=options)
     used_map = []
+    if trace is not None:
+        trace.update(ego=[], seen=[], static=env.static, scenario=info["scenario"], seed=seed)
     step = 1.0 / env.config.hz
     speed_limit = SCENARIOS[info["scenario"]][1]
     while True:
@@ -47,6 +54,11 @@ def drive_episode(env: MapClosedLoopEnv, seed: int, planner: PlannerConfig = Pla
         chosen = plan(observation["map"], agents_in_ego_frame(observation, step), speed, speed_limit, yaw_rate,
                       planner)
         used_map.append(chosen.used_map)
+        if trace is not None:
+            trace["ego"].append(observation["ego_pose"][:2, 3].copy())
+            if len(trace["ego"]) % TRACE_MAP_EVERY == 1 and observation["map"] is not None:
+                pose = observation["ego_pose"]
+                trace["seen"] += [(e.label, e.points @ pose[:2, :2].T + pose[:2, 3]) for e in observation["map"].elements]
         observation, _, crashed, finished, info = env.step([chosen.acceleration, chosen.steering])
         if crashed or finished:
             return {"scenario": info["scenario"], "seed": seed, **info["metrics"],
@@ -60,10 +72,19 @@ def run_closed_loop(config: ClosedLoopConfig, episodes: int, seed: int = 0, fore
     results = [drive_episode(env, seed + k, planner)
                for k in tqdm(range(episodes), desc=f"closed loop ({config.map_source})", disable=not progress)]
     env.close()
+    return {"summary": summarize(results), "episodes": results}
+
+
+def summarize(results: list[dict], seed: int = 0) -> dict:
+    """Means over episodes (collisions summed), with bootstrap intervals of the score and progress."""
     summary = {key: float(np.mean([r[key] for r in results])) for key in SUMMARY_KEYS}
     summary["at_fault_collisions"] = int(sum(r["at_fault_collisions"] for r in results))
     summary["episodes"] = len(results)
-    return {"summary": summary, "episodes": results}
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, len(results), size=(1000, len(results)))
+    summary["ci95"] = {key: [float(v) for v in np.percentile(np.array([r[key] for r in results])[picks].mean(axis=1),
+                                                            [2.5, 97.5])] for key in ("score", "progress")}
+    return summary
 
 
 def sweep_map_sources(config: ClosedLoopConfig, settings: dict[str, dict], episodes: int, seed: int = 0,

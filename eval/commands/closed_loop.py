@@ -1,0 +1,65 @@
+"""``vmnbench closed-loop``: drive episodes with the suite's planner on a map source and score them."""
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+from pathlib import Path
+
+from eval.config import write_run_info
+from vmn.config import from_dict
+from vmn.io import atomic_output, write_json
+
+NAME = "closed-loop"
+HELP = "drive highway-env episodes on a map source (gt, perturbed, none) and score them like nuPlan"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--map-source", choices=("gt", "perturbed", "none"), help="overrides closed_loop.map_source")
+    parser.add_argument("--episodes", type=int, default=None, help="number of episodes (default: closed_loop.episodes)")
+    parser.add_argument("--forecaster", type=Path, default=None,
+                        help="forecast checkpoint (forecast-*.pt); default: constant velocity")
+    parser.add_argument("--plots", type=int, default=3, help="trace plots of the first N episodes (default: 3)")
+    parser.add_argument("--out", required=True, type=Path, help="output directory")
+
+
+def run(args: argparse.Namespace, config: dict) -> int:
+    from sim.closedloop.env import ClosedLoopConfig, MapClosedLoopEnv
+    from sim.closedloop.planner import PlannerConfig
+    from sim.closedloop.plots import plot_trace
+    from sim.closedloop.runner import drive_episode, summarize
+
+    table = dict(config.get("closed_loop", {}))
+    episodes = args.episodes if args.episodes is not None else int(table.pop("episodes", 10))
+    table.pop("episodes", None)
+    loop_config = from_dict(ClosedLoopConfig, table, "closed_loop")
+    if args.map_source:
+        loop_config = replace(loop_config, map_source=args.map_source)
+    planner = from_dict(PlannerConfig, config.get("planner"), "planner")
+    if episodes < 1:
+        raise ValueError(f"--episodes: need at least 1, got {episodes}")
+    forecaster = None
+    if args.forecaster is not None:
+        import forecasting
+
+        forecaster = forecasting.load_model(args.forecaster)
+    env = MapClosedLoopEnv(loop_config, forecaster)
+    write_run_info(args.out, config, args.seed, "closed-loop")
+    (args.out / "figures").mkdir(parents=True, exist_ok=True)
+    from tqdm import tqdm
+
+    results = []
+    with atomic_output(args.out / "episodes.jsonl") as handle:
+        for k in tqdm(range(episodes), desc=f"closed loop ({loop_config.map_source})"):
+            trace = {} if k < args.plots else None
+            result = drive_episode(env, args.seed + k, planner, trace=trace)
+            results.append(result)
+            handle.write(json.dumps(result) + "\n")
+            if trace is not None:
+                plot_trace(trace, result, args.out / "figures" / f"trace-{loop_config.map_source}-{k:03d}.png")
+    env.close()
+    summary = summarize(results)
+    write_json(args.out / "metrics.json", {"schema_version": 1, "closed_loop": {loop_config.map_source: summary}})
+    print(" ".join(f"{key}={value:.3f}" if isinstance(value, float) else f"{key}={value}"
+                   for key, value in summary.items()))
+    return 0
