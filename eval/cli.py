@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "eval.commands.regress",
     "eval.commands.report",
     "eval.commands.closed_loop",
+    "eval.commands.run",
 ]
 
 

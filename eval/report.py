@@ -16,7 +16,7 @@ PAPER_TABLE_4 = {
     "pred": {"minADE": 0.826, "minFDE": 1.477, "MR": 0.182},
 }
 PAPER_GAP_CLOSURE = {"minADE": 0.64, "minFDE": 0.53, "MR": 0.88}
-SETTING_NAMES = {"cv": "constant velocity (no learning)", "ctr": "constant turn rate (no learning)",
+SETTING_NAMES = {"cv": "constant velocity (no learning)", "ctrv": "constant turn rate (no learning)",
                  "none": "trajectories only", "gt": "+ ground-truth map", "pred": "+ predicted map"}
 FORECAST_COLUMNS = ("minADE", "minFDE", "MR", "MR_nuscenes", "brier_minFDE")
 CLOSED_LOOP_COLUMNS = ("episodes", "score", "at_fault_collisions", "drivable_area_compliance",

@@ -78,7 +78,8 @@ class MapClosedLoopEnv(gym.Env):
 
     def __init__(self, config: ClosedLoopConfig = ClosedLoopConfig(), forecaster=None):
         self.config = config
-        self.forecaster = forecaster or ConstantVelocity()
+        self.fallback = ConstantVelocity()
+        self.forecaster = forecaster or self.fallback
         if config.map_source not in ("gt", "perturbed", "none"):
             raise ValueError(f"map_source: expected gt, perturbed or none, got {config.map_source!r}")
         unknown = [s for s in config.scenarios if s not in SCENARIOS]
@@ -148,10 +149,14 @@ class MapClosedLoopEnv(gym.Env):
         vector_map = self._map_under_test(self.ground_truth_map())
         tracks = self._tracks(pose)
         forecasts = {}
-        if tracks:
-            usable = vector_map if getattr(self.forecaster, "uses_map", False) else None
-            for track, forecast in zip(tracks, self.forecaster.predict(tracks, usable, pose)):
-                forecasts[track.track_id] = forecast
+        # A learned forecaster needs a full history; agents seen for less are extrapolated.
+        ready = [t for t in tracks if len(t.timestamps) >= HISTORY_STEPS]
+        short = [t for t in tracks if len(t.timestamps) < HISTORY_STEPS]
+        usable = vector_map if getattr(self.forecaster, "uses_map", False) else None
+        for group, forecaster in ((ready, self.forecaster), (short, self.fallback)):
+            if group:
+                for track, forecast in zip(group, forecaster.predict(group, usable, pose)):
+                    forecasts[track.track_id] = forecast
         vehicle = self.highway.unwrapped.vehicle
         yaw_rate = self._yaw_rate()
         ego = np.array([vehicle.speed, yaw_rate, pose[0, 3], pose[1, 3], np.arctan2(pose[1, 0], pose[0, 0])])

@@ -1,0 +1,291 @@
+"""``vmnbench run``: one config in, the downstream verdict on a map model out.
+
+Stages (each skipped when its inputs have not changed, see ``eval/stages.py``):
+
+1. ``generate``: the synthetic dataset, cached under ``benchmark.data_root`` by the
+   hash of its config and seed;
+2. ``train-map``: VectorMapNet, unless ``benchmark.checkpoints`` holds a ``map.pt``
+   trained for this map config, or ``--pred-maps`` brings another model's maps;
+3. ``predict-map``: predicted maps for every split (``maps/pred-<split>.jsonl``);
+4. ``train-forecast-<source>``: one forecaster per map setting (or the shipped one);
+5. ``evaluate``: map AP; every forecaster and the constant-velocity / turn-rate
+   baselines on the *same* test samples; paired comparisons; gap closure; the
+   sensitivity sweep (the ground-truth-map forecaster fed perturbed maps);
+6. ``closed-loop`` (when ``closed_loop.episodes`` > 0);
+7. ``metrics.json``, ``report.md`` and ``figures/``.
+"""
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from eval import figures
+from eval.config import write_run_info
+from eval.report import render_report
+from eval.stages import Stages, file_hash, key_hash
+from eval.stats import gap_closure, paired_comparison, spearman
+from vmn.config import from_dict
+from vmn.io import atomic_output, read_maps, write_json, write_maps
+from vmn.metrics import map_ap
+
+METRICS_SCHEMA_VERSION = 1
+SPLITS = ("train", "val", "test")
+PAIRED = (("pred_vs_none", "none", "pred"), ("gt_vs_none", "none", "gt"), ("pred_vs_gt", "gt", "pred"))
+GAP_METRICS = ("minADE", "minFDE", "MR")
+
+
+@dataclass
+class BenchmarkConfig:
+    data_root: str = "data"                          # generated datasets are cached here
+    checkpoints: str = "checkpoints/default"         # shipped map.pt / forecast-<source>.pt
+    perturbations: tuple[str, ...] = ("vertex_jitter", "lateral_shift", "dropout", "false_positive",
+                                      "class_flip", "truncation")
+    strengths: tuple[float, ...] = (0.25, 0.5, 1.0)
+    figure_frames: int = 3
+    workers: int = 1
+    closed_loop_episodes: int = 0
+    closed_loop_perturbation: str = "lateral_shift"
+    closed_loop_strengths: tuple[float, ...] = (0.5, 1.0)
+
+
+def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: bool = False,
+                  pred_maps: str | Path | None = None, config_path: str | None = None,
+                  log=print) -> dict:
+    """Run every stage and return the metrics written to ``out_dir/metrics.json``."""
+    from forecasting.samples import ForecastDataConfig
+
+    out_dir = Path(out_dir)
+    bench = from_dict(BenchmarkConfig, config.get("benchmark"), "benchmark")
+    data_config = from_dict(ForecastDataConfig, config.get("forecast_data"), "forecast_data")
+    stages = Stages(out_dir, force=retrain, log=log)
+    write_run_info(out_dir, config, seed, f"vmnbench run --config {config_path}")
+
+    data_dir = _generate(config, bench, seed, stages)
+    data_hash = file_hash(data_dir / "manifest.json")
+    pred_paths = _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, pred_maps, log)
+
+    from forecasting.frames_io import load_split
+
+    frames = {split: load_split(data_dir, split) for split in SPLITS}
+    gt_test = [f.gt_map for f in frames["test"]]
+    pred_test = read_maps(pred_paths["test"])
+    import json
+    import time
+
+    run_info = json.loads((out_dir / "run.json").read_text())
+    metrics: dict = {"schema_version": METRICS_SCHEMA_VERSION,
+                     "run": {"config_path": config_path, "seed": seed, "data": str(data_dir),
+                             "data_manifest": data_hash, "pred_maps": str(pred_maps) if pred_maps else None,
+                             "git_commit": run_info["git_commit"], "vmnbench_version": run_info["vmnbench_version"]}}
+    started = time.perf_counter()
+    metrics["map"] = {m: map_ap(pred_test, gt_test, m) for m in ("chamfer", "frechet")}
+
+    forecasters = {source: _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, seed,
+                                       stages, data_config) for source in ("none", "gt", "pred")}
+    forecasting, errors, test_samples = _evaluate_forecasters(forecasters, frames["test"], pred_paths["test"],
+                                                              data_config, config, seed)
+    metrics["forecasting"] = forecasting
+    metrics["gap_closure"] = {m: gap_closure(forecasting["none"][m], forecasting["pred"][m], forecasting["gt"][m])
+                              for m in GAP_METRICS}
+    metrics["paired"] = {name: {m: paired_comparison(errors[a][m], errors[b][m], seed=seed)
+                                for m in ("minADE", "minFDE", "MR")} for name, a, b in PAIRED}
+    metrics["sensitivity"] = _sensitivity(forecasters["gt"], frames["test"], gt_test, bench, data_config, seed,
+                                          metrics, log)
+    evaluate_seconds = time.perf_counter() - started
+    if bench.closed_loop_episodes > 0:
+        started = time.perf_counter()
+        metrics["closed_loop"] = _closed_loop(config, bench, out_dir, seed, stages, forecasters)
+        stages.timings["closed-loop"] = time.perf_counter() - started
+    stages.timings["evaluate"] = evaluate_seconds
+    metrics["timings"] = {name: round(seconds, 1) for name, seconds in stages.timings.items()}
+
+    figure_dir = out_dir / "figures"
+    if figure_dir.exists():
+        shutil.rmtree(figure_dir)
+    figure_dir.mkdir(parents=True)
+    figures.bev_maps(frames["test"][:bench.figure_frames], pred_test, figure_dir)
+    figures.forecasts_over_maps(test_samples, forecasters, frames["test"], pred_paths["test"], data_config,
+                                figure_dir)
+    figures.sensitivity_curves(metrics["sensitivity"], metrics["forecasting"], metrics["map"], figure_dir)
+    write_json(out_dir / "metrics.json", metrics)
+    with atomic_output(out_dir / "report.md") as handle:
+        handle.write(render_report(metrics, out_dir))
+    return metrics
+
+
+def _generate(config: dict, bench: BenchmarkConfig, seed: int, stages: Stages) -> Path:
+    from sim.dataset import generate_dataset
+
+    key = {"data": config.get("data", {}), "sensors": config.get("sensors", {}), "seed": seed}
+    data_dir = Path(bench.data_root) / f"synthetic-{key_hash(key)}"
+    stages.run("generate", key, [data_dir / "manifest.json"],
+               lambda: generate_dataset(config, data_dir, seed=seed, workers=bench.workers))
+    return data_dir
+
+
+def _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, pred_maps, log) -> dict:
+    """Paths of predicted maps per split: a given file (all splits in one), or VectorMapNet's."""
+    if pred_maps is not None:
+        path = Path(pred_maps)
+        if not path.is_file():
+            raise FileNotFoundError(f"--pred-maps {path}: no such file")
+        return {split: path for split in SPLITS}
+    from vmn.datasets import open_dataset
+
+    map_pt = _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, log)
+    paths = {split: out_dir / "maps" / f"pred-{split}.jsonl" for split in SPLITS}
+
+    def predict():
+        from vmn.model.checkpoint import load_model
+        from vmn.model.predict import predict_frames
+
+        model = load_model(map_pt)
+        for split in SPLITS:
+            write_maps(paths[split], predict_frames(model, open_dataset(data_dir, split), progress=True))
+
+    stages.run("predict-map", {"checkpoint": file_hash(map_pt), "data": data_hash}, list(paths.values()), predict)
+    return paths
+
+
+def _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, log) -> Path:
+    shipped = Path(bench.checkpoints) / "map.pt"
+    tables = {"map_model": config.get("map_model", {}), "map_train": config.get("map_train", {})}
+    if shipped.is_file() and not stages.force and _card_matches(shipped, tables):
+        log(f"[train-map] using the shipped checkpoint {shipped}")
+        return shipped
+    from vmn.datasets import open_dataset
+    from vmn.model.config import model_config, train_config
+    from vmn.model.train import train
+
+    run_dir = out_dir / "map"
+    stages.run("train-map", {**tables, "data": data_hash, "seed": seed}, [run_dir / "map.pt"],
+               lambda: train(model_config(tables["map_model"]), train_config(tables["map_train"]),
+                             open_dataset(data_dir, "train"), open_dataset(data_dir, "val"), run_dir, seed=seed,
+                             resume=True))
+    return run_dir / "map.pt"
+
+
+def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, seed, stages, data_config):
+    from forecasting.inference import load_model
+    from forecasting.map_sources import build_map_source
+    from forecasting.model import ForecastModelConfig
+    from forecasting.samples import extract_samples
+    from forecasting.train import ForecastTrainConfig, train
+
+    tables = {"forecast_model": config.get("forecast_model", {}), "forecast_train": config.get("forecast_train", {}),
+              "forecast_data": config.get("forecast_data", {})}
+    shipped = Path(bench.checkpoints) / f"forecast-{source}.pt"
+    if shipped.is_file() and not stages.force and _card_matches(shipped, tables):
+        return load_model(shipped)
+    run_dir = out_dir / f"forecast-{source}"
+    key = {**tables, "source": source, "data": data_hash, "seed": seed,
+           "pred": file_hash(pred_paths["train"]) if source == "pred" else None}
+
+    def work():
+        map_source = build_map_source(source, pred_maps=pred_paths["train"] if source == "pred" else None)
+        val_source = build_map_source(source, pred_maps=pred_paths["val"] if source == "pred" else None)
+        train(extract_samples(frames["train"], map_source, data_config),
+              extract_samples(frames["val"], val_source, data_config),
+              from_dict(ForecastModelConfig, tables["forecast_model"], "forecast_model"),
+              from_dict(ForecastTrainConfig, tables["forecast_train"], "forecast_train"),
+              data_config, run_dir, source, seed=seed, resume=True)
+
+    stages.run(f"train-forecast-{source}", key, [run_dir / "model.pt"], work)
+    return load_model(run_dir / "model.pt")
+
+
+def _evaluate_forecasters(forecasters, test_frames, pred_test_path, data_config, config, seed):
+    """Every model and baseline on the same test samples (same frames, same agents)."""
+    from forecasting.baselines import BASELINES
+    from forecasting.evaluate import score
+    from forecasting.map_sources import build_map_source
+    from forecasting.metrics import forecast_errors
+    from forecasting.samples import extract_samples
+
+    results, errors, samples_by_source = {}, {}, {}
+    for source, model in forecasters.items():
+        map_source = build_map_source(source, pred_maps=pred_test_path if source == "pred" else None)
+        samples = extract_samples(test_frames, map_source, data_config)
+        samples_by_source[source] = samples
+        trajs, probs = model.predict_samples(samples)
+        gt = np.stack([s.future for s in samples])
+        results[source] = score(trajs, probs, gt, seed)
+        errors[source] = forecast_errors(trajs, probs, gt)
+    ids = {source: [(s.frame_id, s.track_id) for s in samples] for source, samples in samples_by_source.items()}
+    if len({tuple(v) for v in ids.values()}) != 1:
+        raise RuntimeError("the map settings produced different test samples; comparisons would be unpaired")
+    samples = samples_by_source["none"]
+    gt = np.stack([s.future for s in samples])
+    from forecasting.model import ForecastModelConfig
+
+    num_modes = from_dict(ForecastModelConfig, config.get("forecast_model"), "forecast_model").num_modes
+    baselines = {name: score(*baseline(samples, num_modes, data_config.dt), gt, seed)
+                 for name, baseline in BASELINES.items()}
+    ordered = {**baselines, **results}
+    for value in ordered.values():
+        value["num_samples"] = len(samples)
+    return ordered, errors, samples_by_source
+
+
+def _sensitivity(gt_model, test_frames, gt_test, bench, data_config, seed, metrics, log) -> dict:
+    """Map quality against downstream error: the GT-map forecaster fed perturbed maps."""
+    from forecasting.evaluate import score
+    from forecasting.map_sources import build_map_source
+    from forecasting.samples import extract_samples
+
+    curves, map_quality, downstream = {}, [], []
+    for family in bench.perturbations:
+        points = []
+        for strength in bench.strengths:
+            if family in ("dropout", "class_flip", "truncation") and strength > 1:
+                continue
+            source = build_map_source("perturbed", perturbation=family, strength=strength, seed=seed)
+            perturbed = [source(f) for f in test_frames]
+            quality = map_ap(perturbed, gt_test, "chamfer")["mAP"]
+            samples = extract_samples(test_frames, source, data_config)
+            trajs, probs = gt_model.predict_samples(samples)
+            result = score(trajs, probs, np.stack([s.future for s in samples]), seed)
+            points.append({"strength": strength, "mAP": quality, "minADE": result["minADE"],
+                           "minFDE": result["minFDE"], "MR": result["MR"]})
+            map_quality.append(quality)
+            downstream.append(result["minFDE"])
+            log(f"[sensitivity] {family} {strength:g}: mAP {100 * quality:.1f}, minFDE {result['minFDE']:.3f}")
+        curves[family] = points
+    return {"spearman_map_vs_minFDE": spearman(map_quality, downstream), "curves": curves}
+
+
+def _closed_loop(config, bench, out_dir, seed, stages, forecasters) -> dict:
+    from sim.closedloop.env import ClosedLoopConfig
+    from sim.closedloop.planner import PlannerConfig
+    from sim.closedloop.runner import run_closed_loop
+
+    table = dict(config.get("closed_loop", {}))
+    table.pop("episodes", None)
+    base = from_dict(ClosedLoopConfig, table, "closed_loop")
+    planner = from_dict(PlannerConfig, config.get("planner"), "planner")
+    settings = {"gt": {"map_source": "gt"}, "none": {"map_source": "none"}}
+    for strength in bench.closed_loop_strengths:
+        settings[f"{bench.closed_loop_perturbation}@{strength:g}"] = {
+            "map_source": "perturbed", "perturbation": bench.closed_loop_perturbation, "strength": strength}
+    results = {}
+    from dataclasses import replace
+
+    for name, overrides in settings.items():
+        loop = replace(base, **overrides)
+        forecaster = forecasters["none"] if loop.map_source == "none" else forecasters["gt"]
+        results[name] = run_closed_loop(loop, bench.closed_loop_episodes, seed, forecaster, planner)["summary"]
+    return results
+
+
+def _card_matches(checkpoint: Path, tables: dict) -> bool:
+    """Whether a shipped checkpoint's card records the same config tables as this run."""
+    import json
+
+    card = checkpoint.with_suffix(".json")
+    if not card.is_file():
+        return False
+    recorded = json.loads(card.read_text()).get("config", {})
+    return all(recorded.get(name, {}) == value for name, value in tables.items() if value)

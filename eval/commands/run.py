@@ -1,0 +1,38 @@
+"""``vmnbench run``: the whole benchmark from one config (see ``eval/benchmark.py``)."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+NAME = "run"
+HELP = ("the whole benchmark: data, VectorMapNet, forecasters with no / ground-truth / predicted maps, "
+        "sensitivity sweep, closed loop; writes metrics.json, report.md and figures/")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, type=Path, help="run directory")
+    parser.add_argument("--retrain", action="store_true",
+                        help="rebuild every stage from scratch, ignoring shipped checkpoints and earlier stages")
+    parser.add_argument("--pred-maps", type=Path,
+                        help="score these predicted maps (JSON Lines covering the train, val and test frames) "
+                             "instead of the built-in VectorMapNet")
+    parser.add_argument("--workers", type=int, help="parallel processes for data generation")
+
+
+def run(args: argparse.Namespace, config: dict) -> int:
+    from eval.benchmark import run_benchmark
+
+    if args.config is None:
+        raise ValueError("--config: a benchmark needs a config, e.g. configs/default.toml")
+    if args.workers is not None:
+        config.setdefault("benchmark", {})["workers"] = args.workers
+    metrics = run_benchmark(config, args.out, seed=args.seed, retrain=args.retrain, pred_maps=args.pred_maps,
+                            config_path=args.config)
+    f = metrics["forecasting"]
+    print(f"map mAP: chamfer {100 * metrics['map']['chamfer']['mAP']:.1f}, "
+          f"frechet {100 * metrics['map']['frechet']['mAP']:.1f}")
+    for source in ("none", "gt", "pred"):
+        print(f"{source:>5}: minADE {f[source]['minADE']:.3f}  minFDE {f[source]['minFDE']:.3f}  "
+              f"MR {100 * f[source]['MR']:.1f}%")
+    print(f"wrote {args.out / 'metrics.json'} and {args.out / 'report.md'}")
+    return 0
