@@ -71,7 +71,7 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
 
     frames = {split: load_split(data_dir, split) for split in SPLITS}
     gt_test = [f.gt_map for f in frames["test"]]
-    pred_test = read_maps(pred_paths["test"])
+    pred_test = _maps_for(read_maps(pred_paths["test"]), frames["test"], pred_paths["test"])
     import json
     import time
 
@@ -278,6 +278,15 @@ def _closed_loop(config, bench, out_dir, seed, stages, forecasters) -> dict:
         forecaster = forecasters["none"] if loop.map_source == "none" else forecasters["gt"]
         results[name] = run_closed_loop(loop, bench.closed_loop_episodes, seed, forecaster, planner)["summary"]
     return results
+
+
+def _maps_for(maps, frames, path) -> list:
+    """The maps of ``frames``, in their order (a --pred-maps file may hold other splits too)."""
+    by_id = {m.frame_id: m for m in maps}
+    missing = [f.frame_id for f in frames if f.frame_id not in by_id]
+    if missing:
+        raise ValueError(f"{path}: no predicted map for {len(missing)} test frames (first: {missing[0]!r})")
+    return [by_id[f.frame_id] for f in frames]
 
 
 def _card_matches(checkpoint: Path, tables: dict) -> bool:

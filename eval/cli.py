@@ -15,6 +15,8 @@ import sys
 #: Implemented subcommands, in the order ``--help`` lists them.
 COMMAND_MODULES = [
     "eval.commands.evaluate",
+    "eval.commands.generate",
+    "eval.commands.viz",
     "eval.commands.regress",
     "eval.commands.report",
     "eval.commands.closed_loop",

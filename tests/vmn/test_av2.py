@@ -107,3 +107,11 @@ def test_missing_files_are_reported(tmp_path):
         find_map_archive(tmp_path)
     with pytest.raises(FileNotFoundError, match="no LiDAR sweeps"):
         log_frames(tmp_path)
+
+
+def test_open_dataset_reads_a_log():
+    from vmn.datasets import open_dataset
+
+    (log,) = [p for p in sensor_logs() if p.name.startswith("7fab")]
+    frames = open_dataset(log, kind="av2", sensors=False)
+    assert len(frames) == 2 and len(frames[0].lidar) == 0 and frames[0].gt_map.elements

@@ -184,3 +184,12 @@ def test_bad_input(nusc, tmp_path):
         scene_frames(nusc, "scene-9999")
     with pytest.raises(FileNotFoundError, match="no v1.0-trainval"):
         open_nuscenes(tmp_path)
+
+
+def test_open_dataset_reads_the_fixture(nusc):
+    from vmn.datasets import open_dataset
+
+    frames = open_dataset(nusc.dataroot, split="all", kind="nuscenes", sensors=False)
+    assert len(frames) == 3 and frames[0].cameras == [] and len(frames[0].lidar) == 0
+    with pytest.raises(ValueError, match="unknown nuScenes split"):
+        open_dataset(nusc.dataroot, split="nope", kind="nuscenes")

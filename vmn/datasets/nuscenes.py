@@ -210,3 +210,21 @@ def _pose_matrix(record: dict) -> np.ndarray:
 
 def _record_yaw(record: dict) -> float:
     return float(quaternion_yaw([record["rotation"]])[0])
+
+
+def split_frames(root: str | Path, split: str, sensors: bool = True, classes=MAP_CLASSES) -> list[Frame]:
+    """The keyframes of every scene of ``split`` (a nuscenes-devkit split name, or ``all``)."""
+    root = Path(root)
+    versions = sorted(p.name for p in root.glob("v1.0-*") if p.is_dir()) if root.is_dir() else []
+    if not versions:
+        raise FileNotFoundError(f"{root}: no v1.0-* tables folder; is this a nuScenes root?")
+    nusc = open_nuscenes(root, versions[0])
+    names = [s["name"] for s in nusc.scene]
+    if split != "all":
+        from nuscenes.utils.splits import create_splits_scenes
+
+        splits = create_splits_scenes()
+        if split not in splits:
+            raise ValueError(f"split: unknown nuScenes split {split!r}; expected all or one of {', '.join(splits)}")
+        names = [n for n in names if n in set(splits[split])]
+    return [frame for name in names for frame in scene_frames(nusc, name, classes=classes, sensors=sensors)]

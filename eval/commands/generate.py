@@ -1,0 +1,42 @@
+"""``vmnbench generate``: the synthetic dataset (highway-env scenes seen by synthetic sensors)."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+NAME = "generate"
+HELP = "simulate scenes and write a sharded, resumable dataset of camera, LiDAR, ego pose, maps and tracks"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, type=Path, help="output directory (re-run to resume)")
+    parser.add_argument("--workers", type=int, default=1, help="parallel processes, one scene each (default: 1)")
+
+
+def run(args: argparse.Namespace, config: dict) -> int:
+    from sim.config import data_config
+    from sim.dataset import generate_dataset, scene_plan
+
+    if args.workers < 1:
+        raise ValueError(f"--workers: need at least 1, got {args.workers}")
+    total = len(scene_plan(data_config(config)))
+    start = time.perf_counter()
+    done = []
+
+    def progress(scene_id: str, timings: dict) -> None:
+        done.append(timings.get("frames", 0))
+        rate = sum(done) / max(time.perf_counter() - start, 1e-9)
+        print(f"\r[{len(done)}/{total} new scenes] {scene_id}: {timings.get('frames', 0)} frames, "
+              f"{rate:.1f} frames/s", end="", file=sys.stderr, flush=True)
+
+    manifest = generate_dataset(config, args.out, seed=args.seed, workers=args.workers, progress=progress)
+    if done:
+        print(file=sys.stderr)
+    counts = manifest["counts"]
+    for split, count in counts.items():
+        elements = ", ".join(f"{k} {v}" for k, v in sorted(count["elements"].items()))
+        print(f"{split}: {count['scenes']} scenes, {count['frames']} frames ({elements})")
+    print(f"wrote {args.out / 'manifest.json'} ({time.perf_counter() - start:.1f} s)")
+    return 0

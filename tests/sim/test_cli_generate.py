@@ -1,0 +1,27 @@
+import json
+
+from eval.cli import main
+from sim.dataset import REPO_ROOT
+
+QUICK = str(REPO_ROOT / "configs" / "quick.toml")
+
+
+def test_generate_and_viz_commands(tmp_path, capsys):
+    out = tmp_path / "data"
+    code = main(["generate", "--config", QUICK, "--out", str(out),
+                 "--set", "data.train_scenes=1", "--set", "data.val_scenes=0", "--set", "data.test_scenes=1"])
+    assert code == 0
+    assert "test: 1 scenes" in capsys.readouterr().out
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["config"]["data"]["train_scenes"] == 1
+    png = tmp_path / "frame.png"
+    assert main(["viz", "--data", str(out), "--frame", "0", "--out", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bad_input_is_one_line_and_status_2(tmp_path, capsys):
+    assert main(["generate", "--config", QUICK, "--out", str(tmp_path), "--workers", "0"]) == 2
+    assert "--workers" in capsys.readouterr().err
+    assert main(["generate", "--out", str(tmp_path / "x"), "--set", "data.bogus=1"]) == 2
+    assert "unknown key" in capsys.readouterr().err
+    assert main(["viz", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "a.png")]) == 2

@@ -1,0 +1,131 @@
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sim.dataset import generate_dataset, scene_plan, write_shard
+from sim.config import data_config
+from vmn.config import ConfigError
+from vmn.datasets import open_dataset
+
+
+def _hashes(root):
+    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*.npz"))}
+
+
+def test_manifest_records_config_seed_counts_and_checksums(quick_dataset):
+    root, manifest = quick_dataset
+    on_disk = json.loads((root / "manifest.json").read_text())
+    assert on_disk["seed"] == 0 and on_disk["config"]["data"]["train_scenes"] == 2
+    assert on_disk["vmnbench_version"]
+    files = _hashes(root)
+    listed = {s["file"]: s["sha256"] for split in on_disk["splits"].values() for s in split}
+    assert listed == files
+    assert sum(c["frames"] for c in on_disk["counts"].values()) == sum(
+        s["frames"] for split in on_disk["splits"].values() for s in split) > 0
+
+
+def test_splits_are_disjoint_by_scene(quick_dataset):
+    root, manifest = quick_dataset
+    scenes = {split: {s["scene_id"] for s in entries} for split, entries in manifest["splits"].items()}
+    assert not (scenes["train"] & scenes["val"] or scenes["train"] & scenes["test"] or scenes["val"] & scenes["test"])
+    for split in scenes:
+        frames = open_dataset(root, split, sensors=False)
+        assert {f.frame_id.split("/")[0] for f in frames} == scenes[split]
+
+
+def test_same_config_and_seed_give_identical_bytes_and_workers_do_not_matter(quick_dataset, quick, tmp_path):
+    root, _ = quick_dataset
+    generate_dataset(quick, tmp_path / "two", seed=0, workers=2)
+    assert _hashes(tmp_path / "two") == _hashes(root)
+    assert (tmp_path / "two" / "manifest.json").read_bytes() == (root / "manifest.json").read_bytes()
+
+
+def test_another_seed_gives_another_dataset(quick_dataset, quick, tmp_path):
+    root, _ = quick_dataset
+    small = {**quick, "data": {**quick["data"], "train_scenes": 1, "val_scenes": 0, "test_scenes": 0}}
+    generate_dataset(small, tmp_path / "s1", seed=1)
+    assert _hashes(tmp_path / "s1")["train/scene-0000.npz"] != _hashes(root)["train/scene-0000.npz"]
+
+
+def test_resume_after_a_killed_run_gives_the_same_dataset(quick_dataset, quick, tmp_path):
+    root, _ = quick_dataset
+    partial = tmp_path / "partial"
+    shutil.copytree(root, partial)
+    # A run killed mid-way: one shard finished, one half-written temporary file, no manifest.
+    (partial / "manifest.json").unlink()
+    (partial / "train" / "scene-0001.npz").unlink()
+    (partial / "val" / "scene-0002.npz").rename(partial / "val" / "scene-0002.npz.tmp")
+    (partial / "val" / "scene-0002.npz.tmp").write_bytes(b"half a zip")
+    generate_dataset(quick, partial, seed=0)
+    assert _hashes(partial) == _hashes(root)
+    assert (partial / "manifest.json").read_bytes() == (root / "manifest.json").read_bytes()
+
+
+def test_killed_subprocess_then_resume(quick_dataset, quick, tmp_path):
+    """Kill a real generating process after its first shard, resume, compare with the clean run."""
+    root, _ = quick_dataset
+    out = tmp_path / "killed"
+    code = ("import sim.dataset as d\n"
+            "original = d.write_shard\n"
+            "def once(*a, **k):\n    original(*a, **k)\n    raise SystemExit(9)\n"
+            "d.write_shard = once\n"
+            f"d.generate_dataset({quick!r}, {str(out)!r}, seed=0)\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 9, result.stderr
+    assert len(list(out.rglob("*.npz"))) == 1 and not (out / "manifest.json").exists()
+    generate_dataset(quick, out, seed=0)
+    assert _hashes(out) == _hashes(root)
+
+
+def test_a_directory_from_another_config_is_refused(quick_dataset, quick):
+    root, _ = quick_dataset
+    other = {**quick, "data": {**quick["data"], "duration_s": 7.0}}
+    with pytest.raises(ValueError, match="another config"):
+        generate_dataset(other, root, seed=0)
+    with pytest.raises(ValueError, match="another config"):
+        generate_dataset(quick, root, seed=5)
+
+
+def test_bad_config_is_a_clear_error(tmp_path):
+    with pytest.raises(ConfigError, match="unknown key"):
+        generate_dataset({"data": {"scenes": 3}}, tmp_path)
+    with pytest.raises(ValueError, match="layout"):
+        generate_dataset({"data": {"layouts": ["moon"], "layout_weights": [1.0]}}, tmp_path)
+
+
+def test_classes_present_across_the_test_split_in_sensible_proportions(tmp_path, quick):
+    config = {**quick, "data": {**quick["data"], "train_scenes": 0, "val_scenes": 0, "test_scenes": 4,
+                                "layouts": ["proc_junction", "proc_road", "intersection", "roundabout"],
+                                "layout_weights": [1.0, 1.0, 1.0, 1.0], "duration_s": 8.0},
+              "sensors": {**quick["sensors"], "lidar": False, "cameras": False}}
+    manifest = generate_dataset(config, tmp_path, seed=0)
+    counts = manifest["counts"]["test"]["elements"]
+    frames = manifest["counts"]["test"]["frames"]
+    assert frames > 0
+    per_frame = {label: counts.get(label, 0) / frames for label in ("ped_crossing", "divider", "boundary")}
+    assert 0.05 <= per_frame["ped_crossing"] <= 4, per_frame
+    assert 1.0 <= per_frame["divider"] <= 20, per_frame
+    assert 1.0 <= per_frame["boundary"] <= 10, per_frame
+
+
+def test_shards_are_written_deterministically(tmp_path):
+    arrays = {"b": np.arange(5), "a": np.ones((2, 2), np.float32)}
+    write_shard(tmp_path / "x.npz", arrays, compress=True)
+    first = (tmp_path / "x.npz").read_bytes()
+    write_shard(tmp_path / "x.npz", arrays, compress=True)
+    assert (tmp_path / "x.npz").read_bytes() == first
+    with np.load(tmp_path / "x.npz") as loaded:
+        np.testing.assert_array_equal(loaded["b"], arrays["b"])
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_scene_plan_is_contiguous_per_split():
+    plan = scene_plan(data_config({"data": {"train_scenes": 3, "val_scenes": 1, "test_scenes": 2}}))
+    assert [p[0] for p in plan] == ["train"] * 3 + ["val"] + ["test"] * 2
+    assert [p[1] for p in plan] == [f"scene-{i:04d}" for i in range(6)]

@@ -1,0 +1,109 @@
+import json
+
+import numpy as np
+import pytest
+
+from vmn.datasets import open_dataset
+from vmn.types import AgentTrack, Frame
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    from sim.dataset import generate_dataset, quick_config
+
+    root = tmp_path_factory.mktemp("tiny")
+    generate_dataset(quick_config(), root, seed=0)
+    return root
+
+
+def test_frames_follow_the_contract(tiny):
+    frames = open_dataset(tiny, "train")
+    assert len(frames) > 0
+    frame = frames[0]
+    assert isinstance(frame, Frame)
+    scene, index = frame.frame_id.split("/")
+    assert scene.startswith("scene-") and len(index) == 6
+    assert [c.name for c in frame.cameras] == ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK",
+                                              "CAM_BACK_LEFT", "CAM_BACK_RIGHT"]
+    for camera in frame.cameras:
+        assert camera.image.dtype == np.uint8 and camera.image.shape == (36, 64, 3)
+    assert frame.lidar.dtype == np.float32 and frame.lidar.shape[1] == 4 and len(frame.lidar) > 1000
+    assert frame.ego_pose.shape == (4, 4)
+    window = frame.gt_map.window
+    assert (window.xmin, window.xmax, window.ymin, window.ymax) == (-30, 30, -15, 15)
+    for element in frame.gt_map.elements:
+        assert window.contains(element.points).all()
+
+
+def test_agents_cover_the_forecasting_horizon_and_include_the_ego(tiny):
+    for frame in open_dataset(tiny, "test", sensors=False):
+        ego = [a for a in frame.agents if a.track_id == "ego"]
+        assert len(ego) == 1 and ego[0].agent_type == "ego"
+        track = ego[0]
+        assert isinstance(track, AgentTrack)
+        assert track.timestamps[0] <= frame.timestamp - 1.0 + 1e-9
+        assert track.timestamps[-1] >= frame.timestamp + 3.0 - 1e-9
+        np.testing.assert_allclose(np.diff(track.timestamps), 0.1, atol=1e-9)
+        now = int(np.argmin(np.abs(track.timestamps - frame.timestamp)))
+        assert track.valid[now]
+        # The ego track at the frame time is the ego pose.
+        np.testing.assert_allclose([track.x[now], track.y[now]], frame.ego_pose[:2, 3], atol=1e-9)
+        assert np.isclose(np.arctan2(frame.ego_pose[1, 0], frame.ego_pose[0, 0]), track.heading[now])
+        types = {a.agent_type for a in frame.agents}
+        assert types <= {"ego", "car", "van", "truck", "pedestrian"}
+        ids = [a.track_id for a in frame.agents]
+        assert len(ids) == len(set(ids))
+
+
+def test_sensors_false_skips_images_and_lidar(tiny):
+    fast = open_dataset(tiny, "train", sensors=False)
+    full = open_dataset(tiny, "train")
+    assert len(fast) == len(full)
+    a, b = fast[1], full[1]
+    assert a.cameras == [] and a.lidar.shape == (0, 4)
+    assert a.gt_map.to_dict() == b.gt_map.to_dict() and np.array_equal(a.ego_pose, b.ego_pose)
+    assert [t.track_id for t in a.agents] == [t.track_id for t in b.agents]
+
+
+def test_sequence_protocol_and_scene_tracks(tiny):
+    frames = open_dataset(tiny, "train", sensors=False)
+    assert [f.frame_id for f in frames[0:2]] == frames.frame_ids[0:2]
+    assert frames[-1].frame_id == frames.frame_ids[-1]
+    with pytest.raises(IndexError):
+        frames[len(frames)]
+    tracks = frames.scene_tracks(0)
+    assert tracks[0].track_id == "ego" and len(tracks[0].timestamps) > 50
+
+
+def test_track_ids_are_stable_across_frames(tiny):
+    frames = open_dataset(tiny, "train", sensors=False)
+    a, b = frames[0], frames[1]
+    shared = {t.track_id for t in a.agents} & {t.track_id for t in b.agents}
+    assert shared
+    for track_id in shared:
+        ta = next(t for t in a.agents if t.track_id == track_id)
+        tb = next(t for t in b.agents if t.track_id == track_id)
+        both = np.intersect1d(ta.timestamps, tb.timestamps)
+        ia, ib = np.searchsorted(ta.timestamps, both), np.searchsorted(tb.timestamps, both)
+        np.testing.assert_array_equal(ta.x[ia], tb.x[ib])
+        assert ta.length == tb.length and ta.agent_type == tb.agent_type
+
+
+def test_clear_errors(tiny, tmp_path):
+    # A synthetic dataset is neither an Argoverse 2 log nor a nuScenes root.
+    with pytest.raises(FileNotFoundError, match="no LiDAR sweeps"):
+        open_dataset(tiny, kind="av2")
+    with pytest.raises(FileNotFoundError, match="no v1.0-"):
+        open_dataset(tiny, kind="nuscenes")
+    with pytest.raises(ValueError, match="unknown dataset kind"):
+        open_dataset(tiny, kind="kitti")
+    with pytest.raises(ValueError, match="split"):
+        open_dataset(tiny, "training")
+    with pytest.raises(ValueError, match="manifest"):
+        open_dataset(tmp_path, "test")
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    manifest = json.loads((tiny / "manifest.json").read_text())
+    (broken / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="missing"):
+        open_dataset(broken, "train")[0]
