@@ -53,6 +53,9 @@ class ClosedLoopConfig:
     # The classes the map under test keeps: the mapper's, so that gt and pred maps compare like
     # for like (the planner derives lane centres when there are no centerline elements).
     map_classes: tuple[str, ...] = ("ped_crossing", "divider", "boundary")
+    # With map_source = "pred": run the map model every N steps; in between, the last
+    # predicted map is moved into the current ego frame (as a stack would do with odometry).
+    perception_every: int = 5
 
 
 class ConstantVelocity:
@@ -76,12 +79,18 @@ class ConstantVelocity:
 class MapClosedLoopEnv(gym.Env):
     metadata = {"render_modes": []}
 
-    def __init__(self, config: ClosedLoopConfig = ClosedLoopConfig(), forecaster=None):
+    def __init__(self, config: ClosedLoopConfig = ClosedLoopConfig(), forecaster=None, map_model=None,
+                 sensors=None):
+        """``map_model`` (a VectorMapNet) and ``sensors`` (a ``sim.config.SensorConfig``) are needed
+        for ``map_source = "pred"``: the model then maps the live sensor frames."""
         self.config = config
         self.fallback = ConstantVelocity()
         self.forecaster = forecaster or self.fallback
-        if config.map_source not in ("gt", "perturbed", "none"):
-            raise ValueError(f"map_source: expected gt, perturbed or none, got {config.map_source!r}")
+        if config.map_source not in ("gt", "perturbed", "none", "pred"):
+            raise ValueError(f"map_source: expected gt, perturbed, pred or none, got {config.map_source!r}")
+        if config.map_source == "pred" and (map_model is None or sensors is None):
+            raise ValueError("map_source 'pred' needs a map model and a sensor config")
+        self.map_model, self.sensors = map_model, sensors
         unknown = [s for s in config.scenarios if s not in SCENARIOS]
         if unknown:
             raise ValueError(f"scenarios: unknown {unknown[0]!r}; expected some of {', '.join(SCENARIOS)}")
@@ -102,6 +111,11 @@ class MapClosedLoopEnv(gym.Env):
         scene = RoadScene(self.scenario, env.road.network, SCENARIOS[self.scenario][1])
         self.static = build_static_map(scene, np.random.default_rng(seed), 0.0, 0.0, 0.0)
         self.extractor = MapExtractor(self.static, self.window, self.config.simplify_tolerance)
+        self.perception, self.last_prediction = None, None
+        if self.config.map_source == "pred":
+            from sim.closedloop.perception import LivePerception
+
+            self.perception = LivePerception(self.static, self.extractor, self.sensors, self.map_model, seed)
         self.drivable = self.static.drivable()
         self.route = _route(env)
         self.reference_progress = _idm_reference_progress(self.scenario, self.config, seed, self.route)
@@ -146,7 +160,14 @@ class MapClosedLoopEnv(gym.Env):
 
     def _observation(self) -> dict:
         pose = self.ego_pose()
-        vector_map = self._map_under_test(self.ground_truth_map())
+        if self.perception is not None:
+            if self.step_index % self.config.perception_every == 0 or self.last_prediction is None:
+                frame_id = f"{self.scenario}/{self.step_index:06d}"
+                self.last_prediction = (self.perception.perceive(pose, self._other_vehicles(), frame_id, self.time),
+                                        pose)
+            vector_map = _moved(*self.last_prediction, pose)
+        else:
+            vector_map = self._map_under_test(self.ground_truth_map())
         tracks = self._tracks(pose)
         forecasts = {}
         # A learned forecaster needs a full history; agents seen for less are extrapolated.
@@ -171,6 +192,13 @@ class MapClosedLoopEnv(gym.Env):
 
             return perturb(gt, self.config.perturbation, self.config.strength, self.sim_rng)
         return gt
+
+    def _other_vehicles(self) -> np.ndarray:
+        """[V, 5] world x, y, heading, length, width of the vehicles other than the ego."""
+        env = self.highway.unwrapped
+        rows = [(v.position[0], -v.position[1], -v.heading, v.LENGTH, v.WIDTH)
+                for v in env.road.vehicles if v is not env.vehicle]
+        return np.array(rows, dtype=np.float64).reshape(-1, 5)
 
     def _record(self) -> None:
         env = self.highway.unwrapped
@@ -301,6 +329,23 @@ def _idm_reference_progress(scenario: str, config: ClosedLoopConfig, seed: int, 
     end = line.project(shapely.Point(ego.position[0], -ego.position[1]))
     env.close()
     return max(end - start, 1.0)
+
+
+def _moved(vector_map: VectorMap, pose_then: np.ndarray, pose_now: np.ndarray) -> VectorMap:
+    """A map predicted at ``pose_then`` in the ego frame of ``pose_now``, clipped to its window."""
+    from vmn.geometry import clip_polyline
+    from vmn.types import MapElement
+
+    if np.array_equal(pose_then, pose_now):
+        return vector_map
+    now_from_then = np.linalg.inv(pose_now) @ pose_then
+    rotation, translation = now_from_then[:2, :2], now_from_then[:2, 3]
+    elements = []
+    for element in vector_map.elements:
+        moved = element.points @ rotation.T + translation
+        for piece in clip_polyline(moved, vector_map.window, closed_as_polygon=element.label == "ped_crossing"):
+            elements.append(MapElement(element.label, piece, element.score))
+    return VectorMap(vector_map.frame_id, elements, vector_map.window)
 
 
 def _pose(x: float, y: float, heading: float) -> np.ndarray:

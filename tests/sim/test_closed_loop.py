@@ -46,3 +46,27 @@ def test_registered_environment_and_bad_config():
     assert 0.0 <= info["metrics"]["score"] <= 1.0
     with pytest.raises(ValueError, match="map_source"):
         MapClosedLoopEnv(ClosedLoopConfig(map_source="pred-ish"))
+
+
+class OracleMapper:
+    """A stand-in map model that returns the frame's ground truth, checking the sensor plumbing."""
+
+    def __init__(self):
+        self.frames = []
+
+    def predict(self, frame):
+        self.frames.append(frame)
+        return frame.gt_map
+
+
+def test_pred_maps_come_from_live_sensor_frames():
+    from sim.config import SensorConfig
+
+    mapper = OracleMapper()
+    sensors = SensorConfig(image_width=32, image_height=18, lidar_azimuths=128)
+    config = ClosedLoopConfig(map_source="pred", perception_every=5, **{**SHORT, "duration_s": 2.0})
+    result = drive_episode(MapClosedLoopEnv(config, map_model=mapper, sensors=sensors), seed=3)
+    assert len(mapper.frames) == 5  # steps 0, 5, 10, 15 and 20 of the 2 s episode
+    frame = mapper.frames[0]
+    assert len(frame.cameras) == 6 and frame.cameras[0].image.shape == (18, 32, 3) and len(frame.lidar) > 100
+    assert result["used_map"] == 1.0 and result["drivable_area_compliance"] == 1.0
