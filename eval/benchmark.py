@@ -65,7 +65,7 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
 
     data_dir = _generate(config, bench, seed, stages)
     data_hash = file_hash(data_dir / "manifest.json")
-    pred_paths = _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, pred_maps, log)
+    pred_paths, map_pt = _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, pred_maps, log)
 
     from forecasting.frames_io import load_split
 
@@ -97,7 +97,7 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
     evaluate_seconds = time.perf_counter() - started
     if bench.closed_loop_episodes > 0:
         started = time.perf_counter()
-        metrics["closed_loop"] = _closed_loop(config, bench, out_dir, seed, stages, forecasters)
+        metrics["closed_loop"] = _closed_loop(config, bench, seed, forecasters, map_pt)
         stages.timings["closed-loop"] = time.perf_counter() - started
     stages.timings["evaluate"] = evaluate_seconds
     metrics["timings"] = {name: round(seconds, 1) for name, seconds in stages.timings.items()}
@@ -127,12 +127,13 @@ def _generate(config: dict, bench: BenchmarkConfig, seed: int, stages: Stages) -
 
 
 def _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, pred_maps, log) -> dict:
-    """Paths of predicted maps per split: a given file (all splits in one), or VectorMapNet's."""
+    """Paths of predicted maps per split (a given file holding all splits, or VectorMapNet's), and
+    the VectorMapNet checkpoint (None with ``--pred-maps``)."""
     if pred_maps is not None:
         path = Path(pred_maps)
         if not path.is_file():
             raise FileNotFoundError(f"--pred-maps {path}: no such file")
-        return {split: path for split in SPLITS}
+        return {split: path for split in SPLITS}, None
     from vmn.datasets import open_dataset
 
     map_pt = _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, log)
@@ -147,7 +148,7 @@ def _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, p
             write_maps(paths[split], predict_frames(model, open_dataset(data_dir, split), progress=True))
 
     stages.run("predict-map", {"checkpoint": file_hash(map_pt), "data": data_hash}, list(paths.values()), predict)
-    return paths
+    return paths, map_pt
 
 
 def _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, log) -> Path:
@@ -257,26 +258,37 @@ def _sensitivity(gt_model, test_frames, gt_test, bench, data_config, seed, metri
     return {"spearman_map_vs_minFDE": spearman(map_quality, downstream), "curves": curves}
 
 
-def _closed_loop(config, bench, out_dir, seed, stages, forecasters) -> dict:
+def _closed_loop(config, bench, seed, forecasters, map_pt) -> dict:
+    """gt, pred (VectorMapNet on live sensors), perturbed levels and none, on the same episodes."""
     from sim.closedloop.env import ClosedLoopConfig
     from sim.closedloop.planner import PlannerConfig
     from sim.closedloop.runner import run_closed_loop
+    from sim.config import sensor_config
 
     table = dict(config.get("closed_loop", {}))
     table.pop("episodes", None)
     base = from_dict(ClosedLoopConfig, table, "closed_loop")
     planner = from_dict(PlannerConfig, config.get("planner"), "planner")
     settings = {"gt": {"map_source": "gt"}, "none": {"map_source": "none"}}
+    if map_pt is not None:
+        settings["pred"] = {"map_source": "pred"}
     for strength in bench.closed_loop_strengths:
         settings[f"{bench.closed_loop_perturbation}@{strength:g}"] = {
             "map_source": "perturbed", "perturbation": bench.closed_loop_perturbation, "strength": strength}
     results = {}
     from dataclasses import replace
 
+    map_model = None
+    if map_pt is not None:
+        from vmn.model.checkpoint import load_model
+
+        map_model = load_model(map_pt)
     for name, overrides in settings.items():
         loop = replace(base, **overrides)
-        forecaster = forecasters["none"] if loop.map_source == "none" else forecasters["gt"]
-        results[name] = run_closed_loop(loop, bench.closed_loop_episodes, seed, forecaster, planner)["summary"]
+        forecaster = forecasters["none"] if loop.map_source == "none" else forecasters.get(loop.map_source,
+                                                                                          forecasters["gt"])
+        results[name] = run_closed_loop(loop, bench.closed_loop_episodes, seed, forecaster, planner,
+                                        map_model=map_model, sensors=sensor_config(config.get("sensors")))["summary"]
     return results
 
 

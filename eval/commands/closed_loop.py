@@ -11,11 +11,14 @@ from vmn.config import from_dict
 from vmn.io import atomic_output, write_json
 
 NAME = "closed-loop"
-HELP = "drive highway-env episodes on a map source (gt, perturbed, none) and score them like nuPlan"
+HELP = "drive highway-env episodes on a map source (gt, perturbed, pred, none) and score them like nuPlan"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--map-source", choices=("gt", "perturbed", "none"), help="overrides closed_loop.map_source")
+    parser.add_argument("--map-source", choices=("gt", "perturbed", "pred", "none"),
+                        help="overrides closed_loop.map_source")
+    parser.add_argument("--map-model", type=Path, default=None,
+                        help="VectorMapNet checkpoint (map.pt) for --map-source pred: it maps the live sensors")
     parser.add_argument("--episodes", type=int, default=None, help="number of episodes (default: closed_loop.episodes)")
     parser.add_argument("--forecaster", type=Path, default=None,
                         help="forecast checkpoint (forecast-*.pt); default: constant velocity")
@@ -43,7 +46,16 @@ def run(args: argparse.Namespace, config: dict) -> int:
         import forecasting
 
         forecaster = forecasting.load_model(args.forecaster)
-    env = MapClosedLoopEnv(loop_config, forecaster)
+    map_model = None
+    if loop_config.map_source == "pred":
+        if args.map_model is None:
+            raise ValueError("--map-source pred needs --map-model map.pt")
+        from vmn.model.checkpoint import load_model
+
+        map_model = load_model(args.map_model)
+    from sim.config import sensor_config
+
+    env = MapClosedLoopEnv(loop_config, forecaster, map_model, sensor_config(config.get("sensors")))
     write_run_info(args.out, config, args.seed, "closed-loop")
     (args.out / "figures").mkdir(parents=True, exist_ok=True)
     from tqdm import tqdm

@@ -1,8 +1,6 @@
 """The suite's driver for ``MapClosedLoopEnv``: the planner as one client of the environment."""
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 from tqdm import tqdm
 
@@ -66,9 +64,10 @@ def drive_episode(env: MapClosedLoopEnv, seed: int, planner: PlannerConfig = Pla
 
 
 def run_closed_loop(config: ClosedLoopConfig, episodes: int, seed: int = 0, forecaster=None,
-                    planner: PlannerConfig = PlannerConfig(), progress: bool = True) -> dict:
+                    planner: PlannerConfig = PlannerConfig(), progress: bool = True, map_model=None,
+                    sensors=None) -> dict:
     """Episodes ``seed .. seed + episodes - 1``; returns per-episode metrics and their means."""
-    env = MapClosedLoopEnv(config, forecaster)
+    env = MapClosedLoopEnv(config, forecaster, map_model, sensors)
     results = [drive_episode(env, seed + k, planner)
                for k in tqdm(range(episodes), desc=f"closed loop ({config.map_source})", disable=not progress)]
     env.close()
@@ -85,10 +84,3 @@ def summarize(results: list[dict], seed: int = 0) -> dict:
     summary["ci95"] = {key: [float(v) for v in np.percentile(np.array([r[key] for r in results])[picks].mean(axis=1),
                                                             [2.5, 97.5])] for key in ("score", "progress")}
     return summary
-
-
-def sweep_map_sources(config: ClosedLoopConfig, settings: dict[str, dict], episodes: int, seed: int = 0,
-                      forecaster=None, progress: bool = True) -> dict:
-    """``run_closed_loop`` for each named setting (overrides of ``config``) on the same episodes."""
-    return {name: run_closed_loop(replace(config, **overrides), episodes, seed, forecaster, progress=progress)
-            for name, overrides in settings.items()}
