@@ -17,6 +17,7 @@ progress of an IDM driver in the same scenario as the reference.
 """
 from __future__ import annotations
 
+import time
 import warnings
 from dataclasses import dataclass
 
@@ -32,6 +33,8 @@ from vmn.types import AgentTrack, Forecast, VectorMap, Window
 #: highway-env scenarios the loop drives in, with their speed limits (m/s).
 SCENARIOS = {"highway": ("highway-v0", 30.0), "merge": ("merge-v0", 30.0), "racetrack": ("racetrack-v0", 10.0)}
 HISTORY_STEPS = 11
+#: Stages whose seconds an episode accumulates in ``env.timings`` (the planner is the client's).
+TIMED_STAGES = ("simulation", "map", "sensors", "map_model", "forecast")
 ROUTE_LENGTH = 1500.0        # m of the ego's lane chain kept as its route
 
 
@@ -104,7 +107,8 @@ class MapClosedLoopEnv(gym.Env):
         seed = int(self.np_random.integers(0, 2**31 - 1)) if seed is None else seed
         self.scenario = self.config.scenarios[seed % len(self.config.scenarios)]
         self.highway = _make_highway(self.scenario, self.config, seed)
-        self.sim_rng = np.random.default_rng(seed)
+        self.episode_seed = seed
+        self.timings = dict.fromkeys(TIMED_STAGES, 0.0)
         env = self.highway.unwrapped
         if options and options.get("stopped_car_ahead"):
             _place_stopped_car(env, float(options["stopped_car_ahead"]))
@@ -115,7 +119,7 @@ class MapClosedLoopEnv(gym.Env):
         if self.config.map_source == "pred":
             from sim.closedloop.perception import LivePerception
 
-            self.perception = LivePerception(self.static, self.extractor, self.sensors, self.map_model, seed)
+            self.perception = LivePerception(self.static, self.extractor, self.sensors, seed)
         self.drivable = self.static.drivable()
         self.route = _route(env)
         self.reference_progress = _idm_reference_progress(self.scenario, self.config, seed, self.route)
@@ -129,6 +133,7 @@ class MapClosedLoopEnv(gym.Env):
                                          self.action_space.high)
         normalized = np.array([acceleration / 5.0, -steering / (np.pi / 4)])  # highway-env: y down
         env = self.highway.unwrapped
+        clock = time.perf_counter()
         # Stepping the road directly, as highway-env's own step does, without its task rewards
         # (some of which assume discrete actions).
         env.action_type.act(normalized)
@@ -137,6 +142,7 @@ class MapClosedLoopEnv(gym.Env):
             env.road.act()
             env.road.step(1.0 / self.config.hz)
         crashed = env.vehicle.crashed
+        self._lap("simulation", clock)
         self.step_index += 1
         self.time = self.step_index / self.config.hz
         self._record()
@@ -159,15 +165,19 @@ class MapClosedLoopEnv(gym.Env):
         return self.extractor.extract(self.ego_pose(), f"{self.scenario}/{self.step_index:06d}")
 
     def _observation(self) -> dict:
+        clock = time.perf_counter()
         pose = self.ego_pose()
         if self.perception is not None:
             if self.step_index % self.config.perception_every == 0 or self.last_prediction is None:
                 frame_id = f"{self.scenario}/{self.step_index:06d}"
-                self.last_prediction = (self.perception.perceive(pose, self._other_vehicles(), frame_id, self.time),
-                                        pose)
+                frame = self.perception.frame(pose, self._other_vehicles(), frame_id, self.time)
+                clock = self._lap("sensors", clock)
+                self.last_prediction = (self.map_model.predict(frame), pose)
+                clock = self._lap("map_model", clock)
             vector_map = _moved(*self.last_prediction, pose)
         else:
             vector_map = self._map_under_test(self.ground_truth_map())
+        clock = self._lap("map", clock)
         tracks = self._tracks(pose)
         forecasts = {}
         # A learned forecaster needs a full history; agents seen for less are extrapolated.
@@ -178,6 +188,7 @@ class MapClosedLoopEnv(gym.Env):
             if group:
                 for track, forecast in zip(group, forecaster.predict(group, usable, pose)):
                     forecasts[track.track_id] = forecast
+        self._lap("forecast", clock)
         vehicle = self.highway.unwrapped.vehicle
         yaw_rate = self._yaw_rate()
         ego = np.array([vehicle.speed, yaw_rate, pose[0, 3], pose[1, 3], np.arctan2(pose[1, 0], pose[0, 0])])
@@ -190,8 +201,16 @@ class MapClosedLoopEnv(gym.Env):
         if self.config.map_source == "perturbed":
             from forecasting.perturb import perturb
 
-            return perturb(gt, self.config.perturbation, self.config.strength, self.sim_rng)
+            # The same draws every step: a perturbation is a systematic error of the episode's map
+            # (one shift, one set of dropped elements), not noise that flips sign at 10 Hz.
+            return perturb(gt, self.config.perturbation, self.config.strength,
+                           np.random.default_rng(self.episode_seed))
         return gt
+
+    def _lap(self, stage: str, since: float) -> float:
+        now = time.perf_counter()
+        self.timings[stage] += now - since
+        return now
 
     def _other_vehicles(self) -> np.ndarray:
         """[V, 5] world x, y, heading, length, width of the vehicles other than the ego."""

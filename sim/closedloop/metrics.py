@@ -174,7 +174,7 @@ def comfort_terms(ego: Trace, window_s: float = 1.5) -> dict[str, np.ndarray]:
         lon_jerk, yaw_accel = np.gradient(lon_accel, t), np.gradient(yaw_rate, t)
     else:
         def derivative(values, order):
-            return savgol_filter(values, window, 2, deriv=order, delta=dt, mode="interp")
+            return savgol_filter(values, window, 2, deriv=order, delta=dt, mode="mirror")
         lon_accel, lon_jerk = derivative(ego.speed, 1), derivative(ego.speed, 2)
         yaw_rate, yaw_accel = derivative(heading, 1), derivative(heading, 2)
     return {"lon_accel": lon_accel, "lat_accel": ego.speed * yaw_rate, "lon_jerk": lon_jerk,

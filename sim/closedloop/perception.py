@@ -1,8 +1,8 @@
-"""Live perception for the closed loop: the synthetic sensors around the ego, then a map model.
+"""Live sensors for the closed loop: the synthetic sensors rendered around the ego.
 
 The same sensor models as ``vmnbench generate`` (``sim/lidar.py``, ``sim/camera.py``)
-render the scene at the ego's pose; the map model (a trained VectorMapNet) turns
-the frame into the predicted map the planner then drives on.
+render the scene at the ego's pose; the environment's map model (a trained
+VectorMapNet) turns the frame into the predicted map the planner drives on.
 """
 from __future__ import annotations
 
@@ -15,16 +15,16 @@ from sim.gt_map import MapExtractor
 from sim.lidar import BOX_INTENSITY, scan
 from sim.raster import GroundRaster, SceneGeometry, to_local_boxes
 from sim.static_map import StaticMap
-from vmn.types import Camera, Frame, VectorMap
+from vmn.types import Camera, Frame
 
 VEHICLE_HEIGHT = 1.6  # m: highway-env vehicles have no height
 
 
 class LivePerception:
-    """``perceive(pose, vehicles, frame_id) -> VectorMap`` from rendered sensors and a map model."""
+    """``frame(pose, vehicles, frame_id, timestamp) -> Frame``: the sensors rendered at the ego."""
 
-    def __init__(self, static: StaticMap, extractor: MapExtractor, sensors: SensorConfig, map_model, seed: int):
-        self.static, self.extractor, self.sensors, self.model = static, extractor, sensors, map_model
+    def __init__(self, static: StaticMap, extractor: MapExtractor, sensors: SensorConfig, seed: int):
+        self.static, self.extractor, self.sensors = static, extractor, sensors
         self.geometry = SceneGeometry(static)
         self.cameras = rig(sensors)
         self.views = [CameraView(k, e, sensors, sensors.raster_extent) for _, k, e in self.cameras] \
@@ -54,6 +54,3 @@ class LivePerception:
                    for (name, k, e), view in zip(self.cameras, self.views)]
         gt = self.extractor.extract(pose, frame_id)
         return Frame(frame_id, timestamp, cameras, lidar, pose, gt, [])
-
-    def perceive(self, pose: np.ndarray, vehicles: np.ndarray, frame_id: str, timestamp: float) -> VectorMap:
-        return self.model.predict(self.frame(pose, vehicles, frame_id, timestamp))

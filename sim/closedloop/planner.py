@@ -189,11 +189,12 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
             s, v, accel = _idm_rollout(shifted, agents, speed, target, times, cfg)
             xy, heading = _along(shifted, s)
             ego = Trace(times, xy[:, 0], xy[:, 1], heading, v, cfg.ego_length, cfg.ego_width)
-            collided = bool(at_fault_collisions(ego, agent_traces, score_cfg))
+            near = _near(ego, agent_traces, score_cfg)
+            collided = bool(at_fault_collisions(ego, near, score_cfg))
             outside = 0.0 if drivable is None else float(np.max(shapely.distance(
                 shapely.points(ego.corners().reshape(-1, 2)), drivable)))
             multiplier = float(not collided) * float(outside <= score_cfg.drivable_tolerance)
-            ttc_ok = float(min_time_to_collision(ego, agent_traces, score_cfg).min() >= score_cfg.ttc_threshold)
+            ttc_ok = float(min_time_to_collision(ego, near, score_cfg).min() >= score_cfg.ttc_threshold)
             # Progress along the unshifted path: an offset to the outside of a curve is longer,
             # not further.
             progress = reference.project(shapely.Point(xy[-1])) / max(speed_limit * cfg.horizon, 1e-6)
@@ -204,6 +205,18 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
                 best = (score, offset, target, xy, v, accel[0])
     score, offset, target, xy, v, acceleration = best
     return Plan(xy, v, float(acceleration), _pure_pursuit(xy, speed, cfg), float(score), offset, target, from_map)
+
+
+def _near(ego: Trace, agents: list[Trace], score_cfg: ScoreConfig) -> list[Trace]:
+    """The agents that come close enough to the proposal, at the same time, to touch it or to
+    matter for time to collision; the shapely checks are spent on these alone."""
+    out = []
+    for agent in agents:
+        gap = np.hypot(agent.x - ego.x, agent.y - ego.y)
+        reach = (ego.length + agent.length) / 2 + (ego.speed + agent.speed) * score_cfg.ttc_horizon + 1.0
+        if np.any(gap < reach):
+            out.append(agent)
+    return out
 
 
 def _follow_leader(agents: list[AgentForecast], cfg: PlannerConfig) -> np.ndarray | None:

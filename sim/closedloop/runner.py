@@ -1,6 +1,8 @@
 """The suite's driver for ``MapClosedLoopEnv``: the planner as one client of the environment."""
 from __future__ import annotations
 
+import time
+
 import numpy as np
 from tqdm import tqdm
 
@@ -42,15 +44,17 @@ def drive_episode(env: MapClosedLoopEnv, seed: int, planner: PlannerConfig = Pla
     saw (world frame, every ``TRACE_MAP_EVERY`` steps) and the scene's true static map.
     """
     observation, info = env.reset(seed=seed, options=options)
-    used_map = []
+    used_map, planning = [], 0.0
     if trace is not None:
         trace.update(ego=[], seen=[], static=env.static, scenario=info["scenario"], seed=seed)
     step = 1.0 / env.config.hz
     speed_limit = SCENARIOS[info["scenario"]][1]
     while True:
         speed, yaw_rate = observation["ego"][0], observation["ego"][1]
+        started = time.perf_counter()
         chosen = plan(observation["map"], agents_in_ego_frame(observation, step), speed, speed_limit, yaw_rate,
                       planner)
+        planning += time.perf_counter() - started
         used_map.append(chosen.used_map)
         if trace is not None:
             trace["ego"].append(observation["ego_pose"][:2, 3].copy())
@@ -59,8 +63,10 @@ def drive_episode(env: MapClosedLoopEnv, seed: int, planner: PlannerConfig = Pla
                 trace["seen"] += [(e.label, e.points @ pose[:2, :2].T + pose[:2, 3]) for e in observation["map"].elements]
         observation, _, crashed, finished, info = env.step([chosen.acceleration, chosen.steering])
         if crashed or finished:
+            seconds = {**env.timings, "planner": planning}
             return {"scenario": info["scenario"], "seed": seed, **info["metrics"],
-                    "used_map": float(np.mean(used_map)), "final_speed": float(observation["ego"][0])}
+                    "used_map": float(np.mean(used_map)), "final_speed": float(observation["ego"][0]),
+                    "steps": len(used_map), "seconds": seconds}
 
 
 def run_closed_loop(config: ClosedLoopConfig, episodes: int, seed: int = 0, forecaster=None,

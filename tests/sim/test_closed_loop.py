@@ -31,6 +31,7 @@ def test_episodes_are_deterministic_under_a_seed():
     config = ClosedLoopConfig(map_source="gt", **{**SHORT, "duration_s": 3.0})
     first = drive_episode(MapClosedLoopEnv(config), seed=5)
     second = drive_episode(MapClosedLoopEnv(config), seed=5)
+    assert first.pop("seconds").keys() == second.pop("seconds").keys()  # timings differ run to run
     assert first == second
 
 
