@@ -1,0 +1,38 @@
+"""``vmnbench predict-map``: run a trained VectorMapNet over a split and write JSON Lines maps."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+NAME = "predict-map"
+HELP = "predict vectorized maps with a VectorMapNet checkpoint; writes JSON Lines for `vmnbench evaluate`"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, type=Path, help="map.pt from `vmnbench train-map`")
+    parser.add_argument("--data", required=True, type=Path, help="dataset root")
+    parser.add_argument("--split", default="test", help="split to predict (default: test)")
+    parser.add_argument("--out", required=True, type=Path, help="output maps, JSON Lines")
+    parser.add_argument("--kind", default="synthetic", help="dataset kind (default: synthetic)")
+    parser.add_argument("--batch-size", type=int, default=4)
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+
+
+def run(args: argparse.Namespace, config: dict) -> int:
+    from vmn.datasets import open_dataset
+    from vmn.io import write_maps
+    from vmn.model import load_model, predict_frames
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)   # only top-p decoding draws random numbers; greedy is deterministic
+    model = load_model(args.checkpoint)
+    frames = open_dataset(args.data, split=args.split, kind=args.kind)
+    if len(frames) == 0:
+        raise ValueError(f"{args.data}: the {args.split} split has no frames")
+    maps = predict_frames(model, frames, args.batch_size, progress=True)
+    write_maps(args.out, maps)
+    print(f"wrote {args.out} ({len(maps)} frames, {sum(len(m.elements) for m in maps)} elements)")
+    return 0

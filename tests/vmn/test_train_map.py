@@ -1,0 +1,205 @@
+"""VectorMapNet training: overfitting, determinism, resume, two stages, checkpoints, CLI, DDP."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_model_helpers import tiny_model_config, tiny_train_config  # noqa: E402
+from vmn.model.checkpoint import CheckpointError, load_checkpoint, load_model, save_checkpoint  # noqa: E402
+from vmn.model.predict import predict_frames  # noqa: E402
+from vmn.model.synthetic import toy_frames  # noqa: E402
+from vmn.model.train import epoch_batches, learning_rate, train  # noqa: E402
+
+torch.set_num_threads(1)
+QUIET = dict(progress=False, log=lambda line: None)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return toy_frames(2, seed=0, n_ground=3000)
+
+
+@pytest.fixture(scope="module")
+def overfit_run(frames, tmp_path_factory):
+    """A tiny LiDAR model trained on 2 frames for 100 epochs (~15 s)."""
+    out = tmp_path_factory.mktemp("overfit")
+    summary = train(tiny_model_config("lidar"), tiny_train_config(100), frames, [], out, seed=0, **QUIET)
+    return out, summary
+
+
+def _state(path):
+    return torch.load(path, weights_only=True)["model"]
+
+
+def test_tiny_model_overfits_two_frames(frames, overfit_run):
+    out, summary = overfit_run
+    first, last = summary["history"][0]["train"], summary["history"][-1]["train"]
+    assert last["loss"] < first["loss"] / 20
+    assert last["gen"] < 0.5 and last["cls"] < 0.05
+    model = load_model(out / "map.pt")
+    predictions = predict_frames(model, frames)
+    matched = total = 0
+    for frame, prediction in zip(frames, predictions):
+        for gt in frame.gt_map.elements:
+            target = model.encoder.vertices(gt.points)
+            errors = [np.abs(p.points - target).max() for p in prediction.elements
+                      if p.label == gt.label and p.points.shape == target.shape]
+            total += 1
+            matched += bool(errors) and min(errors) <= 0.6     # within two 0.3 m cells
+    assert matched >= total - 1, f"only {matched} of {total} GT polylines reproduced"
+    from vmn.metrics import map_ap
+    assert map_ap(predictions, [f.gt_map for f in frames], metric="chamfer")["mAP"] > 0.9
+
+
+def test_same_seed_same_weights_other_seed_different(frames, tmp_path):
+    runs = {}
+    for name, seed in (("a", 1), ("b", 1), ("c", 2)):
+        train(tiny_model_config("fusion"), tiny_train_config(2), frames, [], tmp_path / name, seed=seed, **QUIET)
+        runs[name] = _state(tmp_path / name / "map.pt")
+    assert all(torch.equal(runs["a"][k], runs["b"][k]) for k in runs["a"])
+    assert not all(torch.equal(runs["a"][k], runs["c"][k]) for k in runs["a"])
+
+
+def test_resume_continues_exactly(frames, tmp_path):
+    config, train_config = tiny_model_config("lidar"), tiny_train_config(4, finetune_epochs=1)
+    train(config, train_config, frames, frames, tmp_path / "straight", seed=3, **QUIET)
+    interrupted = train(config, train_config, frames, frames, tmp_path / "resumed", seed=3,
+                        stop_after_epochs=2, **QUIET)
+    assert len(interrupted["history"]) == 2
+    assert load_checkpoint(tmp_path / "resumed" / "last.pt")["epoch"] == 2
+    resumed = train(config, train_config, frames, frames, tmp_path / "resumed", seed=3, resume=True, **QUIET)
+    assert [r["epoch"] for r in resumed["history"]] == [1, 2, 3, 4, 5]
+    a, b = _state(tmp_path / "straight" / "map.pt"), _state(tmp_path / "resumed" / "map.pt")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_resume_with_another_config_is_refused(frames, tmp_path):
+    train(tiny_model_config("lidar"), tiny_train_config(1), frames, [], tmp_path, **QUIET)
+    with pytest.raises(ValueError, match="different config"):
+        train(tiny_model_config("lidar"), tiny_train_config(1, lr=1e-4), frames, [], tmp_path, resume=True, **QUIET)
+
+
+def test_second_stage_trains_only_the_generator(frames, tmp_path):
+    train(tiny_model_config("lidar"), tiny_train_config(1), frames, [], tmp_path / "one", seed=0, **QUIET)
+    summary = train(tiny_model_config("lidar"), tiny_train_config(1, finetune_epochs=2), frames, [],
+                    tmp_path / "two", seed=0, **QUIET)
+    assert [r["stage"] for r in summary["history"]] == [1, 2, 2]
+    a, b = _state(tmp_path / "one" / "map.pt"), _state(tmp_path / "two" / "map.pt")
+    frozen = [k for k in a if not k.startswith("generator.")]
+    assert all(torch.equal(a[k], b[k]) for k in frozen)         # weights and BatchNorm statistics
+    assert not all(torch.equal(a[k], b[k]) for k in a if k.startswith("generator."))
+
+
+def test_validation_reports_loss_and_map_ap(frames, tmp_path):
+    summary = train(tiny_model_config("lidar"), tiny_train_config(1, val_every=1), frames, frames[:1], tmp_path,
+                    **QUIET)
+    val = summary["history"][-1]["val"]
+    assert {"loss", "gen", "chamfer_mAP", "frechet_mAP"} <= set(val)
+    assert 0.0 <= val["chamfer_mAP"] <= 1.0
+
+
+def test_learning_rate_schedule():
+    config = tiny_train_config(10, lr=1.0, warmup_steps=4, decay_epochs=(5, 8), decay_factor=0.1)
+    assert learning_rate(config, 0, 10) == pytest.approx(0.25)
+    assert learning_rate(config, 3, 10) == pytest.approx(1.0)
+    assert learning_rate(config, 49, 10) == pytest.approx(1.0)
+    assert learning_rate(config, 50, 10) == pytest.approx(0.1)
+    assert learning_rate(config, 80, 10) == pytest.approx(0.01)
+
+
+def test_ranks_get_disjoint_equal_shards():
+    config = tiny_train_config(1, batch_size=2)
+    shards = [epoch_batches(11, config, 0, 0, rank, 2) for rank in range(2)]   # 6 batches, 3 a rank
+    assert len(shards[0]) == len(shards[1]) == 3
+    seen = [i for shard in shards for batch in shard for i in batch]
+    assert sorted(seen) == list(range(11))
+    odd = [epoch_batches(9, config, 0, 0, rank, 2) for rank in range(2)]       # 5 batches: one is dropped
+    assert len(odd[0]) == len(odd[1]) == 2
+
+
+def test_corrupt_missing_and_mismatched_checkpoints_fail_clearly(overfit_run, tmp_path):
+    out, _ = overfit_run
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        load_model(tmp_path / "absent.pt")
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes((out / "map.pt").read_bytes()[:5000])
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_model(truncated)
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_model(garbage)
+    state = load_checkpoint(out / "map.pt")
+    state["config"]["map_model"]["d_model"] = 64
+    mismatched = tmp_path / "mismatched.pt"
+    save_checkpoint(mismatched, {k: v for k, v in state.items() if k not in ("format", "version")})
+    with pytest.raises(CheckpointError, match="do not match the model config"):
+        load_model(mismatched)
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(2)}, other)
+    with pytest.raises(CheckpointError, match="not a VectorMapNet checkpoint"):
+        load_model(other)
+
+
+def test_saved_and_loaded_models_predict_identically(frames, overfit_run):
+    out, _ = overfit_run
+    a, b = load_model(out / "map.pt"), load_model(out / "map.pt")
+    pa, pb = a.predict(frames[0]), b.predict(frames[0])
+    assert pa.elements and pa.elements == pb.elements
+    assert (out / "map.json").is_file() and (out / "last.json").is_file()
+
+
+def test_cli_train_and_predict(frames, tmp_path, monkeypatch):
+    import vmn.io
+    from eval import cli
+
+    def fake_open_dataset(root, split="test", kind="synthetic"):
+        assert Path(root) == tmp_path / "data"
+        return {"train": frames, "val": frames[:1], "test": frames}[split]
+
+    monkeypatch.setattr("vmn.datasets.open_dataset", fake_open_dataset, raising=False)
+    run = tmp_path / "run"
+    common = ["--config", str(Path(__file__).resolve().parents[2] / "configs" / "quick.toml")]
+    assert cli.main(["train-map", *common, "--data", str(tmp_path / "data"), "--out", str(run),
+                     "--set", "map_model.modality=\"lidar\"", "--set", "map_train.epochs=1", "--no-progress"]) == 0
+    assert (run / "map.pt").is_file() and (run / "run.json").is_file()
+    maps_path = tmp_path / "maps.jsonl"
+    assert cli.main(["predict-map", "--checkpoint", str(run / "map.pt"), "--data", str(tmp_path / "data"),
+                     "--split", "test", "--out", str(maps_path)]) == 0
+    maps = vmn.io.read_maps(maps_path)
+    assert [m.frame_id for m in maps] == [f.frame_id for f in frames]
+    assert cli.main(["predict-map", "--checkpoint", str(tmp_path / "nope.pt"), "--data", str(tmp_path / "data"),
+                     "--out", str(maps_path)]) == 2
+
+
+DDP_SCRIPT = """
+import os, sys, torch
+torch.set_num_threads(1)
+sys.path.insert(0, {helpers!r})
+from test_model_helpers import tiny_model_config, tiny_train_config
+from vmn.model.synthetic import toy_frames
+from vmn.model.train import train
+summary = train(tiny_model_config("lidar"), tiny_train_config(2, batch_size=1), toy_frames(4, n_ground=2000), [],
+                {out!r}, seed=0, progress=False)
+with open(os.path.join({out!r}, "rank" + os.environ["RANK"] + ".txt"), "w") as handle:
+    handle.write(f"steps {{summary['history'][-1]['step']}} world {{summary['world_size']}}")
+"""
+
+
+def test_ddp_with_two_gloo_processes(tmp_path):
+    script = tmp_path / "ddp_train.py"
+    script.write_text(DDP_SCRIPT.format(helpers=str(Path(__file__).parent), out=str(tmp_path / "run")))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                             str(script)], capture_output=True, text=True, env=env,
+                            timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    # 4 frames, batch 1, 2 ranks: 2 steps an epoch on each rank, 2 epochs.
+    for rank in (0, 1):
+        assert (tmp_path / "run" / f"rank{rank}.txt").read_text() == "steps 4 world 2"
+    assert load_checkpoint(tmp_path / "run" / "map.pt")["model"]

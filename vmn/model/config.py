@@ -1,0 +1,135 @@
+"""Hyperparameters of VectorMapNet (``[map_model]``) and of its training (``[map_train]``).
+
+The defaults are the CPU preset of ``configs/default.toml``; ``configs/paper.toml``
+holds the paper's sizes (ResNet-50, d = 256, 6 + 6 decoder layers, 100 queries,
+BEV at full 200 x 100 resolution). Every module reads its numbers from here, so
+nothing is hard-coded in an ``__init__``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from vmn.config import ConfigError, from_dict, to_dict
+
+MODALITIES = ("camera", "lidar", "fusion")
+
+
+@dataclass
+class CameraConfig:
+    """ResNet backbone + FPN-style neck + IPM onto ground planes."""
+
+    image_size: tuple[int, int] = (96, 160)            # (H, W) every image is resized to
+    block: str = "basic"                               # "basic" (ResNet-18/34) or "bottleneck" (ResNet-50)
+    layers: tuple[int, ...] = (1, 1, 1, 1)             # residual blocks per stage
+    widths: tuple[int, ...] = (16, 32, 64, 128)        # channels per stage (x4 for bottleneck)
+    neck_channels: int = 64                            # FPN output channels
+    neck_stride: int = 8                               # the single neck output level, stride vs the image
+    plane_heights: tuple[float, ...] = (-1.1, 0.0, 0.5, 1.1)  # official IPM planes, metres (z up)
+    out_channels: int = 64                             # C1 of the paper
+
+
+@dataclass
+class LidarConfig:
+    """PointPillars with dynamic voxelization on the BEV grid, then a small BEV CNN."""
+
+    z_range: tuple[float, float] = (-3.0, 3.0)         # points outside are dropped
+    pointnet_channels: int = 64                        # the paper's single-layer PointNet width
+    max_points: int = 40000                            # a frame with more is subsampled (deterministically)
+    cnn_channels: int = 64
+    out_channels: int = 64                             # C2 of the paper
+
+
+@dataclass
+class DetectorConfig:
+    num_queries: int = 60                              # N_max (paper 100)
+    keypoint: str = "bbox"                             # bbox (k=2) | sme (k=3) | extreme (k=4)
+    layers: int = 3
+    heads: int = 4
+    ffn_dim: int = 256
+    deform_points: int = 4                             # sampling points per head and level
+    dropout: float = 0.1
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    cls_weight: float = 2.0                            # the paper's loss / matching-cost weights
+    reg_weight: float = 0.1
+    iou_weight: float = 1.0
+    score_threshold: float = 0.3                       # inference: keep detections above this score
+    max_elements: int = 35                             # inference: at most this many per frame
+
+
+@dataclass
+class GeneratorConfig:
+    layers: int = 3
+    heads: int = 4
+    ffn_dim: int = 256
+    dropout: float = 0.1
+    max_vertices: int = 40                             # longer GT polylines are subsampled to this
+    memory: str = "box"                                # "box": BEV sampled in the keypoint box; "full": whole BEV
+    box_samples: int = 8                               # box memory is box_samples x box_samples tokens
+    box_margin: float = 2.0                            # metres added around the keypoint box
+    noise_prob: float = 0.3                            # vertex-noise augmentation (paper: p = 0.3)
+    noise_std: float = 1.0                             # in grid cells
+    sampling: str = "curvature"                        # GT vertex sampling: curvature | fixed | none
+    decoding: str = "greedy"                           # greedy | top_p
+    top_p: float = 0.9
+
+
+@dataclass
+class MapModelConfig:
+    modality: str = "fusion"                           # camera | lidar | fusion
+    classes: tuple[str, ...] = ("ped_crossing", "divider", "boundary")
+    window: tuple[float, float, float, float] = (-30.0, 30.0, -15.0, 15.0)  # xmin, xmax, ymin, ymax
+    grid: tuple[int, int] = (200, 100)                 # (nx, ny) token grid, 0.3 m cells
+    d_model: int = 128
+    bev_downsample: int = 4                            # BEV features at grid / this (paper: 1)
+    bev_levels: int = 2                                # scales the deformable attention reads
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+    generator: GeneratorConfig = field(default_factory=GeneratorConfig)
+
+    def __post_init__(self):
+        if self.modality not in MODALITIES:
+            raise ConfigError(f"[map_model] modality: expected one of {', '.join(MODALITIES)}, got {self.modality!r}")
+        if self.detector.keypoint not in ("bbox", "sme", "extreme"):
+            raise ConfigError(f"[map_model.detector] keypoint: expected bbox, sme or extreme, "
+                              f"got {self.detector.keypoint!r}")
+        if self.generator.memory not in ("box", "full"):
+            raise ConfigError(f"[map_model.generator] memory: expected box or full, got {self.generator.memory!r}")
+        if self.generator.sampling not in ("curvature", "fixed", "none"):
+            raise ConfigError(f"[map_model.generator] sampling: expected curvature, fixed or none, "
+                              f"got {self.generator.sampling!r}")
+        if self.generator.decoding not in ("greedy", "top_p"):
+            raise ConfigError(f"[map_model.generator] decoding: expected greedy or top_p, "
+                              f"got {self.generator.decoding!r}")
+        nx, ny = self.grid
+        if nx % self.bev_downsample or ny % self.bev_downsample:
+            raise ConfigError(f"[map_model] bev_downsample {self.bev_downsample} must divide the grid {self.grid}")
+
+
+@dataclass
+class MapTrainConfig:
+    epochs: int = 60                                   # stage 1: teacher forcing on GT keypoints
+    finetune_epochs: int = 0                           # stage 2: generator on predicted keypoints
+    batch_size: int = 4
+    lr: float = 5e-4
+    weight_decay: float = 1e-2
+    warmup_steps: int = 200
+    decay_epochs: tuple[int, ...] = (50,)              # lr x decay_factor at each of these epochs
+    decay_factor: float = 0.1
+    grad_clip: float = 5.0
+    val_every: int = 5                                 # epochs between validations (0: never)
+    checkpoint_every: int = 1                          # epochs between checkpoints
+    num_workers: int = 0
+
+
+def model_config(data: dict | None) -> MapModelConfig:
+    return from_dict(MapModelConfig, data, "map_model")
+
+
+def train_config(data: dict | None) -> MapTrainConfig:
+    return from_dict(MapTrainConfig, data, "map_train")
+
+
+__all__ = ["CameraConfig", "DetectorConfig", "GeneratorConfig", "LidarConfig", "MapModelConfig",
+           "MapTrainConfig", "MODALITIES", "model_config", "to_dict", "train_config"]

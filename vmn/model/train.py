@@ -1,0 +1,157 @@
+"""The training loop: AdamW, linear warm-up, step decay, gradient clipping, periodic
+validation, atomic checkpoints, ``resume``, the two-stage schedule and DDP.
+
+Stage 1 (``epochs``) trains everything with teacher forcing on ground-truth
+keypoints; stage 2 (``finetune_epochs``) fine-tunes the generator alone on the
+detector's matched predicted keypoints. Under ``torchrun`` (WORLD_SIZE > 1) each
+process trains on its shard of every epoch's batches with DistributedDataParallel
+(gloo on CPU); rank 0 writes the checkpoints.
+"""
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Callable, Sequence
+
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from vmn.model.checkpoint import load_checkpoint, model_from_state, save_checkpoint
+from vmn.model.config import MapModelConfig, MapTrainConfig, to_dict
+from vmn.model.predict import evaluate_model
+from vmn.model.vectormapnet import VectorMapNet
+from vmn.types import Frame
+
+
+def learning_rate(config: MapTrainConfig, step: int, steps_per_epoch: int) -> float:
+    """Linear warm-up over ``warmup_steps``, then x ``decay_factor`` at each decay epoch."""
+    warm = min(1.0, (step + 1) / max(config.warmup_steps, 1))
+    decays = sum(step >= epoch * steps_per_epoch for epoch in config.decay_epochs)
+    return config.lr * warm * config.decay_factor ** decays
+
+
+def epoch_batches(n: int, config: MapTrainConfig, seed: int, epoch: int, rank: int, world: int) -> list[list[int]]:
+    """This rank's batches of one epoch: a seeded shuffle, cut into batches, dealt round-robin."""
+    order = torch.randperm(n, generator=torch.Generator().manual_seed(seed * 100003 + epoch)).tolist()
+    batches = [order[i: i + config.batch_size] for i in range(0, n, config.batch_size)]
+    usable = len(batches) - len(batches) % world if world > 1 else len(batches)  # every rank the same count
+    return batches[rank:usable:world]
+
+
+def _distributed() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("gloo")
+    return (dist.get_rank(), world) if world > 1 else (0, 1)
+
+
+def _set_stage(model: VectorMapNet, stage: int) -> None:
+    """Stage 2 freezes the BEV extractor and the detector (weights and BatchNorm statistics)."""
+    model.train()
+    for module in (model.bev, model.detector):
+        module.requires_grad_(stage == 1)
+        if stage == 2:
+            module.eval()
+
+
+def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_frames: Sequence[Frame],
+          val_frames: Sequence[Frame], out_dir: str | os.PathLike, seed: int = 0, resume: bool = False,
+          progress: bool = True, log: Callable[[str], None] = print,
+          stop_after_epochs: int | None = None, card: dict | None = None) -> dict:
+    """Train and return the summary written to ``out_dir/map.json`` (config, history, final metrics).
+
+    Writes ``out_dir/last.pt`` (full training state, after every ``checkpoint_every`` epochs)
+    and, once the schedule is complete, ``out_dir/map.pt`` (the final weights), each with a JSON
+    card beside it. ``stop_after_epochs`` ends this call early (a time-boxed chunk of a long run
+    on a shared CPU); ``resume=True`` continues from ``last.pt`` exactly where it stopped.
+    ``card`` adds entries (e.g. the data manifest hash) to the JSON cards.
+    """
+    if len(train_frames) == 0:
+        raise ValueError("train_frames: the training split is empty")
+    out_dir = Path(out_dir)
+    rank, world = _distributed()
+    config = {"map_model": to_dict(model_config), "map_train": to_dict(train_config)}
+    torch.manual_seed(seed)
+    model = VectorMapNet(model_config)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=train_config.lr, weight_decay=train_config.weight_decay)
+    start_epoch, step, history = 0, 0, []
+    last_path = out_dir / "last.pt"
+    if resume and last_path.is_file():
+        state = load_checkpoint(last_path)
+        if state["config"] != config:
+            raise ValueError(f"{last_path}: --resume with a different config than the checkpoint was trained with")
+        model = model_from_state(state, str(last_path))
+        optimizer = torch.optim.AdamW(model.parameters(), lr=train_config.lr,
+                                      weight_decay=train_config.weight_decay)
+        optimizer.load_state_dict(state["optimizer"])
+        start_epoch, step, history = state["epoch"], state["step"], list(state["history"])
+        torch.set_rng_state(state["rng"])
+        log(f"resumed from {last_path} at epoch {start_epoch}")
+    elif resume:
+        log(f"no {last_path} to resume from: starting afresh")
+    total_epochs = train_config.epochs + train_config.finetune_epochs
+    steps_per_epoch = len(epoch_batches(len(train_frames), train_config, seed, 0, rank, world))
+    wrapped, wrapped_stage = model, None
+    end_epoch = total_epochs if stop_after_epochs is None else min(total_epochs, start_epoch + stop_after_epochs)
+    for epoch in range(start_epoch, end_epoch):
+        stage = 1 if epoch < train_config.epochs else 2
+        _set_stage(model, stage)
+        if world > 1 and wrapped_stage != stage:
+            wrapped, wrapped_stage = DistributedDataParallel(model), stage
+        batches = epoch_batches(len(train_frames), train_config, seed, epoch, rank, world)
+        loader = DataLoader(train_frames, batch_sampler=batches, collate_fn=model.encoder,
+                            num_workers=train_config.num_workers)
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{total_epochs} (stage {stage})",
+                   disable=not progress or rank != 0, leave=False)
+        sums: dict[str, float] = {}
+        for batch in bar:
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate(train_config, step, steps_per_epoch)
+            loss, terms = wrapped(batch, stage)
+            if not math.isfinite(loss.item()):
+                raise FloatingPointError(f"epoch {epoch + 1} step {step}: loss is {loss.item()} ({terms})")
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), train_config.grad_clip)
+            optimizer.step()
+            step += 1
+            terms["loss"] = loss.item()
+            for name, value in terms.items():
+                sums[name] = sums.get(name, 0.0) + value
+            bar.set_postfix({k: f"{v:.3f}" for k, v in terms.items()})
+        record = {"epoch": epoch + 1, "stage": stage, "step": step,
+                  "train": {k: v / max(len(batches), 1) for k, v in sums.items()}}
+        last_epoch = epoch + 1 == end_epoch
+        if rank == 0 and val_frames and train_config.val_every and ((epoch + 1) % train_config.val_every == 0
+                                                                   or last_epoch):
+            record["val"] = evaluate_model(model, val_frames, train_config.batch_size)
+            _set_stage(model, stage)
+        history.append(record)
+        if rank == 0:
+            log(_summary_line(record))
+            if (epoch + 1) % train_config.checkpoint_every == 0 or last_epoch:
+                state = {"config": config, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                         "epoch": epoch + 1, "step": step, "rng": torch.get_rng_state(), "history": history}
+                save_checkpoint(last_path, state, {**(card or {}), "config": config, "seed": seed,
+                                                   "history": history})
+    summary = {**(card or {}), "config": config, "seed": seed, "history": history,
+               "final": history[-1] if history else None, "world_size": world,
+               "complete": len(history) == total_epochs}
+    if rank == 0 and summary["complete"]:
+        save_checkpoint(out_dir / "map.pt", {"config": config, "model": model.state_dict()}, summary)
+    if world > 1:
+        dist.barrier()
+    return summary
+
+
+def _summary_line(record: dict) -> str:
+    parts = [f"epoch {record['epoch']} (stage {record['stage']})"]
+    parts += [f"{k}={v:.4f}" for k, v in record["train"].items()]
+    for k, v in record.get("val", {}).items():
+        if isinstance(v, (int, float)):
+            parts.append(f"val_{k}={v:.4f}")
+    return " ".join(parts)

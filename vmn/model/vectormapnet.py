@@ -1,0 +1,108 @@
+"""VectorMapNet: BEV feature extractor -> map element detector -> polyline generator.
+
+``model(batch, stage)`` returns the training loss and its terms; ``predict_batch``
+and ``predict`` run inference and post-processing into ``VectorMap`` objects,
+with the detector's instance score and the generator's per-vertex scores.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from vmn.model.bev import BEVFeatureExtractor
+from vmn.model.config import MapModelConfig
+from vmn.model.criterion import SetCriterion
+from vmn.model.data import Batch, FrameEncoder
+from vmn.model.detector import MapElementDetector
+from vmn.model.generator import PolylineGenerator, augment_vertices, polyline_from_tokens
+from vmn.types import Frame, MapElement, VectorMap
+
+
+class VectorMapNet(nn.Module):
+    def __init__(self, config: MapModelConfig):
+        super().__init__()
+        self.config = config
+        self.encoder = FrameEncoder(config)
+        self.bev = BEVFeatureExtractor(config)
+        self.detector = MapElementDetector(config)
+        self.generator = PolylineGenerator(config)
+        self.criterion = SetCriterion(config)
+
+    def forward(self, batch: Batch, stage: int = 1) -> tuple[torch.Tensor, dict[str, float]]:
+        """Training loss. Stage 1: detector + generator teacher-forced on GT keypoints.
+        Stage 2: the generator alone, conditioned on the matched predicted keypoints."""
+        if stage == 2:
+            with torch.no_grad():
+                levels = self.bev(batch)
+                outputs = self.detector(levels)
+                det_loss, terms, matches = self.criterion.detection(outputs, batch.targets)
+        else:
+            levels = self.bev(batch)
+            outputs = self.detector(levels)
+            det_loss, terms, matches = self.criterion.detection(outputs, batch.targets)
+        batch_index, labels, keypoints, tokens, lengths = [], [], [], [], []
+        for b, (target, (rows, cols)) in enumerate(zip(batch.targets, matches)):
+            if stage == 2:
+                keypoints.append(outputs[-1]["keypoints"][b, rows].detach())
+                order = cols
+            else:
+                keypoints.append(target.keypoints)
+                order = torch.arange(len(target.labels))
+            batch_index.append(torch.full((len(order),), b, dtype=torch.int64))
+            labels.append(target.labels[order])
+            tokens.append(target.tokens[order])
+            lengths.append(target.lengths[order])
+        batch_index, labels = torch.cat(batch_index), torch.cat(labels)
+        keypoints, tokens, lengths = torch.cat(keypoints), torch.cat(tokens), torch.cat(lengths)
+        gen = self.config.generator
+        inputs = augment_vertices(tokens, lengths, gen.noise_prob, gen.noise_std, self.config.grid) \
+            if self.training and gen.noise_prob > 0 else tokens
+        if len(tokens):
+            logits = self.generator(levels[0], batch_index, labels, keypoints, inputs)
+            gen_loss = self.criterion.generation(logits, tokens, lengths)
+        else:  # no ground-truth element in the batch: a zero that still reaches every generator weight (DDP)
+            gen_loss = sum(p.sum() for p in self.generator.parameters()) * 0.0
+        terms = {"det": det_loss.item(), **terms, "gen": gen_loss.item()}
+        loss = gen_loss if stage == 2 else det_loss + gen_loss
+        return loss, terms
+
+    @torch.no_grad()
+    def predict_batch(self, batch: Batch, rng: torch.Generator | None = None,
+                      use_cache: bool = True) -> list[VectorMap]:
+        """Detections above ``score_threshold`` (at most ``max_elements`` a frame) -> decoded polylines."""
+        det, gen = self.config.detector, self.config.generator
+        levels = self.bev(batch)
+        last = self.detector(levels)[-1]
+        scores, labels = last["logits"].sigmoid().max(dim=-1)                   # [B, N]
+        keep_index, batch_index = [], []
+        for b in range(len(batch)):
+            order = scores[b].argsort(descending=True)[: det.max_elements]
+            order = order[scores[b, order] > det.score_threshold]
+            keep_index.append(order)
+            batch_index.append(torch.full((len(order),), b, dtype=torch.int64))
+        batch_index = torch.cat(batch_index)
+        queries = torch.cat(keep_index)
+        keypoints = last["keypoints"][batch_index, queries]
+        line_labels, line_scores = labels[batch_index, queries], scores[batch_index, queries]
+        tokens, probs = self.generator.generate(levels[0], batch_index, line_labels, keypoints,
+                                                greedy=gen.decoding == "greedy", top_p=gen.top_p, rng=rng,
+                                                use_cache=use_cache)
+        elements = [[] for _ in range(len(batch))]
+        for i in range(len(queries)):
+            pairs, vertex_scores = polyline_from_tokens(tokens[i], probs[i])
+            if len(pairs) < 2:
+                continue
+            points = self.encoder.grid.dequantize(pairs.numpy())
+            elements[int(batch_index[i])].append(MapElement(
+                self.config.classes[int(line_labels[i])], points, score=float(line_scores[i]),
+                point_scores=vertex_scores.double().numpy()))
+        return [VectorMap(frame_id, found, self.encoder.window) for frame_id, found in zip(batch.frame_ids, elements)]
+
+    def predict(self, frame: Frame) -> VectorMap:
+        """One frame -> its predicted map (switches the model to eval mode)."""
+        self.eval()
+        return self.predict_batch(self.encoder([frame]))[0]
+
+
+def build_model(config: MapModelConfig) -> VectorMapNet:
+    return VectorMapNet(config)
