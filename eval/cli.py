@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "eval.commands.report",
     "eval.commands.closed_loop",
     "eval.commands.run",
+    "eval.commands.train_forecast",
     "eval.commands.train_map",
     "eval.commands.predict_map",
 ]

@@ -1,0 +1,111 @@
+"""``vmnbench train-forecast``: train the forecaster on one map source, score it on the test split.
+
+Writes into ``--out``: ``model.pt`` (best epoch), ``checkpoint.pt`` (last epoch,
+for ``--resume``), ``log.jsonl``, ``run.json`` (config, seed, versions),
+``metrics.json`` (the model and the CV / CTRV baselines on the test split, with
+bootstrap 95% intervals) and ``forecasts-test.jsonl`` (format in
+``forecasting/inference.py``).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from forecasting.baselines import BASELINES
+from forecasting.evaluate import score
+from forecasting.frames_io import load_split
+from forecasting.inference import forecast_records, load_model, write_forecasts
+from forecasting.map_sources import MAP_SOURCES, build_map_source
+from forecasting.model import ForecastModelConfig
+from forecasting.perturb import PERTURBATIONS
+from forecasting.samples import ForecastDataConfig, extract_samples
+from forecasting.train import ForecastTrainConfig, train
+from vmn.config import from_dict
+from vmn.io import write_json
+
+NAME = "train-forecast"
+HELP = "Train the mmTransformer-style forecaster with a map source (none, gt, pred, perturbed) and score it"
+METRICS_SCHEMA_VERSION = 1
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--map-source", required=True, choices=MAP_SOURCES, help="map the model trains with")
+    parser.add_argument("--data", required=True, type=Path,
+                        help="a `vmnbench generate` dataset, or a folder of <split>/frames.jsonl "
+                             "(see forecasting/frames_io.py)")
+    parser.add_argument("--out", required=True, type=Path, help="run folder to write")
+    parser.add_argument("--eval-map-source", choices=MAP_SOURCES,
+                        help="map the test split is scored with (default: the training one)")
+    parser.add_argument("--pred-maps", type=Path, help="predicted maps, JSON Lines by frame id, covering every split used (for 'pred')")
+    parser.add_argument("--perturbation", choices=PERTURBATIONS, help="degradation for 'perturbed'")
+    parser.add_argument("--strength", type=float, default=1.0, help="perturbation strength (default: 1.0)")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt if it exists (a finished run is only re-scored, "
+                             "e.g. with another --eval-map-source)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace, config: dict) -> int:
+    data_config = from_dict(ForecastDataConfig, config.get("forecast_data"), "forecast_data")
+    model_config = from_dict(ForecastModelConfig, config.get("forecast_model"), "forecast_model")
+    train_config = from_dict(ForecastTrainConfig, config.get("forecast_train"), "forecast_train")
+    eval_source_name = args.eval_map_source or args.map_source
+    if (args.map_source == "none") != (eval_source_name == "none"):
+        raise ValueError(f"--eval-map-source {eval_source_name}: a model trained with map source "
+                         f"{args.map_source!r} cannot be scored with {eval_source_name!r}")
+    train_source = _source(args.map_source, args)
+    eval_source = _source(eval_source_name, args)
+
+    from eval.config import write_run_info
+    write_run_info(args.out, config, args.seed, " ".join(["vmnbench"] + sys.argv[1:]))
+    started = time.time()
+    train_samples = extract_samples(load_split(args.data, "train"), train_source, data_config)
+    val_samples = extract_samples(load_split(args.data, "val"), train_source, data_config)
+    test_samples = extract_samples(load_split(args.data, "test"), eval_source, data_config)
+    print(f"samples: {len(train_samples)} train, {len(val_samples)} val, {len(test_samples)} test "
+          f"(map source {args.map_source}, scored with {eval_source_name})")
+    if not test_samples:
+        raise ValueError(f"{args.data}/test: no forecasting samples")
+
+    result = train(train_samples, val_samples, model_config, train_config, data_config, args.out,
+                   args.map_source, seed=args.seed, resume=args.resume, progress=not args.no_progress)
+    train_seconds = time.time() - started
+
+    model = load_model(args.out / "model.pt")
+    started = time.time()
+    trajs, probs = model.predict_samples(test_samples)
+    predict_seconds = time.time() - started
+    gt = np.stack([s.future for s in test_samples])
+    forecasting = {args.map_source: score(trajs, probs, gt, args.seed)}
+    for name, baseline in BASELINES.items():
+        forecasting[name] = score(*baseline(test_samples, model_config.num_modes, data_config.dt), gt, args.seed)
+    write_forecasts(args.out / "forecasts-test.jsonl", forecast_records(test_samples, trajs, probs))
+    write_json(args.out / "metrics.json", {
+        "schema_version": METRICS_SCHEMA_VERSION,
+        "forecasting": forecasting,
+        "map_source": args.map_source, "eval_map_source": eval_source_name,
+        "perturbation": ({"name": args.perturbation, "strength": args.strength}
+                         if "perturbed" in (args.map_source, eval_source_name) else None),
+        "validation_best": result["best"],
+        "timing": {"train_seconds": round(train_seconds, 1),
+                   "test_agents_per_second": round(len(test_samples) / max(predict_seconds, 1e-9), 1)},
+    })
+    print(format_table(forecasting))
+    print(f"wrote {args.out / 'metrics.json'}")
+    return 0
+
+
+def _source(name: str, args: argparse.Namespace):
+    return build_map_source(name, pred_maps=args.pred_maps, perturbation=args.perturbation,
+                            strength=args.strength, seed=args.seed)
+
+
+def format_table(results: dict) -> str:
+    lines = [f"{'model':>10} | {'minADE':>8} | {'minFDE':>8} | {'MR %':>6} | {'brier-minFDE':>12}"]
+    for name, m in results.items():
+        lines.append(f"{name:>10} | {m['minADE']:8.3f} | {m['minFDE']:8.3f} | {100 * m['MR']:6.1f} | "
+                     f"{m['brier_minFDE']:12.3f}")
+    return "\n".join(lines)

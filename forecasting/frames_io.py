@@ -1,0 +1,105 @@
+"""Sensor-free frames on disk, and finding a dataset's split.
+
+Forecasting needs only a frame's id, time, ego pose, ground-truth map and agent
+tracks, so it has its own small file: ``<DIR>/<split>/frames.jsonl``, one frame a
+line::
+
+    {"schema_version": 1, "frame_id": "scene-0003/000012", "timestamp": 1.2,
+     "ego_pose": [[...4 x 4...]], "gt_map": {...a VectorMap line...},
+     "agents": [{"track_id": "ego", "agent_type": "ego", "timestamps": [...],
+                 "x": [...], "y": [...], "heading": [...], "speed": [...],
+                 "length": 4.5, "width": 1.8, "valid": [true, ...]}, ...]}
+
+A dataset folder without that file is opened with ``vmn.datasets.open_dataset``
+(the full sensor dataset from ``vmnbench generate``), when that is available.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+from vmn.types import AgentTrack, Frame, VectorMap
+
+SCHEMA_VERSION = 1
+TRACK_ARRAYS = ("timestamps", "x", "y", "heading", "speed", "valid")
+
+
+def frame_to_dict(frame: Frame) -> dict:
+    agents = []
+    for t in frame.agents:
+        record = {"track_id": t.track_id, "agent_type": t.agent_type,
+                  "length": float(t.length), "width": float(t.width)}
+        record.update({name: getattr(t, name).tolist() for name in TRACK_ARRAYS})
+        agents.append(record)
+    return {"schema_version": SCHEMA_VERSION, "frame_id": frame.frame_id, "timestamp": float(frame.timestamp),
+            "ego_pose": np.asarray(frame.ego_pose).tolist(), "gt_map": frame.gt_map.to_dict(), "agents": agents}
+
+
+def frame_from_dict(data: dict) -> Frame:
+    if data.get("schema_version") != SCHEMA_VERSION:
+        raise ValueError(f"schema_version: expected {SCHEMA_VERSION}, got {data.get('schema_version')!r}")
+    for key in ("frame_id", "timestamp", "ego_pose", "gt_map", "agents"):
+        if key not in data:
+            raise ValueError(f"{key}: missing")
+    agents = []
+    for i, record in enumerate(data["agents"]):
+        try:
+            agents.append(AgentTrack(**record))
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"agents[{i}]: {err}") from None
+    return Frame(data["frame_id"], float(data["timestamp"]), [], np.zeros((0, 4), np.float32),
+                 data["ego_pose"], VectorMap.from_dict(data["gt_map"]), agents)
+
+
+def write_frames(path: str | os.PathLike, frames: Iterable[Frame]) -> None:
+    """Write atomically (temporary file, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle = tempfile.NamedTemporaryFile("w", encoding="utf-8", dir=path.parent, prefix=f".{path.name}.",
+                                         delete=False)
+    try:
+        with handle:
+            for frame in frames:
+                handle.write(json.dumps(frame_to_dict(frame), allow_nan=False) + "\n")
+        os.replace(handle.name, path)
+    except BaseException:
+        os.unlink(handle.name)
+        raise
+
+
+def read_frames(path: str | os.PathLike) -> list[Frame]:
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file")
+    frames = []
+    with path.open(encoding="utf-8") as handle:
+        for number, line in enumerate(handle, start=1):
+            if not line.strip():
+                continue
+            try:
+                frames.append(frame_from_dict(json.loads(line)))
+            except json.JSONDecodeError as err:
+                raise ValueError(f"{path}:{number}: invalid JSON ({err.msg})") from None
+            except ValueError as err:
+                raise ValueError(f"{path}:{number}: {err}") from None
+    return frames
+
+
+def load_split(data_dir: str | os.PathLike, split: str) -> list[Frame]:
+    """The frames of ``split`` in ``data_dir`` (see the module docstring)."""
+    data_dir = Path(data_dir)
+    if not data_dir.is_dir():
+        raise ValueError(f"{data_dir}: no such dataset folder")
+    path = data_dir / split / "frames.jsonl"
+    if path.is_file():
+        return read_frames(path)
+    try:
+        from vmn.datasets import open_dataset
+    except ImportError:
+        raise ValueError(f"{path}: no such file (and vmn.datasets.open_dataset is not available)") from None
+    return list(open_dataset(data_dir, split=split, sensors=False))

@@ -1,0 +1,142 @@
+"""Inference: ``load_model(path).predict(histories, vector_map)``, and the forecast file.
+
+Closed-loop use::
+
+    model = forecasting.load_model("runs/fc-gt/model.pt")
+    forecasts = model.predict(tracks, ego_map, ego_pose)   # one Forecast per track
+
+``tracks`` are world-frame ``AgentTrack``s up to now; each is forecast from its
+last observed step, the others serve as its neighbours. ``ego_map`` is the ego's
+map in its ego frame (``None`` for a model trained without a map; ignored by such
+a model), ``ego_pose`` the 4 x 4 world <- ego pose. Forecast trajectories are in
+the world frame, with absolute timestamps.
+
+Forecast file (JSON Lines, one agent a line, world frame, metres, seconds)::
+
+    {"schema_version": 1, "frame_id": "scene-0003/000012", "track_id": "veh-4",
+     "timestamps": [T], "trajectories": [K][T][2], "probabilities": [K]}
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+import torch
+
+from forecasting import checkpoint
+from forecasting.model import ForecastModelConfig, Forecaster, build
+from forecasting.samples import ForecastDataConfig, ForecastSample, build_sample
+from forecasting.train import collate_for, predict_batch
+from forecasting.transforms import apply, se2_from_pose
+from vmn.config import from_dict
+from vmn.types import AgentTrack, Forecast, VectorMap
+
+FORECAST_SCHEMA_VERSION = 1
+
+
+class ForecastModel:
+    """A trained forecaster with its sample settings; see the module docstring."""
+
+    def __init__(self, model: Forecaster, data_config: ForecastDataConfig, map_source: str):
+        self.model = model.eval()
+        self.data_config = data_config
+        self.map_source = map_source
+
+    @property
+    def uses_map(self) -> bool:
+        return self.model.use_map
+
+    def predict_samples(self, samples: Sequence[ForecastSample], batch_size: int = 512):
+        """Agent-frame forecasts of prepared samples: ([M, K, F, 2], probabilities [M, K])."""
+        batch = collate_for(self.model, samples, self.data_config, with_future=False)
+        return predict_batch(self.model, batch, batch_size)
+
+    def predict(self, histories: Sequence[AgentTrack], vector_map: VectorMap | None = None,
+                ego_pose: np.ndarray | None = None, batch_size: int = 512) -> list[Forecast]:
+        if not histories:
+            return []
+        if self.uses_map and vector_map is None:
+            raise ValueError(f"this forecaster was trained with map source {self.map_source!r}: give it a map")
+        world_from_ego = se2_from_pose(np.eye(4) if ego_pose is None else ego_pose)
+        ego_map = vector_map if self.uses_map else None
+        samples = []
+        for track in histories:
+            observed = np.flatnonzero(track.valid)
+            if len(observed) == 0:
+                raise ValueError(f"track {track.track_id!r}: no observed step to forecast from")
+            now = float(track.timestamps[observed[-1]])
+            others = [t for t in histories if t is not track]
+            sample = build_sample(track, others, now, "predict", ego_map, world_from_ego, self.data_config,
+                                  need_future=False)
+            if sample is None:
+                raise ValueError(f"track {track.track_id!r}: needs at least {self.data_config.min_history_steps} "
+                                 f"observed steps in the last {self.data_config.history_steps}")
+            samples.append(sample)
+        trajs, probs = self.predict_samples(samples, batch_size)
+        return [Forecast(apply(s.world_from_agent, t), p, s.future_timestamps)
+                for s, t, p in zip(samples, trajs, probs)]
+
+
+def load_model(path: str | os.PathLike) -> ForecastModel:
+    """A ``ForecastModel`` from ``model.pt`` (or ``checkpoint.pt``) of a training run."""
+    payload = checkpoint.load(path)
+    meta = payload["meta"]
+    try:
+        model_config = from_dict(ForecastModelConfig, meta["model_config"], "forecast_model")
+        data_config = from_dict(ForecastDataConfig, meta["data_config"], "forecast_data")
+        model = build(model_config, meta["history_steps"], meta["future_steps"], meta["use_map"])
+        model.load_state_dict(payload["model"])
+    except (KeyError, RuntimeError, ValueError) as err:
+        raise checkpoint.CheckpointError(f"{path}: checkpoint does not match the model ({err})") from None
+    return ForecastModel(model, data_config, meta["map_source"])
+
+
+def forecast_records(samples: Sequence[ForecastSample], trajs: np.ndarray, probs: np.ndarray) -> list[dict]:
+    """Forecast-file lines for agent-frame predictions of ``samples`` (moved to the world frame)."""
+    return [{"schema_version": FORECAST_SCHEMA_VERSION, "frame_id": s.frame_id, "track_id": s.track_id,
+             "timestamps": s.future_timestamps.tolist(), "trajectories": apply(s.world_from_agent, t).tolist(),
+             "probabilities": p.tolist()} for s, t, p in zip(samples, trajs, probs)]
+
+
+def write_forecasts(path: str | os.PathLike, records: Iterable[dict]) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle = tempfile.NamedTemporaryFile("w", encoding="utf-8", dir=path.parent, prefix=f".{path.name}.",
+                                         delete=False)
+    try:
+        with handle:
+            for record in records:
+                handle.write(json.dumps(record, allow_nan=False) + "\n")
+        os.replace(handle.name, path)
+    except BaseException:
+        os.unlink(handle.name)
+        raise
+
+
+def read_forecasts(path: str | os.PathLike) -> list[tuple[str, str, Forecast]]:
+    """-> [(frame_id, track_id, Forecast)]; errors name the file and line."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file")
+    out = []
+    with path.open(encoding="utf-8") as handle:
+        for number, line in enumerate(handle, start=1):
+            if not line.strip():
+                continue
+            try:
+                data = json.loads(line)
+                if data.get("schema_version") != FORECAST_SCHEMA_VERSION:
+                    raise ValueError(f"schema_version: expected {FORECAST_SCHEMA_VERSION}")
+                forecast = Forecast(data["trajectories"], data["probabilities"], data["timestamps"])
+                out.append((data["frame_id"], data["track_id"], forecast))
+            except json.JSONDecodeError as err:
+                raise ValueError(f"{path}:{number}: invalid JSON ({err.msg})") from None
+            except KeyError as err:
+                raise ValueError(f"{path}:{number}: {err.args[0]}: missing") from None
+            except ValueError as err:
+                raise ValueError(f"{path}:{number}: {err}") from None
+    return out

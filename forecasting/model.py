@@ -1,0 +1,178 @@
+"""The mmTransformer-style forecaster (Liu et al., CVPR 2021), compact.
+
+Stacked transformers refine a fixed set of learned proposal queries:
+
+1. motion extractor: a transformer encoder over the agent's history steps; the
+   proposals (R regions x S per region) cross-attend to it;
+2. map aggregator (only when the model has a map): every map element becomes one
+   token through a VectorNet polyline subgraph; the proposals cross-attend to
+   the tokens. Built without a map, the model has no such module and never reads
+   ``batch["map"]``;
+3. social constructor: an encoder across the agent and its neighbours (each
+   history a polyline-subgraph token, as in VectorNet), then the proposals
+   cross-attend to the result;
+4. heads: regression (per-step offsets, summed cumulatively into a trajectory)
+   and confidence (one logit per proposal, softmax across proposals).
+
+Coordinates enter and leave in metres, agent frame; inside they are divided by
+``coord_scale``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from forecasting.encoding import MAP_FEATURES
+from forecasting.subgraph import PolylineSubgraph
+
+HISTORY_FEATURES = 5  # x, y, cos, sin, valid
+
+
+@dataclass
+class ForecastModelConfig:
+    """The ``[forecast_model]`` table. Defaults are the CPU preset."""
+
+    d_model: int = 64
+    num_heads: int = 2
+    motion_layers: int = 2
+    map_layers: int = 2
+    social_layers: int = 1
+    subgraph_layers: int = 3
+    feedforward: int = 128
+    dropout: float = 0.0
+    num_regions: int = 6             # RTS regions (k-means over training endpoints)
+    proposals_per_region: int = 6    # 6 x 6 = 36 proposals, as in mmTransformer with RTS
+    num_modes: int = 6               # K trajectories returned
+    max_polylines: int = 16          # nearest map elements the aggregator sees
+    polyline_points: int = 10        # vertices each element is resampled to
+    coord_scale: float = 10.0        # metres per model unit
+    # Add the predicted offsets to a constant-velocity rollout of the history instead of to the
+    # origin (not in mmTransformer; helps when there are few training samples).
+    velocity_anchor: bool = False
+
+    def __post_init__(self):
+        if self.d_model % self.num_heads or self.d_model % 2:
+            raise ValueError("forecast_model: d_model must be even and divisible by num_heads")
+        if self.num_modes > self.num_regions * self.proposals_per_region:
+            raise ValueError("forecast_model: num_modes exceeds num_regions * proposals_per_region")
+
+
+def _encoder(config: ForecastModelConfig, layers: int) -> nn.TransformerEncoder:
+    layer = nn.TransformerEncoderLayer(config.d_model, config.num_heads, config.feedforward, config.dropout,
+                                       batch_first=True)
+    return nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
+
+
+def _decoder(config: ForecastModelConfig, layers: int) -> nn.TransformerDecoder:
+    layer = nn.TransformerDecoderLayer(config.d_model, config.num_heads, config.feedforward, config.dropout,
+                                       batch_first=True)
+    return nn.TransformerDecoder(layer, layers)
+
+
+class HistoryEncoder(nn.Module):
+    """Per-step embedding + transformer encoder over one agent's history steps."""
+
+    def __init__(self, config: ForecastModelConfig, history_steps: int):
+        super().__init__()
+        self.embed = nn.Linear(HISTORY_FEATURES, config.d_model)
+        self.position = nn.Parameter(torch.randn(history_steps, config.d_model) * 0.02)
+        self.encoder = _encoder(config, config.motion_layers)
+
+    def forward(self, history: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """history [B, H, 4] (scaled), valid [B, H] -> tokens [B, H, d]. The current step is always valid."""
+        x = self.embed(torch.cat([history, valid[..., None].float()], dim=-1)) + self.position
+        return self.encoder(x, src_key_padding_mask=~valid)
+
+
+class Forecaster(nn.Module):
+    def __init__(self, config: ForecastModelConfig, history_steps: int, future_steps: int, use_map: bool):
+        super().__init__()
+        self.config, self.history_steps, self.future_steps, self.use_map = config, history_steps, future_steps, use_map
+        d, p = config.d_model, config.num_regions * config.proposals_per_region
+        self.history_encoder = HistoryEncoder(config, history_steps)
+        self.proposals = nn.Embedding(p, d)
+        self.motion_decoder = _decoder(config, config.motion_layers)
+        if use_map:
+            self.subgraph = PolylineSubgraph(MAP_FEATURES, d, config.subgraph_layers)
+            # Attended alongside the map tokens so that an agent whose map is empty still has a key.
+            self.empty_map_token = nn.Parameter(torch.zeros(1, 1, d))
+            self.map_decoder = _decoder(config, config.map_layers)
+        self.agent_subgraph = PolylineSubgraph(HISTORY_FEATURES, d, config.subgraph_layers)
+        self.social_encoder = _encoder(config, config.social_layers)
+        self.social_decoder = _decoder(config, config.social_layers)
+        self.regression = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, future_steps * 2))
+        self.confidence = nn.Sequential(nn.Linear(d, d), nn.ReLU(), nn.Linear(d, 1))
+        # RTS region centres (metres, agent frame); set from the training data before training.
+        self.register_buffer("region_centers", torch.zeros(config.num_regions, 2))
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """batch (see encoding.py) -> (trajectories [B, R*S, F, 2] metres, logits [B, R*S])."""
+        scale = self.config.coord_scale
+        history, valid = self._scaled(batch["history"]), batch["history_valid"]
+        b = history.shape[0]
+
+        memory = self.history_encoder(history, valid)
+        queries = self.proposals.weight[None].expand(b, -1, -1)
+        proposals = self.motion_decoder(queries, memory, memory_key_padding_mask=~valid)
+
+        if self.use_map:
+            polylines, polylines_valid = _drop_padding(batch["map"], batch["map_valid"])
+            map_tokens = self.subgraph(self._scaled(polylines))
+            empty = self.empty_map_token.expand(b, -1, -1)
+            keys = torch.cat([empty, map_tokens], dim=1)
+            key_valid = torch.cat([torch.ones(b, 1, dtype=torch.bool), polylines_valid], dim=1)
+            proposals = self.map_decoder(proposals, keys, memory_key_padding_mask=~key_valid)
+
+        # The agent itself is token 0 of the social graph, its neighbours follow.
+        neighbors, neighbors_valid = _drop_padding(batch["neighbors"], batch["neighbors_valid"])
+        agents_history = torch.cat([history[:, None], self._scaled(neighbors)], dim=1)       # [B, 1+N, H, 4]
+        steps_valid = torch.cat([valid[:, None], neighbors_valid], dim=1)                    # [B, 1+N, H]
+        features = torch.cat([agents_history, steps_valid[..., None].float()], dim=-1)
+        agents = self.agent_subgraph(features, steps_valid)                                   # [B, 1+N, d]
+        agents_valid = steps_valid.any(dim=-1)
+        social = self.social_encoder(agents, src_key_padding_mask=~agents_valid)
+        proposals = self.social_decoder(proposals, social, memory_key_padding_mask=~agents_valid)
+
+        offsets = self.regression(proposals).view(b, -1, self.future_steps, 2)
+        trajectories = offsets.cumsum(dim=2) * scale
+        if self.config.velocity_anchor:
+            trajectories = trajectories + constant_velocity_rollout(batch["history"], valid, self.future_steps)[:, None]
+        logits = self.confidence(proposals).squeeze(-1)
+        return trajectories, logits
+
+    def _scaled(self, features: torch.Tensor) -> torch.Tensor:
+        """Features [..., C] whose first two are x, y in metres -> x, y in model units."""
+        return torch.cat([features[..., :2] / self.config.coord_scale, features[..., 2:]], dim=-1)
+
+
+def constant_velocity_rollout(history: torch.Tensor, valid: torch.Tensor, steps: int) -> torch.Tensor:
+    """history [B, H, 4] metres, valid [B, H] -> [B, steps, 2]: the last observed velocity carried on.
+
+    The velocity is the displacement between the current step and the latest valid
+    step before it, per step; an agent with one observed step stands still.
+    """
+    h = history.shape[1]
+    index = torch.arange(h)
+    earlier = valid & (index < h - 1)
+    previous = torch.where(earlier, index, torch.full_like(index, -1)).max(dim=1).values        # [B]
+    previous = torch.where(previous < 0, torch.full_like(previous, h - 1), previous)
+    displacement = history[:, -1, :2] - history[torch.arange(history.shape[0]), previous, :2]
+    per_step = displacement / (h - 1 - previous).clamp(min=1)[:, None].float()
+    return per_step[:, None] * torch.arange(1, steps + 1, dtype=history.dtype)[None, :, None]
+
+
+def _drop_padding(items: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Remove the slots (dim 1) that no sample of the batch uses.
+
+    Masked slots change nothing downstream, so this only saves time: a batch of
+    maps with five elements does not pay for ``max_polylines`` of them.
+    items [B, S, ...], valid [B, S] or [B, S, H] -> the same with S' <= S slots.
+    """
+    used = (valid.any(dim=2) if valid.dim() == 3 else valid).any(dim=0)
+    return items[:, used], valid[:, used]
+
+
+def build(config: ForecastModelConfig, history_steps: int, future_steps: int, use_map: bool) -> Forecaster:
+    return Forecaster(config, history_steps, future_steps, use_map)

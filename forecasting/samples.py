@@ -1,0 +1,173 @@
+"""Forecasting samples: (frame, agent) pairs cut from agent tracks, in the agent's frame.
+
+For every frame and every non-ego agent inside the frame's perception window
+with its current step observed, enough observed history, and a complete future,
+``extract_samples`` builds one ``ForecastSample``:
+
+- history: ``history_steps`` steps up to and including the current one (1 s at
+  10 Hz by default), with a validity mask;
+- future: ``future_steps`` steps after it (3 s), all observed;
+- neighbours: the other agents (the ego included) within ``neighbor_radius`` of
+  the agent at the current step, their histories on the same time grid;
+- map: the ego's map of that frame, from a ``MapSource``, moved into the agent frame
+  (``None`` when the source is ``none``).
+
+The agent frame: origin at the agent's current position, x along its heading.
+Times are matched by timestamp (within half a step), never by index.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+from forecasting.transforms import apply, invert, se2, se2_from_pose, wrap_angle
+from forecasting.transforms import transform_map
+from vmn.types import AgentTrack, Frame, VectorMap
+
+
+@dataclass
+class ForecastDataConfig:
+    """The ``[forecast_data]`` table: how samples are cut."""
+
+    history_steps: int = 11          # 1 s at 10 Hz, the current step included
+    future_steps: int = 30           # 3 s at 10 Hz
+    dt: float = 0.1                  # seconds between steps
+    min_history_steps: int = 2       # observed history steps needed (velocity needs two)
+    neighbor_radius: float = 30.0    # metres from the agent at the current step
+    max_neighbors: int = 8           # nearest ones kept
+
+    def __post_init__(self):
+        if self.history_steps < 1 or self.future_steps < 1:
+            raise ValueError("forecast_data: history_steps and future_steps must be >= 1")
+        if not 1 <= self.min_history_steps <= self.history_steps:
+            raise ValueError("forecast_data: need 1 <= min_history_steps <= history_steps")
+        if self.dt <= 0 or self.neighbor_radius <= 0 or self.max_neighbors < 0:
+            raise ValueError("forecast_data: dt and neighbor_radius must be > 0, max_neighbors >= 0")
+
+
+@dataclass
+class ForecastSample:
+    """One agent at one frame, everything in its agent frame.
+
+    Attributes:
+        frame_id, track_id, agent_type: where the sample came from.
+        world_from_agent: [3, 3] agent frame -> world frame.
+        history: [H, 3] x, y, heading (rad, agent frame); zeros where invalid.
+        history_valid: [H] bool; the last step (the current one) is always True.
+        future: [F, 2] x, y; all steps observed.
+        neighbors: [N, H, 3] like ``history`` for up to ``max_neighbors`` others.
+        neighbors_valid: [N, H] bool.
+        map: the frame's map in the agent frame, or None (map source ``none``).
+        future_timestamps: [F] seconds.
+    """
+
+    frame_id: str
+    track_id: str
+    agent_type: str
+    world_from_agent: np.ndarray
+    history: np.ndarray
+    history_valid: np.ndarray
+    future: np.ndarray
+    neighbors: np.ndarray
+    neighbors_valid: np.ndarray
+    map: VectorMap | None
+    future_timestamps: np.ndarray
+
+
+def states_at(track: AgentTrack, times: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """World x, y, heading of ``track`` at ``times`` [T] -> ([T, 3], valid [T]).
+
+    A time is valid when the track has an observed step within ``tolerance`` seconds.
+    """
+    states = np.zeros((len(times), 3))
+    valid = np.zeros(len(times), dtype=bool)
+    if len(track.timestamps) == 0:
+        return states, valid
+    index = np.clip(np.searchsorted(track.timestamps, times), 0, len(track.timestamps) - 1)
+    previous = np.clip(index - 1, 0, len(track.timestamps) - 1)
+    closer = np.abs(track.timestamps[previous] - times) < np.abs(track.timestamps[index] - times)
+    index = np.where(closer, previous, index)
+    valid = (np.abs(track.timestamps[index] - times) <= tolerance) & track.valid[index]
+    states[valid] = np.stack([track.x, track.y, track.heading], axis=1)[index[valid]]
+    return states, valid
+
+
+def to_agent_frame(states: np.ndarray, valid: np.ndarray, agent_from_world: np.ndarray) -> np.ndarray:
+    """World states [..., 3] (x, y, heading) -> agent-frame states; invalid steps zeroed."""
+    out = np.zeros_like(states)
+    out[..., :2] = apply(agent_from_world, states[..., :2])
+    yaw = np.arctan2(agent_from_world[1, 0], agent_from_world[0, 0])
+    out[..., 2] = wrap_angle(states[..., 2] + yaw)
+    out[~valid] = 0.0
+    return out
+
+
+def build_sample(track: AgentTrack, others: Sequence[AgentTrack], now: float, frame_id: str,
+                 ego_map: VectorMap | None, world_from_ego: np.ndarray,
+                 config: ForecastDataConfig, need_future: bool = True) -> ForecastSample | None:
+    """The sample of ``track`` at time ``now``, or None when it lacks history or future."""
+    tolerance = config.dt / 2
+    steps = np.arange(-config.history_steps + 1, config.future_steps + 1)
+    times = now + steps * config.dt
+    states, valid = states_at(track, times, tolerance)
+    h = config.history_steps
+    if not valid[h - 1] or valid[:h].sum() < config.min_history_steps:
+        return None
+    if need_future and not valid[h:].all():
+        return None
+    x, y, heading = states[h - 1]
+    world_from_agent = se2(x, y, heading)
+    agent_from_world = invert(world_from_agent)
+    local = to_agent_frame(states, valid, agent_from_world)
+
+    neighbor_states, neighbor_valid, distances = [], [], []
+    for other in others:
+        o_states, o_valid = states_at(other, times[:h], tolerance)
+        if not o_valid[-1]:
+            continue
+        distance = float(np.hypot(o_states[-1, 0] - x, o_states[-1, 1] - y))
+        if distance > config.neighbor_radius:
+            continue
+        neighbor_states.append(to_agent_frame(o_states, o_valid, agent_from_world))
+        neighbor_valid.append(o_valid)
+        distances.append(distance)
+    order = np.argsort(distances, kind="stable")[: config.max_neighbors]
+    neighbors = np.array([neighbor_states[i] for i in order]).reshape(len(order), h, 3)
+    neighbors_valid = np.array([neighbor_valid[i] for i in order], dtype=bool).reshape(len(order), h)
+
+    agent_map = None
+    if ego_map is not None:
+        agent_map = transform_map(ego_map, agent_from_world @ world_from_ego)
+    return ForecastSample(
+        frame_id=frame_id, track_id=track.track_id, agent_type=track.agent_type,
+        world_from_agent=world_from_agent, history=local[:h], history_valid=valid[:h].copy(),
+        future=local[h:, :2].copy(), neighbors=neighbors, neighbors_valid=neighbors_valid,
+        map=agent_map, future_timestamps=times[h:].copy(),
+    )
+
+
+def extract_samples(frames: Iterable[Frame], map_source: Callable[[Frame], VectorMap | None],
+                    config: ForecastDataConfig = ForecastDataConfig()) -> list[ForecastSample]:
+    """All samples of ``frames`` (see the module docstring); ``map_source(frame)`` gives the ego map."""
+    samples = []
+    for frame in frames:
+        world_from_ego = se2_from_pose(frame.ego_pose)
+        ego_from_world = invert(world_from_ego)
+        window = frame.gt_map.window
+        ego_map, asked = None, False
+        for track in frame.agents:
+            if track.track_id == "ego" or track.agent_type == "ego":
+                continue
+            current, current_valid = states_at(track, np.array([frame.timestamp]), config.dt / 2)
+            if not current_valid[0] or not window.contains(apply(ego_from_world, current[:, :2]))[0]:
+                continue
+            if not asked:
+                ego_map, asked = map_source(frame), True  # only for frames with agents in view
+            others = [t for t in frame.agents if t is not track]
+            sample = build_sample(track, others, frame.timestamp, frame.frame_id, ego_map,
+                                  world_from_ego, config)
+            if sample is not None:
+                samples.append(sample)
+    return samples

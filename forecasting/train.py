@@ -1,0 +1,157 @@
+"""Training: a plain loop over pre-collated samples (AdamW, cosine schedule, RTS loss).
+
+``train(...)`` writes into ``out_dir``: ``checkpoint.pt`` after every epoch (for
+``resume``), ``model.pt`` whenever validation minFDE improves, and one JSON line
+per epoch in ``log.jsonl``. The batch order of epoch e depends on (seed, e) only,
+so a resumed run visits the same batches as an uninterrupted one.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from forecasting import checkpoint
+from forecasting.encoding import collate, index_batch
+from forecasting.metrics import forecast_metrics
+from forecasting.model import ForecastModelConfig, Forecaster, build
+from forecasting.rts import assign_regions, fit_region_centers, rts_loss, select_modes
+from forecasting.samples import ForecastDataConfig, ForecastSample
+
+
+@dataclass
+class ForecastTrainConfig:
+    """The ``[forecast_train]`` table. Defaults are the CPU preset."""
+
+    epochs: int = 30
+    batch_size: int = 64
+    lr: float = 1e-3
+    min_lr_fraction: float = 0.05    # the cosine schedule ends at lr * this
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    confidence_weight: float = 1.0
+    num_threads: int = 2
+
+    def __post_init__(self):
+        if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.num_threads < 1:
+            raise ValueError("forecast_train: epochs, batch_size, num_threads must be >= 1 and lr > 0")
+
+
+def collate_for(model: Forecaster, samples: Sequence[ForecastSample], data_config: ForecastDataConfig,
+                with_future: bool = True) -> dict[str, torch.Tensor]:
+    c = model.config
+    batch = collate(samples, data_config.max_neighbors, c.max_polylines, c.polyline_points, with_future)
+    if not model.use_map:
+        batch.pop("map", None)
+        batch.pop("map_valid", None)
+    elif "map" not in batch:
+        raise ValueError("this model was trained with a map; its samples need a map source other than 'none'")
+    return batch
+
+
+@torch.no_grad()
+def predict_batch(model: Forecaster, batch: dict[str, torch.Tensor], batch_size: int = 512):
+    """-> (trajectories [M, K, F, 2], probabilities [M, K]) as numpy, agent frame."""
+    model.eval()
+    trajs, probs = [], []
+    count = batch["history"].shape[0]
+    for start in range(0, count, batch_size):
+        part = index_batch(batch, torch.arange(start, min(start + batch_size, count)))
+        t, p = select_modes(*model(part), model.config.num_modes)
+        trajs.append(t.numpy())
+        probs.append(p.numpy())
+    return np.concatenate(trajs).astype(np.float64), np.concatenate(probs).astype(np.float64)
+
+
+def evaluate(model: Forecaster, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+    trajs, probs = predict_batch(model, batch)
+    return forecast_metrics(trajs, probs, batch["future"].numpy())
+
+
+def _meta(model: Forecaster, data_config: ForecastDataConfig, map_source: str) -> dict:
+    return {"model_config": asdict(model.config), "data_config": asdict(data_config), "use_map": model.use_map,
+            "map_source": map_source, "history_steps": model.history_steps, "future_steps": model.future_steps}
+
+
+def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[ForecastSample],
+          model_config: ForecastModelConfig, train_config: ForecastTrainConfig, data_config: ForecastDataConfig,
+          out_dir: str | Path, map_source: str, seed: int = 0, resume: bool = False,
+          progress: bool = True) -> dict:
+    """Train (or resume) and return ``{"epochs": n, "best": {...val metrics...}, "last": {...}}``."""
+    if not train_samples or not val_samples:
+        raise ValueError(f"training needs samples: got {len(train_samples)} train and {len(val_samples)} val")
+    out_dir = Path(out_dir)
+    torch.set_num_threads(train_config.num_threads)
+    torch.manual_seed(seed)
+    model = build(model_config, data_config.history_steps, data_config.future_steps, map_source != "none")
+    optimizer = torch.optim.AdamW(model.parameters(), lr=train_config.lr, weight_decay=train_config.weight_decay)
+    total_steps = train_config.epochs * math.ceil(len(train_samples) / train_config.batch_size)
+    floor = train_config.min_lr_fraction
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(step / total_steps, 1.0))))
+
+    start_epoch, best, last = 0, {"minFDE": float("inf")}, {}
+    resume_path = out_dir / "checkpoint.pt"
+    if resume and resume_path.is_file():
+        state = checkpoint.load(resume_path)
+        if state.get("train_config") != asdict(train_config) or state["meta"]["map_source"] != map_source:
+            raise ValueError(f"{resume_path}: was written with another [forecast_train] table or map source; "
+                             "resume with the same settings (the learning-rate schedule depends on them)")
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        torch.set_rng_state(state["torch_rng"])
+        start_epoch, best, last = state["epoch"], dict(state["best"]), dict(state["last"])
+    else:
+        endpoints = np.stack([s.future[-1] for s in train_samples])
+        centers = fit_region_centers(endpoints, model_config.num_regions, seed)
+        model.region_centers.copy_(torch.from_numpy(centers).float())
+
+    train_batch = collate_for(model, train_samples, data_config)
+    val_batch = collate_for(model, val_samples, data_config)
+    regions = assign_regions(train_batch["future"][:, -1], model.region_centers)
+    meta = _meta(model, data_config, map_source)
+    log_path = out_dir / "log.jsonl"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if start_epoch == 0:
+        log_path.write_text("", encoding="utf-8")
+
+    for epoch in range(start_epoch, train_config.epochs):
+        model.train()
+        order = torch.randperm(len(train_samples), generator=torch.Generator().manual_seed(seed * 100_003 + epoch))
+        batches = order.split(train_config.batch_size)
+        losses = []
+        bar = tqdm(batches, desc=f"epoch {epoch + 1}/{train_config.epochs}", disable=not progress, leave=False)
+        for index in bar:
+            batch = index_batch(train_batch, index)
+            trajectories, logits = model(batch)
+            loss, parts = rts_loss(trajectories, logits, batch["future"], regions[index],
+                                   model_config.proposals_per_region, train_config.confidence_weight)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), train_config.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            losses.append(loss.item())
+            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+        last = {**evaluate(model, val_batch), "epoch": epoch + 1, "train_loss": float(np.mean(losses))}
+        if progress:
+            tqdm.write(f"epoch {epoch + 1}: loss {last['train_loss']:.3f}  val minADE {last['minADE']:.3f} "
+                       f"minFDE {last['minFDE']:.3f} MR {last['MR']:.3f}")
+        if last["minFDE"] < best["minFDE"]:
+            best = dict(last)
+            checkpoint.save(out_dir / "model.pt", {"meta": meta, "model": model.state_dict(), "metrics": best})
+        checkpoint.save(resume_path, {
+            "meta": meta, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(), "epoch": epoch + 1, "best": best, "last": last,
+            "torch_rng": torch.get_rng_state(), "train_config": asdict(train_config),
+        })
+        with log_path.open("a", encoding="utf-8") as handle:
+            handle.write(json.dumps(last) + "\n")
+    return {"epochs": train_config.epochs, "best": best, "last": last}

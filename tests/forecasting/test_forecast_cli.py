@@ -1,0 +1,111 @@
+import json
+
+import pytest
+
+from eval.cli import main
+from forecasting.frames_io import read_frames, write_frames
+from forecasting.synthetic import make_frames
+
+QUICK = ["--set", "forecast_train.epochs=1", "--set", "forecast_train.num_threads=1",
+         "--set", "forecast_model.d_model=32", "--set", "forecast_model.feedforward=64",
+         "--set", "forecast_model.motion_layers=1", "--set", "forecast_model.map_layers=1",
+         "--set", "forecast_model.num_regions=3", "--set", "forecast_model.proposals_per_region=2",
+         "--set", "forecast_model.num_modes=3", "--set", "forecast_data.max_neighbors=3"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    for split, seed in (("train", 1), ("val", 2), ("test", 3)):
+        write_frames(root / split / "frames.jsonl", make_frames(1, seed, split))
+    return root
+
+
+def test_frames_round_trip(dataset):
+    frames = read_frames(dataset / "train" / "frames.jsonl")
+    again = make_frames(1, 1, "train")
+    assert [f.frame_id for f in frames] == [f.frame_id for f in again]
+    assert frames[3].gt_map.elements == again[3].gt_map.elements
+    assert (frames[3].agents[2].x == again[3].agents[2].x).all()
+
+
+def test_train_forecast_gt_then_perturbed(dataset, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["train-forecast", "--map-source", "gt", "--data", str(dataset), "--out", str(out),
+                 "--no-progress", *QUICK]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["forecasting"]) == {"gt", "cv", "ctrv"}
+    assert metrics["forecasting"]["gt"]["ci95"]["minFDE"][0] <= metrics["forecasting"]["gt"]["minFDE"]
+    assert (out / "run.json").is_file() and (out / "forecasts-test.jsonl").is_file()
+    assert "minFDE" in capsys.readouterr().out
+    # Train on GT, score on a perturbed GT: the robustness setting.
+    cross = tmp_path / "cross"
+    assert main(["train-forecast", "--map-source", "gt", "--eval-map-source", "perturbed",
+                 "--perturbation", "lateral_shift", "--strength", "2.0", "--data", str(dataset),
+                 "--out", str(cross), "--no-progress", *QUICK]) == 0
+    metrics = json.loads((cross / "metrics.json").read_text())
+    assert metrics["eval_map_source"] == "perturbed"
+    assert metrics["perturbation"] == {"name": "lateral_shift", "strength": 2.0}
+
+
+def test_bad_input_exits_2_with_one_line(dataset, tmp_path, capsys):
+    cases = [
+        (["--map-source", "pred"], "needs a predicted-map file"),
+        (["--map-source", "none", "--eval-map-source", "gt"], "cannot be scored"),
+        (["--map-source", "gt", "--set", "forecast_train.epoch=3"], "unknown key 'epoch'"),
+    ]
+    for extra, message in cases:
+        code = main(["train-forecast", "--data", str(dataset), "--out", str(tmp_path / "x"), *extra])
+        assert code == 2
+        assert message in capsys.readouterr().err
+    assert main(["train-forecast", "--map-source", "gt", "--data", str(tmp_path / "nowhere"),
+                 "--out", str(tmp_path / "y")]) == 2
+    assert "no such dataset folder" in capsys.readouterr().err
+
+
+def test_config_tables_parse_and_default_equals_the_dataclasses():
+    import tomllib
+    from pathlib import Path
+
+    from forecasting.model import ForecastModelConfig
+    from forecasting.samples import ForecastDataConfig
+    from forecasting.train import ForecastTrainConfig
+    from vmn.config import from_dict
+
+    root = Path(__file__).resolve().parents[2] / "configs"
+    tables = {"forecast_model": ForecastModelConfig, "forecast_train": ForecastTrainConfig,
+              "forecast_data": ForecastDataConfig}
+    for preset in ("quick", "default", "paper"):
+        config = tomllib.loads((root / f"{preset}.toml").read_text())
+        built = {name: from_dict(cls, config[name], name) for name, cls in tables.items()}
+        if preset == "default":
+            assert built == {name: cls() for name, cls in tables.items()}
+
+
+def test_train_forecast_with_predicted_maps(dataset, tmp_path):
+    from vmn.io import write_maps
+    from vmn.types import MapElement, VectorMap
+
+    # Stand-in predictions: the GT elements with made-up confidences, for every frame of every split.
+    maps = []
+    for split in ("train", "val", "test"):
+        for frame in read_frames(dataset / split / "frames.jsonl"):
+            elements = [MapElement(e.label, e.points, 0.8, [0.5] * len(e.points)) for e in frame.gt_map.elements]
+            maps.append(VectorMap(frame.frame_id, elements, frame.gt_map.window))
+    write_maps(tmp_path / "pred.jsonl", maps)
+    out = tmp_path / "run"
+    assert main(["train-forecast", "--map-source", "pred", "--pred-maps", str(tmp_path / "pred.jsonl"),
+                 "--data", str(dataset), "--out", str(out), "--no-progress", *QUICK]) == 0
+    assert "pred" in json.loads((out / "metrics.json").read_text())["forecasting"]
+
+
+def test_bad_frames_file_names_the_line(tmp_path):
+    path = tmp_path / "frames.jsonl"
+    write_frames(path, make_frames(1, 0)[:2])
+    lines = path.read_text().splitlines()
+    path.write_text(lines[0] + "\n" + lines[1].replace('"timestamp"', '"time"') + "\n")
+    with pytest.raises(ValueError, match=r"frames.jsonl:2: timestamp: missing"):
+        read_frames(path)
+    path.write_text("{not json\n")
+    with pytest.raises(ValueError, match=r"frames.jsonl:1: invalid JSON"):
+        read_frames(path)

@@ -1,0 +1,134 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import forecasting
+import forecasting.train
+from forecasting import checkpoint
+from forecasting.inference import forecast_records, read_forecasts, write_forecasts
+from forecasting.map_sources import GroundTruthMap, NoMap
+from forecasting.model import ForecastModelConfig
+from forecasting.samples import ForecastDataConfig, extract_samples
+from forecasting.train import ForecastTrainConfig, train
+
+TINY = ForecastModelConfig(d_model=32, feedforward=64, motion_layers=1, map_layers=1, social_layers=1,
+                           subgraph_layers=2, num_regions=3, proposals_per_region=2, num_modes=3,
+                           max_polylines=6, polyline_points=8)
+DATA = ForecastDataConfig(max_neighbors=4)
+
+
+def fit(frames, out, source=GroundTruthMap(), name="gt", epochs=2, resume=False, seed=0):
+    train_samples = extract_samples(frames["train"][:10], source, DATA)
+    val_samples = extract_samples(frames["val"][:4], source, DATA)
+    config = ForecastTrainConfig(epochs=epochs, batch_size=32, num_threads=1)
+    return train(train_samples, val_samples, TINY, config, DATA, out, name, seed=seed, resume=resume,
+                 progress=False)
+
+
+def test_training_writes_safe_checkpoints_and_a_log(synthetic_frames, tmp_path):
+    result = fit(synthetic_frames, tmp_path)
+    assert result["last"]["epoch"] == 2 and np.isfinite(result["best"]["minFDE"])
+    for name in ("model.pt", "checkpoint.pt"):
+        payload = torch.load(tmp_path / name, weights_only=True)
+        assert payload["format"] == checkpoint.FORMAT and payload["meta"]["map_source"] == "gt"
+    lines = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [line["epoch"] for line in lines] == [1, 2]
+    assert not list(tmp_path.glob(".*"))  # no temporary files left behind
+
+
+def test_same_seed_same_numbers_and_resume_matches(synthetic_frames, tmp_path, monkeypatch):
+    straight = fit(synthetic_frames, tmp_path / "a", epochs=2)
+    again = fit(synthetic_frames, tmp_path / "b", epochs=2)
+    assert straight["last"] == again["last"]
+    # Interrupt the run during its second epoch's validation, then resume it.
+    calls = []
+    real_evaluate = forecasting.train.evaluate
+
+    def interrupted(*args):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_evaluate(*args)
+
+    monkeypatch.setattr(forecasting.train, "evaluate", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        fit(synthetic_frames, tmp_path / "c", epochs=2)
+    monkeypatch.setattr(forecasting.train, "evaluate", real_evaluate)
+    assert torch.load(tmp_path / "c" / "checkpoint.pt", weights_only=True)["epoch"] == 1
+    resumed = fit(synthetic_frames, tmp_path / "c", epochs=2, resume=True)
+    assert resumed["last"] == straight["last"]
+    a = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=True)["model"]
+    c = torch.load(tmp_path / "c" / "checkpoint.pt", weights_only=True)["model"]
+    assert all(torch.equal(a[k], c[k]) for k in a)
+    assert [json.loads(x)["epoch"] for x in (tmp_path / "c" / "log.jsonl").read_text().splitlines()] == [1, 2]
+    with pytest.raises(ValueError, match="resume with the same settings"):
+        fit(synthetic_frames, tmp_path / "c", epochs=3, resume=True)
+    other = fit(synthetic_frames, tmp_path / "d", epochs=2, seed=1)
+    assert other["last"]["minFDE"] != straight["last"]["minFDE"]
+
+
+def test_corrupt_or_missing_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(checkpoint.CheckpointError, match="no such checkpoint"):
+        forecasting.load_model(tmp_path / "missing.pt")
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(checkpoint.CheckpointError, match="not a readable checkpoint"):
+        forecasting.load_model(tmp_path / "bad.pt")
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "other.pt")
+    with pytest.raises(checkpoint.CheckpointError, match="not a forecaster checkpoint"):
+        forecasting.load_model(tmp_path / "other.pt")
+
+
+def test_load_model_predicts_world_frame_forecasts(synthetic_frames, tmp_path):
+    fit(synthetic_frames, tmp_path, epochs=1)
+    model = forecasting.load_model(tmp_path / "model.pt")
+    frame = synthetic_frames["test"][3]
+    # The closed loop passes histories up to now: cut the tracks at the frame's time.
+    histories = []
+    for t in frame.agents:
+        keep = t.timestamps <= frame.timestamp + 1e-6
+        histories.append(type(t)(t.track_id, t.agent_type, t.timestamps[keep], t.x[keep], t.y[keep],
+                                 t.heading[keep], t.speed[keep], t.length, t.width, t.valid[keep]))
+    forecasts = model.predict(histories, frame.gt_map, frame.ego_pose)
+    assert len(forecasts) == len(histories)
+    for track, forecast in zip(histories, forecasts):
+        assert forecast.trajectories.shape == (3, 30, 2)
+        np.testing.assert_allclose(forecast.timestamps[0], track.timestamps[-1] + 0.1)
+        # World frame: the first predicted step is near the track's last position.
+        start = np.array([track.x[-1], track.y[-1]])
+        assert np.linalg.norm(forecast.trajectories[:, 0] - start, axis=1).min() < 5.0
+    # Same as the sample path: predict() == predict_samples() moved to the world.
+    samples = [s for s in extract_samples([frame], GroundTruthMap(), model.data_config)]
+    trajs, probs = model.predict_samples(samples)
+    by_id = {t.track_id: f for t, f in zip(histories, forecasts)}
+    for s, traj, p in zip(samples, trajs, probs):
+        world = traj @ s.world_from_agent[:2, :2].T + s.world_from_agent[:2, 2]
+        np.testing.assert_allclose(by_id[s.track_id].trajectories, world, atol=1e-4)
+        np.testing.assert_allclose(by_id[s.track_id].probabilities, p, atol=1e-6)
+    with pytest.raises(ValueError, match="give it a map"):
+        model.predict(histories, None)
+    # The forecast file round-trips.
+    write_forecasts(tmp_path / "f.jsonl", forecast_records(samples, trajs, probs))
+    read = read_forecasts(tmp_path / "f.jsonl")
+    assert [(f, t) for f, t, _ in read] == [(s.frame_id, s.track_id) for s in samples]
+    np.testing.assert_allclose(read[0][2].probabilities, probs[0], atol=1e-12)
+
+
+def test_none_model_predicts_without_a_map(synthetic_frames, tmp_path):
+    fit(synthetic_frames, tmp_path, source=NoMap(), name="none", epochs=1)
+    model = forecasting.load_model(tmp_path / "model.pt")
+    assert not model.uses_map
+    frame = synthetic_frames["test"][0]
+    a = model.predict(frame.agents[:3], None)
+    b = model.predict(frame.agents[:3], frame.gt_map)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x.trajectories, y.trajectories)
+
+
+def test_bad_forecast_file(tmp_path):
+    path = tmp_path / "f.jsonl"
+    path.write_text('{"schema_version": 1, "frame_id": "a/1", "track_id": "x", "timestamps": [0.1],'
+                    ' "trajectories": [[[0, 0]]], "probabilities": [0.5]}\n')
+    with pytest.raises(ValueError, match=r"f.jsonl:1: probabilities"):
+        read_forecasts(path)
