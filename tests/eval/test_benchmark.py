@@ -2,6 +2,7 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from eval.benchmark import run_benchmark
@@ -9,7 +10,9 @@ from eval.cli import main
 from eval.config import load_config
 from vmn.io import read_maps, write_maps
 
-QUICK = Path(__file__).resolve().parents[2] / "configs" / "quick.toml"
+ROOT = Path(__file__).resolve().parents[2]
+QUICK = ROOT / "configs" / "quick.toml"
+BASELINE = ROOT / "baselines" / "quick.json"
 
 
 @pytest.fixture(scope="module")
@@ -50,20 +53,49 @@ def test_a_second_run_skips_unchanged_stages_and_gives_the_same_numbers(quick_ru
     assert again["map"] == metrics["map"]
 
 
-def test_pred_maps_scores_another_mapper(quick_run, tmp_path):
-    config, _, out, metrics, _ = quick_run
-    # "Another mapper" here: the ground truth itself, written as predictions for every split.
-    gt = []
-    for split in ("train", "val", "test"):
-        from forecasting.frames_io import load_split
+@pytest.fixture(scope="module")
+def perfect_maps(quick_run, tmp_path_factory):
+    """"Another mapper": the ground truth itself, written as predictions for every split."""
+    from forecasting.frames_io import load_split
 
-        gt += [f.gt_map for f in load_split(Path(metrics["run"]["data"]), split)]
-    pred_file = tmp_path / "perfect.jsonl"
-    write_maps(pred_file, gt)
-    result = run_benchmark(config, tmp_path / "run", seed=0, pred_maps=pred_file, config_path=str(QUICK),
+    _, root, _, metrics, _ = quick_run
+    gt = [f.gt_map for split in ("train", "val", "test") for f in load_split(Path(metrics["run"]["data"]), split)]
+    path = root / "perfect.jsonl"
+    write_maps(path, gt)
+    return path, gt
+
+
+def test_pred_maps_scores_another_mapper(quick_run, perfect_maps, tmp_path):
+    config = quick_run[0]
+    path, gt = perfect_maps
+    result = run_benchmark(config, tmp_path / "run", seed=0, pred_maps=path, config_path=str(QUICK),
                            log=lambda _: None)
     assert result["map"]["chamfer"]["mAP"] == pytest.approx(1.0)
-    assert len(read_maps(pred_file)) == len(gt)
+    assert len(read_maps(path)) == len(gt)
+
+
+def test_the_quick_run_passes_the_committed_gate(quick_run, capsys):
+    out = quick_run[2]
+    assert main(["regress", "--baseline", str(BASELINE), "--run", str(out)]) == 0, capsys.readouterr().out
+
+
+def test_the_gate_catches_a_degraded_mapper(quick_run, perfect_maps, tmp_path):
+    """Baseline: the benchmark with perfect maps. Candidate: the same maps heavily perturbed."""
+    from forecasting.perturb import perturb
+
+    config = quick_run[0]
+    path, gt = perfect_maps
+    good = tmp_path / "good"
+    run_benchmark(config, good, seed=0, pred_maps=path, config_path=str(QUICK), log=lambda _: None)
+    baseline = tmp_path / "baseline.json"
+    assert main(["regress", "--baseline", str(baseline), "--run", str(good), "--update"]) == 0
+    rng = np.random.default_rng(0)
+    degraded = tmp_path / "degraded.jsonl"
+    write_maps(degraded, [perturb(m, "lateral_shift", 1.5, rng) for m in gt])
+    bad = tmp_path / "bad"
+    run_benchmark(config, bad, seed=0, pred_maps=degraded, config_path=str(QUICK), log=lambda _: None)
+    assert main(["regress", "--baseline", str(baseline), "--run", str(good)]) == 0
+    assert main(["regress", "--baseline", str(baseline), "--run", str(bad)]) == 1
 
 
 def test_run_command_refuses_a_missing_config(tmp_path, capsys):
