@@ -7,7 +7,6 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 
 COLOURS = {"ped_crossing": "tab:blue", "divider": "tab:orange", "boundary": "tab:red", "centerline": "tab:green"}
 

@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Iterable
 
 import numpy as np
 
+from vmn.io import atomic_output
 from vmn.types import AgentTrack, Frame, VectorMap
 
 SCHEMA_VERSION = 1
@@ -58,18 +58,9 @@ def frame_from_dict(data: dict) -> Frame:
 
 def write_frames(path: str | os.PathLike, frames: Iterable[Frame]) -> None:
     """Write atomically (temporary file, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle = tempfile.NamedTemporaryFile("w", encoding="utf-8", dir=path.parent, prefix=f".{path.name}.",
-                                         delete=False)
-    try:
-        with handle:
-            for frame in frames:
-                handle.write(json.dumps(frame_to_dict(frame), allow_nan=False) + "\n")
-        os.replace(handle.name, path)
-    except BaseException:
-        os.unlink(handle.name)
-        raise
+    with atomic_output(path) as handle:
+        for frame in frames:
+            handle.write(json.dumps(frame_to_dict(frame), allow_nan=False) + "\n")
 
 
 def read_frames(path: str | os.PathLike) -> list[Frame]:

@@ -20,12 +20,10 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
-import torch
 
 from forecasting import checkpoint
 from forecasting.model import ForecastModelConfig, Forecaster, build
@@ -33,6 +31,7 @@ from forecasting.samples import ForecastDataConfig, ForecastSample, build_sample
 from forecasting.train import collate_for, predict_batch
 from forecasting.transforms import apply, se2_from_pose
 from vmn.config import from_dict
+from vmn.io import atomic_output
 from vmn.types import AgentTrack, Forecast, VectorMap
 
 FORECAST_SCHEMA_VERSION = 1
@@ -103,18 +102,10 @@ def forecast_records(samples: Sequence[ForecastSample], trajs: np.ndarray, probs
 
 
 def write_forecasts(path: str | os.PathLike, records: Iterable[dict]) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle = tempfile.NamedTemporaryFile("w", encoding="utf-8", dir=path.parent, prefix=f".{path.name}.",
-                                         delete=False)
-    try:
-        with handle:
-            for record in records:
-                handle.write(json.dumps(record, allow_nan=False) + "\n")
-        os.replace(handle.name, path)
-    except BaseException:
-        os.unlink(handle.name)
-        raise
+    """Write atomically (temporary file, then rename)."""
+    with atomic_output(path) as handle:
+        for record in records:
+            handle.write(json.dumps(record, allow_nan=False) + "\n")
 
 
 def read_forecasts(path: str | os.PathLike) -> list[tuple[str, str, Forecast]]:

@@ -36,6 +36,7 @@ from sim.roads import build_road
 from sim.static_map import build_static_map
 from sim.traffic import simulate
 from vmn.datasets.synthetic import FORMAT_VERSION, INTENSITY_SCALE, LIDAR_SCALE, SPLITS
+from vmn.io import atomic_output
 from vmn.types import Window
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -292,6 +293,5 @@ def _manifest(out_dir: Path, plan, seed: int, resolved: dict, cfg: DataConfig) -
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(path)
+    with atomic_output(path) as handle:
+        handle.write(text)
