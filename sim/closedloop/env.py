@@ -187,7 +187,9 @@ class MapClosedLoopEnv(gym.Env):
         for group, forecaster in ((ready, self.forecaster), (short, self.fallback)):
             if group:
                 for track, forecast in zip(group, forecaster.predict(group, usable, pose)):
-                    forecasts[track.track_id] = forecast
+                    if track.track_id != "ego":
+                        forecasts[track.track_id] = forecast
+        tracks = [t for t in tracks if t.track_id != "ego"]
         self._lap("forecast", clock)
         vehicle = self.highway.unwrapped.vehicle
         yaw_rate = self._yaw_rate()
@@ -227,17 +229,20 @@ class MapClosedLoopEnv(gym.Env):
                  vehicle.LENGTH, vehicle.WIDTH, vehicle is env.vehicle))
 
     def _tracks(self, pose: np.ndarray) -> list[AgentTrack]:
-        """Observed histories (last ``HISTORY_STEPS``) of the agents near the ego, world frame."""
+        """Observed histories (last ``HISTORY_STEPS``) of the ego (track ``ego``) and of the agents
+        near it, world frame. The forecaster sees the ego as everyone's neighbour, as in training."""
         tracks = []
         ego_xy = pose[:2, 3]
         for key, rows in self.records.items():
             last = rows[-1]
-            if last[7] or last[0] < self.time - 1e-9 or np.hypot(last[1] - ego_xy[0], last[2] - ego_xy[1]) > \
-                    self.config.perception_radius or len(rows) < 2:
+            is_ego = last[7]
+            if last[0] < self.time - 1e-9 or len(rows) < 2 or (not is_ego and np.hypot(
+                    last[1] - ego_xy[0], last[2] - ego_xy[1]) > self.config.perception_radius):
                 continue
             recent = np.array([r[:5] for r in rows[-HISTORY_STEPS:]])
-            tracks.append(AgentTrack(f"veh-{key}", "car", recent[:, 0], recent[:, 1], recent[:, 2], recent[:, 3],
-                                     recent[:, 4], last[5], last[6], np.ones(len(recent), dtype=bool)))
+            tracks.append(AgentTrack("ego" if is_ego else f"veh-{key}", "ego" if is_ego else "car", recent[:, 0],
+                                     recent[:, 1], recent[:, 2], recent[:, 3], recent[:, 4], last[5], last[6],
+                                     np.ones(len(recent), dtype=bool)))
         return tracks
 
     def _yaw_rate(self) -> float:
