@@ -14,16 +14,16 @@ import sys
 
 #: Implemented subcommands, in the order ``--help`` lists them.
 COMMAND_MODULES = [
-    "eval.commands.evaluate",
     "eval.commands.generate",
-    "eval.commands.viz",
-    "eval.commands.regress",
-    "eval.commands.report",
-    "eval.commands.closed_loop",
-    "eval.commands.run",
-    "eval.commands.train_forecast",
     "eval.commands.train_map",
     "eval.commands.predict_map",
+    "eval.commands.train_forecast",
+    "eval.commands.evaluate",
+    "eval.commands.closed_loop",
+    "eval.commands.run",
+    "eval.commands.regress",
+    "eval.commands.report",
+    "eval.commands.viz",
 ]
 
 
