@@ -22,7 +22,7 @@ from typing import Iterable
 
 import numpy as np
 
-from vmn.io import atomic_output
+from vmn.io import atomic_output, read_json_lines
 from vmn.types import AgentTrack, Frame, VectorMap
 
 SCHEMA_VERSION = 1
@@ -64,21 +64,7 @@ def write_frames(path: str | os.PathLike, frames: Iterable[Frame]) -> None:
 
 
 def read_frames(path: str | os.PathLike) -> list[Frame]:
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: no such file")
-    frames = []
-    with path.open(encoding="utf-8") as handle:
-        for number, line in enumerate(handle, start=1):
-            if not line.strip():
-                continue
-            try:
-                frames.append(frame_from_dict(json.loads(line)))
-            except json.JSONDecodeError as err:
-                raise ValueError(f"{path}:{number}: invalid JSON ({err.msg})") from None
-            except ValueError as err:
-                raise ValueError(f"{path}:{number}: {err}") from None
-    return frames
+    return read_json_lines(path, frame_from_dict)
 
 
 def load_split(data_dir: str | os.PathLike, split: str) -> list[Frame]:

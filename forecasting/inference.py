@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -31,7 +30,7 @@ from forecasting.samples import ForecastDataConfig, ForecastSample, build_sample
 from forecasting.train import collate_for, predict_batch
 from forecasting.transforms import apply, se2_from_pose
 from vmn.config import from_dict
-from vmn.io import atomic_output
+from vmn.io import atomic_output, read_json_lines
 from vmn.types import AgentTrack, Forecast, VectorMap
 
 FORECAST_SCHEMA_VERSION = 1
@@ -110,24 +109,11 @@ def write_forecasts(path: str | os.PathLike, records: Iterable[dict]) -> None:
 
 def read_forecasts(path: str | os.PathLike) -> list[tuple[str, str, Forecast]]:
     """-> [(frame_id, track_id, Forecast)]; errors name the file and line."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: no such file")
-    out = []
-    with path.open(encoding="utf-8") as handle:
-        for number, line in enumerate(handle, start=1):
-            if not line.strip():
-                continue
-            try:
-                data = json.loads(line)
-                if data.get("schema_version") != FORECAST_SCHEMA_VERSION:
-                    raise ValueError(f"schema_version: expected {FORECAST_SCHEMA_VERSION}")
-                forecast = Forecast(data["trajectories"], data["probabilities"], data["timestamps"])
-                out.append((data["frame_id"], data["track_id"], forecast))
-            except json.JSONDecodeError as err:
-                raise ValueError(f"{path}:{number}: invalid JSON ({err.msg})") from None
-            except KeyError as err:
-                raise ValueError(f"{path}:{number}: {err.args[0]}: missing") from None
-            except ValueError as err:
-                raise ValueError(f"{path}:{number}: {err}") from None
-    return out
+
+    def parse(data: dict) -> tuple[str, str, Forecast]:
+        if data.get("schema_version") != FORECAST_SCHEMA_VERSION:
+            raise ValueError(f"schema_version: expected {FORECAST_SCHEMA_VERSION}")
+        forecast = Forecast(data["trajectories"], data["probabilities"], data["timestamps"])
+        return data["frame_id"], data["track_id"], forecast
+
+    return read_json_lines(path, parse)

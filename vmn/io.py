@@ -6,7 +6,7 @@ import os
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import IO, Iterable, Iterator
+from typing import IO, Callable, Iterable, Iterator
 
 from vmn.types import VectorMap
 
@@ -42,11 +42,17 @@ def write_json(path: str | os.PathLike, data) -> None:
         handle.write("\n")
 
 
-def read_maps(path: str | os.PathLike) -> list[VectorMap]:
+def read_json_lines(path: str | os.PathLike, parse: Callable[[dict], object],
+                    error: type[Exception] = ValueError) -> list:
+    """``parse(record)`` for every non-empty line of a JSON Lines file, in order.
+
+    A missing file, bad JSON, or a ``ValueError`` / ``KeyError`` from ``parse`` becomes
+    ``error`` with a one-line message naming the file and line.
+    """
     path = Path(path)
     if not path.is_file():
-        raise MapFileError(f"{path}: no such file")
-    maps, seen = [], set()
+        raise error(f"{path}: no such file")
+    out = []
     with path.open(encoding="utf-8") as handle:
         for number, line in enumerate(handle, start=1):
             if not line.strip():
@@ -54,16 +60,27 @@ def read_maps(path: str | os.PathLike) -> list[VectorMap]:
             try:
                 data = json.loads(line)
             except json.JSONDecodeError as err:
-                raise MapFileError(f"{path}:{number}: invalid JSON ({err.msg} at column {err.colno})") from None
+                raise error(f"{path}:{number}: invalid JSON ({err.msg} at column {err.colno})") from None
             try:
-                vector_map = VectorMap.from_dict(data)
+                out.append(parse(data))
+            except KeyError as err:
+                raise error(f"{path}:{number}: {err.args[0]}: missing") from None
             except ValueError as err:
-                raise MapFileError(f"{path}:{number}: {err}") from None
-            if vector_map.frame_id in seen:
-                raise MapFileError(f"{path}:{number}: frame_id: duplicate frame {vector_map.frame_id!r}")
-            seen.add(vector_map.frame_id)
-            maps.append(vector_map)
-    return maps
+                raise error(f"{path}:{number}: {err}") from None
+    return out
+
+
+def read_maps(path: str | os.PathLike) -> list[VectorMap]:
+    seen = set()
+
+    def parse(data: dict) -> VectorMap:
+        vector_map = VectorMap.from_dict(data)
+        if vector_map.frame_id in seen:
+            raise ValueError(f"frame_id: duplicate frame {vector_map.frame_id!r}")
+        seen.add(vector_map.frame_id)
+        return vector_map
+
+    return read_json_lines(path, parse, MapFileError)
 
 
 def write_maps(path: str | os.PathLike, maps: Iterable[VectorMap]) -> None:
