@@ -87,3 +87,38 @@ def write_maps(path: str | os.PathLike, maps: Iterable[VectorMap]) -> None:
     with atomic_output(path) as handle:
         for vector_map in maps:
             handle.write(json.dumps(vector_map.to_dict(), allow_nan=False) + "\n")
+
+
+def save_torch(path: str | os.PathLike, payload: dict) -> None:
+    """``torch.save`` atomically: a crash never leaves a half-written checkpoint."""
+    import torch
+
+    with atomic_output(path, "wb") as handle:
+        torch.save(payload, handle)
+
+
+def load_torch(path: str | os.PathLike, fmt: str, version: int, required: tuple[str, ...], what: str,
+               error: type[Exception]) -> dict:
+    """A checkpoint dict written by ``save_torch``, read with ``torch.load(weights_only=True)``.
+
+    Checks its ``format``, ``version`` and ``required`` keys; every problem (missing,
+    corrupt or truncated file, another format) becomes ``error`` with a one-line reason.
+    """
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{path}: no such checkpoint file")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types for a damaged file; all mean the same to a user
+        raise error(f"{path}: not a readable checkpoint (corrupt, truncated, or not a tensors-only file "
+                    f"written by vmnbench; torch.load raised {type(err).__name__})") from None
+    if not isinstance(state, dict) or state.get("format") != fmt:
+        raise error(f"{path}: not a {what} checkpoint (no format={fmt!r} entry)")
+    if state.get("version") != version:
+        raise error(f"{path}: checkpoint version {state.get('version')!r}, this code reads {version}")
+    for key in required:
+        if key not in state:
+            raise error(f"{path}: checkpoint has no {key!r} entry")
+    return state

@@ -11,8 +11,7 @@ import json
 import os
 from pathlib import Path
 
-import torch
-
+from vmn.io import atomic_output, load_torch, save_torch
 from vmn.model.config import model_config
 from vmn.model.vectormapnet import VectorMapNet
 
@@ -25,36 +24,15 @@ class CheckpointError(ValueError):
 
 
 def save_checkpoint(path: str | os.PathLike, state: dict, card: dict | None = None) -> None:
-    """torch.save to a temporary file in the same folder, then rename: never a half-written checkpoint."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save({"format": FORMAT, "version": VERSION, **state}, tmp)
-    os.replace(tmp, path)
+    """Written atomically (never a half-written checkpoint), with its JSON card beside it."""
+    save_torch(path, {"format": FORMAT, "version": VERSION, **state})
     if card is not None:
-        card_path = path.with_suffix(".json")
-        tmp_card = card_path.with_name(f".{card_path.name}.{os.getpid()}.tmp")
-        tmp_card.write_text(json.dumps(card, indent=2, default=str) + "\n", encoding="utf-8")
-        os.replace(tmp_card, card_path)
+        with atomic_output(Path(path).with_suffix(".json")) as handle:
+            handle.write(json.dumps(card, indent=2, default=str) + "\n")
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint file")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises many types for a damaged file; all mean the same to a user
-        raise CheckpointError(f"{path}: not a readable checkpoint (corrupt, truncated, or not a tensors-only "
-                              f"file written by vmnbench train-map; torch.load raised {type(err).__name__})") from None
-    if not isinstance(state, dict) or state.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not a VectorMapNet checkpoint (no format={FORMAT!r} entry)")
-    if state.get("version") != VERSION:
-        raise CheckpointError(f"{path}: checkpoint version {state.get('version')!r}, this code reads {VERSION}")
-    for key in ("config", "model"):
-        if key not in state:
-            raise CheckpointError(f"{path}: checkpoint has no {key!r} entry")
-    return state
+    return load_torch(path, FORMAT, VERSION, ("config", "model"), "VectorMapNet", CheckpointError)
 
 
 def model_from_state(state: dict, where: str = "checkpoint") -> VectorMapNet:
