@@ -80,8 +80,27 @@ def test_resume_continues_exactly(frames, tmp_path):
 
 def test_resume_with_another_config_is_refused(frames, tmp_path):
     train(tiny_model_config("lidar"), tiny_train_config(1), frames, [], tmp_path, **QUIET)
-    with pytest.raises(ValueError, match="different config"):
-        train(tiny_model_config("lidar"), tiny_train_config(1, lr=1e-4), frames, [], tmp_path, resume=True, **QUIET)
+    with pytest.raises(ValueError, match=r"different \[map_train\] lr"):
+        train(tiny_model_config("lidar"), tiny_train_config(2, lr=1e-4), frames, [], tmp_path, resume=True, **QUIET)
+    with pytest.raises(ValueError, match=r"different \[map_model\]"):
+        train(tiny_model_config("fusion"), tiny_train_config(2), frames, [], tmp_path, resume=True, **QUIET)
+
+
+def test_resume_with_a_shortened_schedule_equals_a_fresh_short_run(frames, tmp_path):
+    """A long run cut short on resume (decay moved, but after the epochs done) is exactly the
+    short run; moving the decay before the finished epochs is refused."""
+    config = tiny_model_config("lidar")
+    short = tiny_train_config(3, decay_epochs=(2,))
+    train(config, short, frames, [], tmp_path / "short", seed=1, **QUIET)
+    train(config, tiny_train_config(6, decay_epochs=(5,)), frames, [], tmp_path / "cut", seed=1,
+          stop_after_epochs=2, **QUIET)
+    with pytest.raises(ValueError, match="other learning rates"):
+        train(config, tiny_train_config(3, decay_epochs=(1,)), frames, [], tmp_path / "cut", seed=1,
+              resume=True, **QUIET)
+    summary = train(config, short, frames, [], tmp_path / "cut", seed=1, resume=True, **QUIET)
+    assert summary["complete"] and summary["schedule_changes"][0]["at_epoch"] == 2
+    a, b = _state(tmp_path / "short" / "map.pt"), _state(tmp_path / "cut" / "map.pt")
+    assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_second_stage_trains_only_the_generator(frames, tmp_path):

@@ -78,12 +78,18 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
     torch.manual_seed(seed)
     model = VectorMapNet(model_config)
     optimizer = torch.optim.AdamW(model.parameters(), lr=train_config.lr, weight_decay=train_config.weight_decay)
-    start_epoch, step, history = 0, 0, []
+    start_epoch, step, history, schedule_changes = 0, 0, [], []
     last_path = out_dir / "last.pt"
     if resume and last_path.is_file():
         state = load_checkpoint(last_path)
         if state["config"] != config:
-            raise ValueError(f"{last_path}: --resume with a different config than the checkpoint was trained with")
+            _check_schedule_change(state, config, train_config, len(train_frames), seed, world, last_path)
+            schedule_changes = list(state.get("schedule_changes", [])) + [
+                {"at_epoch": state["epoch"], "from": state["config"]["map_train"], "to": config["map_train"]}]
+            log(f"resuming with a changed schedule at epoch {state['epoch']}: the steps already taken are "
+                f"those the new schedule takes")
+        else:
+            schedule_changes = list(state.get("schedule_changes", []))
         model = model_from_state(state, str(last_path))
         optimizer = torch.optim.AdamW(model.parameters(), lr=train_config.lr,
                                       weight_decay=train_config.weight_decay)
@@ -135,10 +141,12 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
             log(_summary_line(record))
             if (epoch + 1) % train_config.checkpoint_every == 0 or last_epoch:
                 state = {"config": config, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                         "epoch": epoch + 1, "step": step, "rng": torch.get_rng_state(), "history": history}
+                         "epoch": epoch + 1, "step": step, "rng": torch.get_rng_state(), "history": history,
+                         "schedule_changes": schedule_changes}
                 save_checkpoint(last_path, state, {**(card or {}), "config": config, "seed": seed,
-                                                   "history": history})
+                                                   "history": history, "schedule_changes": schedule_changes})
     summary = {**(card or {}), "config": config, "seed": seed, "history": history,
+               "schedule_changes": schedule_changes,
                "final": history[-1] if history else None, "world_size": world,
                "complete": len(history) == total_epochs}
     if rank == 0 and summary["complete"]:
@@ -146,6 +154,39 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
     if world > 1:
         dist.barrier()
     return summary
+
+
+#: [map_train] fields that may change on --resume: they shape the rest of the schedule, and
+#: _check_schedule_change verifies that the steps already taken are unaffected.
+SCHEDULE_FIELDS = ("epochs", "finetune_epochs", "decay_epochs", "val_every", "checkpoint_every")
+
+
+def _check_schedule_change(state: dict, config: dict, new: MapTrainConfig, num_frames: int, seed: int,
+                           world: int, path: Path) -> None:
+    """Allow resuming with a shortened or lengthened schedule only when the run so far is exactly
+    what a fresh run with the new schedule would have done: same model, same training fields
+    outside ``SCHEDULE_FIELDS``, the same stage for every finished epoch and the same learning
+    rate at every step taken."""
+    from vmn.model.config import train_config
+
+    old = train_config(state["config"]["map_train"])
+    if state["config"]["map_model"] != config["map_model"]:
+        raise ValueError(f"{path}: --resume with a different [map_model] than the checkpoint was trained with")
+    changed = sorted(k for k, v in to_dict(new).items() if to_dict(old)[k] != v and k not in SCHEDULE_FIELDS)
+    if changed:
+        raise ValueError(f"{path}: --resume with different [map_train] {', '.join(changed)} than the checkpoint "
+                         f"was trained with (only {', '.join(SCHEDULE_FIELDS)} may change)")
+    done = state["epoch"]
+    if done > new.epochs + new.finetune_epochs:
+        raise ValueError(f"{path}: the checkpoint has {done} epochs, more than the new schedule's "
+                         f"{new.epochs + new.finetune_epochs}")
+    if any((epoch < old.epochs) != (epoch < new.epochs) for epoch in range(done)):
+        raise ValueError(f"{path}: the new schedule would have trained the finished epochs in another stage")
+    steps_per_epoch = len(epoch_batches(num_frames, new, seed, 0, 0, world))
+    if any(learning_rate(old, s, steps_per_epoch) != learning_rate(new, s, steps_per_epoch)
+           for s in range(state["step"])):
+        raise ValueError(f"{path}: the new schedule would have used other learning rates for the steps "
+                         f"already taken (e.g. a decay epoch moved before epoch {done})")
 
 
 def _summary_line(record: dict) -> str:
