@@ -37,6 +37,7 @@ from sim.static_map import build_static_map
 from sim.traffic import simulate
 from vmn.datasets.synthetic import FORMAT_VERSION, INTENSITY_SCALE, LIDAR_SCALE, SPLITS
 from vmn.io import atomic_output
+from vmn.shards import shard_items
 from vmn.types import Window
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -217,13 +218,16 @@ def _job(args) -> tuple[str, dict]:
 
 
 def generate_dataset(config: dict | None, out_dir: str | Path, seed: int = 0, workers: int = 1,
-                     progress=None) -> dict:
+                     progress=None, shard: tuple[int, int] | None = None) -> dict | None:
     """Generate (or finish generating) a dataset; returns the manifest.
 
     ``config`` holds the ``data`` and ``sensors`` tables (other tables are ignored).
     Shards already on disk are kept: a killed run resumes where it stopped. A
-    directory generated with another config or seed is refused.
+    directory generated with another config or seed is refused. With ``shard = (i, N)``
+    only every N-th scene of the plan, from the i-th, is generated (``vmn/shards.py``);
+    the manifest is written once every scene is on disk, else None is returned.
     """
+
     out_dir = Path(out_dir)
     cfg, sensors = _resolved(config)
     resolved = {"data": asdict(cfg), "sensors": asdict(sensors)}
@@ -238,8 +242,8 @@ def generate_dataset(config: dict | None, out_dir: str | Path, seed: int = 0, wo
     else:
         _atomic_write(request_path, json.dumps(request, indent=2, sort_keys=True) + "\n")
     plan = scene_plan(cfg)
-    pending = [(split, scene_id, index, seed, resolved, str(out_dir)) for split, scene_id, index in plan
-               if not (out_dir / split / f"{scene_id}.npz").exists()]
+    pending = [(split, scene_id, index, seed, resolved, str(out_dir)) for split, scene_id, index
+               in shard_items(plan, shard) if not (out_dir / split / f"{scene_id}.npz").exists()]
     totals: dict = {}
     if workers > 1 and len(pending) > 1:
         import multiprocessing
@@ -251,6 +255,8 @@ def generate_dataset(config: dict | None, out_dir: str | Path, seed: int = 0, wo
         for job in pending:
             scene_id, timings = _job(job)
             _accumulate(totals, timings, progress, scene_id)
+    if not all((out_dir / split / f"{scene_id}.npz").exists() for split, scene_id, _ in plan):
+        return None  # other shards' scenes are still missing: their run (or a plain one) merges
     manifest = _manifest(out_dir, plan, seed, resolved, cfg)
     _atomic_write(out_dir / "manifest.json", json.dumps(manifest, indent=2, sort_keys=True) + "\n")
     manifest["timings"] = totals

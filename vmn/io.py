@@ -70,7 +70,11 @@ def read_json_lines(path: str | os.PathLike, parse: Callable[[dict], object],
     return out
 
 
-def read_maps(path: str | os.PathLike) -> list[VectorMap]:
+def read_maps(*paths: str | os.PathLike) -> list[VectorMap]:
+    """The maps of one JSON Lines file, or of several (e.g. the shards of ``predict-map --shard``)
+    in order; a frame id may appear once across them all."""
+    if not paths:
+        raise TypeError("read_maps: give at least one path")
     seen = set()
 
     def parse(data: dict) -> VectorMap:
@@ -80,7 +84,7 @@ def read_maps(path: str | os.PathLike) -> list[VectorMap]:
         seen.add(vector_map.frame_id)
         return vector_map
 
-    return read_json_lines(path, parse, MapFileError)
+    return [m for path in paths for m in read_json_lines(path, parse, MapFileError)]
 
 
 def write_maps(path: str | os.PathLike, maps: Iterable[VectorMap]) -> None:

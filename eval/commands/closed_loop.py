@@ -24,6 +24,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="forecast checkpoint (forecast-*.pt); default: constant velocity")
     parser.add_argument("--plots", type=int, default=3, help="trace plots of the first N episodes (default: 3)")
     parser.add_argument("--out", required=True, type=Path, help="output directory")
+    parser.add_argument("--shard", metavar="i/N", help="drive only shard i of N of the episodes (see vmn/shards.py) "
+                        "into OUT/episodes.shard-i-of-N.jsonl; the shard that finds all N files present writes "
+                        "the merged episodes.jsonl and metrics.json")
 
 
 def run(args: argparse.Namespace, config: dict) -> int:
@@ -31,6 +34,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
     from sim.closedloop.planner import PlannerConfig
     from sim.closedloop.plots import plot_trace
     from sim.closedloop.runner import drive_episode, summarize
+    from vmn.shards import parse_shard, shard_items, shard_suffix
 
     table = dict(config.get("closed_loop", {}))
     episodes = args.episodes if args.episodes is not None else int(table.pop("episodes", 10))
@@ -60,9 +64,10 @@ def run(args: argparse.Namespace, config: dict) -> int:
     (args.out / "figures").mkdir(parents=True, exist_ok=True)
     from tqdm import tqdm
 
+    shard = parse_shard(args.shard)
     results = []
-    with atomic_output(args.out / "episodes.jsonl") as handle:
-        for k in tqdm(range(episodes), desc=f"closed loop ({loop_config.map_source})"):
+    with atomic_output(args.out / f"episodes{shard_suffix(shard)}.jsonl") as handle:
+        for k in tqdm(shard_items(range(episodes), shard), desc=f"closed loop ({loop_config.map_source})"):
             trace = {} if k < args.plots else None
             result = drive_episode(env, args.seed + k, planner, trace=trace)
             results.append(result)
@@ -70,8 +75,27 @@ def run(args: argparse.Namespace, config: dict) -> int:
             if trace is not None:
                 plot_trace(trace, result, args.out / "figures" / f"trace-{loop_config.map_source}-{k:03d}.png")
     env.close()
+    if shard is not None:
+        results = _merged_shards(args.out, shard[1])
+        if results is None:
+            print(f"shard {args.shard}: wrote {len(shard_items(range(episodes), shard))} episodes; "
+                  f"waiting for the other shards to merge")
+            return 0
+        with atomic_output(args.out / "episodes.jsonl") as handle:
+            handle.writelines(json.dumps(r) + "\n" for r in results)
     summary = summarize(results)
     write_json(args.out / "metrics.json", {"schema_version": 1, "closed_loop": {loop_config.map_source: summary}})
     print(" ".join(f"{key}={value:.3f}" if isinstance(value, float) else f"{key}={value}"
                    for key, value in summary.items()))
     return 0
+
+
+def _merged_shards(out: Path, count: int) -> list[dict] | None:
+    """Every shard's episodes in seed order, or None while a shard's file is missing."""
+    from vmn.shards import shard_suffix
+
+    paths = [out / f"episodes{shard_suffix((i, count))}.jsonl" for i in range(count)]
+    if not all(p.is_file() for p in paths):
+        return None
+    results = [json.loads(line) for p in paths for line in p.read_text().splitlines() if line.strip()]
+    return sorted(results, key=lambda r: r["seed"])

@@ -14,7 +14,9 @@ METRICS_SCHEMA_VERSION = 1
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--pred", required=True, type=Path, help="predicted maps, JSON Lines (one VectorMap a line)")
+    parser.add_argument("--pred", required=True, type=Path, nargs="+",
+                        help="predicted maps, JSON Lines (one VectorMap a line); several files (e.g. the shards "
+                             "of `predict-map --shard`) are read as one")
     parser.add_argument("--gt", required=True, type=Path, help="ground-truth maps, JSON Lines, same frame ids")
     parser.add_argument("--out", required=True, type=Path, help="output directory; metrics.json is written there")
     parser.add_argument("--metric", choices=METRICS + ("both",), default="both", help="distance (default: both)")
@@ -25,8 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace, config: dict) -> int:
-    preds, gts = read_maps(args.pred), read_maps(args.gt)
-    for path, maps in ((args.pred, preds), (args.gt, gts)):
+    preds, gts = read_maps(*args.pred), read_maps(args.gt)
+    for path, maps in ((" ".join(map(str, args.pred)), preds), (args.gt, gts)):
         if not maps:
             raise ValueError(f"{path}: no maps in file")
     metrics = METRICS if args.metric == "both" else (args.metric,)

@@ -13,15 +13,19 @@ HELP = "simulate scenes and write a sharded, resumable dataset of camera, LiDAR,
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, help="output directory (re-run to resume)")
     parser.add_argument("--workers", type=int, default=1, help="parallel processes, one scene each (default: 1)")
+    parser.add_argument("--shard", metavar="i/N", help="generate only shard i of N of the scenes (see vmn/shards.py); "
+                        "the manifest is written when every shard's scenes are on disk")
 
 
 def run(args: argparse.Namespace, config: dict) -> int:
+    from vmn.shards import parse_shard, shard_items
     from sim.config import data_config
     from sim.dataset import generate_dataset, scene_plan
 
     if args.workers < 1:
         raise ValueError(f"--workers: need at least 1, got {args.workers}")
-    total = len(scene_plan(data_config(config)))
+    shard = parse_shard(args.shard)
+    total = len(shard_items(scene_plan(data_config(config)), shard))
     start = time.perf_counter()
     done = []
 
@@ -31,9 +35,14 @@ def run(args: argparse.Namespace, config: dict) -> int:
         print(f"\r[{len(done)}/{total} new scenes] {scene_id}: {timings.get('frames', 0)} frames, "
               f"{rate:.1f} frames/s", end="", file=sys.stderr, flush=True)
 
-    manifest = generate_dataset(config, args.out, seed=args.seed, workers=args.workers, progress=progress)
+    manifest = generate_dataset(config, args.out, seed=args.seed, workers=args.workers, progress=progress,
+                                shard=shard)
     if done:
         print(file=sys.stderr)
+    if manifest is None:
+        print(f"shard {args.shard}: {total} scenes on disk; other shards' scenes are missing, so no manifest yet "
+              f"(the last shard to finish, or `vmnbench generate` without --shard, writes it)")
+        return 0
     counts = manifest["counts"]
     for split, count in counts.items():
         elements = ", ".join(f"{k} {v}" for k, v in sorted(count["elements"].items()))

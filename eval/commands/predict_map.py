@@ -18,20 +18,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--kind", default="synthetic", help="dataset kind (default: synthetic)")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--shard", metavar="i/N", help="predict only shard i of N of the frames (see vmn/shards.py); "
+                        "the shards' files together cover the split, and `vmnbench run --pred-maps` or "
+                        "`vmnbench evaluate --pred` take them all")
 
 
 def run(args: argparse.Namespace, config: dict) -> int:
     from vmn.datasets import open_dataset
     from vmn.io import write_maps
     from vmn.model import load_model, predict_frames
+    from vmn.shards import ShardView, parse_shard
 
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)   # only top-p decoding draws random numbers; greedy is deterministic
     model = load_model(args.checkpoint)
+    shard = parse_shard(args.shard)
     frames = open_dataset(args.data, split=args.split, kind=args.kind)
     if len(frames) == 0:
         raise ValueError(f"{args.data}: the {args.split} split has no frames")
+    frames = ShardView(frames, shard)
     maps = predict_frames(model, frames, args.batch_size, progress=True)
     write_maps(args.out, maps)
     print(f"wrote {args.out} ({len(maps)} frames, {sum(len(m.elements) for m in maps)} elements)")

@@ -13,8 +13,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, help="run directory")
     parser.add_argument("--retrain", action="store_true",
                         help="rebuild every stage from scratch, ignoring shipped checkpoints and earlier stages")
-    parser.add_argument("--pred-maps", type=Path,
-                        help="score these predicted maps (JSON Lines covering the train, val and test frames) "
+    parser.add_argument("--pred-maps", type=Path, nargs="+",
+                        help="score these predicted maps (JSON Lines covering the train, val and test frames; "
+                             "several files, e.g. the shards of `predict-map --shard`, are merged) "
                              "instead of the built-in VectorMapNet")
     parser.add_argument("--workers", type=int, help="parallel processes for data generation")
 
