@@ -52,7 +52,7 @@ class BenchmarkConfig:
 
 
 def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: bool = False,
-                  pred_maps: str | Path | None = None, config_path: str | None = None,
+                  pred_maps: str | Path | list | None = None, config_path: str | None = None,
                   log=print) -> dict:
     """Run every stage and return the metrics written to ``out_dir/metrics.json``."""
     from forecasting.samples import ForecastDataConfig
@@ -78,7 +78,7 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
     run_info = json.loads((out_dir / "run.json").read_text())
     metrics: dict = {"schema_version": METRICS_SCHEMA_VERSION,
                      "run": {"config_path": config_path, "seed": seed, "data": str(data_dir),
-                             "data_manifest": data_hash, "pred_maps": str(pred_maps) if pred_maps else None,
+                             "data_manifest": data_hash, "pred_maps": _paths_text(pred_maps),
                              "git_commit": run_info["git_commit"], "vmnbench_version": run_info["vmnbench_version"]}}
     started = time.perf_counter()
     metrics["map"] = {m: map_ap(pred_test, gt_test, m) for m in ("chamfer", "frechet")}
@@ -130,10 +130,15 @@ def _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, p
     """Paths of predicted maps per split (a given file holding all splits, or VectorMapNet's), and
     the VectorMapNet checkpoint (None with ``--pred-maps``)."""
     if pred_maps is not None:
-        path = Path(pred_maps)
-        if not path.is_file():
-            raise FileNotFoundError(f"--pred-maps {path}: no such file")
-        return {split: path for split in SPLITS}, None
+        given = [Path(p) for p in ([pred_maps] if isinstance(pred_maps, (str, Path)) else pred_maps)]
+        for path in given:
+            if not path.is_file():
+                raise FileNotFoundError(f"--pred-maps {path}: no such file")
+        if len(given) == 1:
+            return {split: given[0] for split in SPLITS}, None
+        merged = out_dir / "maps" / "pred-given.jsonl"   # the shards of predict-map --shard, as one file
+        write_maps(merged, read_maps(*given))
+        return {split: merged for split in SPLITS}, None
     from vmn.datasets import open_dataset
 
     map_pt = _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, log)
@@ -154,7 +159,7 @@ def _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, p
 def _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, log) -> Path:
     shipped = Path(bench.checkpoints) / "map.pt"
     tables = {"map_model": config.get("map_model", {}), "map_train": config.get("map_train", {})}
-    if shipped.is_file() and not stages.force and _card_matches(shipped, tables):
+    if shipped.is_file() and not stages.force and _card_matches(shipped, config, "map"):
         log(f"[train-map] using the shipped checkpoint {shipped}")
         return shipped
     from vmn.datasets import open_dataset
@@ -179,7 +184,7 @@ def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, s
     tables = {"forecast_model": config.get("forecast_model", {}), "forecast_train": config.get("forecast_train", {}),
               "forecast_data": config.get("forecast_data", {})}
     shipped = Path(bench.checkpoints) / f"forecast-{source}.pt"
-    if shipped.is_file() and not stages.force and _card_matches(shipped, tables):
+    if shipped.is_file() and not stages.force and _card_matches(shipped, config, "forecast"):
         return load_model(shipped)
     run_dir = out_dir / f"forecast-{source}"
     key = {**tables, "source": source, "data": data_hash, "seed": seed,
@@ -292,6 +297,12 @@ def _closed_loop(config, bench, seed, forecasters, map_pt) -> dict:
     return results
 
 
+def _paths_text(paths) -> str | None:
+    if not paths:
+        return None
+    return str(paths) if isinstance(paths, (str, Path)) else " ".join(str(p) for p in paths)
+
+
 def _maps_for(maps, frames, path) -> list:
     """The maps of ``frames``, in their order (a --pred-maps file may hold other splits too)."""
     by_id = {m.frame_id: m for m in maps}
@@ -301,12 +312,35 @@ def _maps_for(maps, frames, path) -> list:
     return [by_id[f.frame_id] for f in frames]
 
 
-def _card_matches(checkpoint: Path, tables: dict) -> bool:
-    """Whether a shipped checkpoint's card records the same config tables as this run."""
+def model_tables(config: dict, model: str) -> dict:
+    """The config tables that define a trained model (``model`` = "map" or "forecast"), with
+    every default filled in and in JSON's types (lists, not tuples), so that a card and a run
+    compare equal however each spelt them."""
+    import json
+    from dataclasses import asdict
+
+    if model == "map":
+        from vmn.model.config import model_config, train_config
+
+        tables = {"map_model": asdict(model_config(config.get("map_model"))),
+                  "map_train": asdict(train_config(config.get("map_train")))}
+    else:
+        from forecasting.model import ForecastModelConfig
+        from forecasting.samples import ForecastDataConfig
+        from forecasting.train import ForecastTrainConfig
+
+        tables = {name: asdict(from_dict(cls, config.get(name), name))
+                  for name, cls in (("forecast_model", ForecastModelConfig), ("forecast_train", ForecastTrainConfig),
+                                    ("forecast_data", ForecastDataConfig))}
+    return json.loads(json.dumps(tables))
+
+
+def _card_matches(checkpoint: Path, config: dict, model: str) -> bool:
+    """Whether a shipped checkpoint's card records the same (resolved) config tables as this run."""
     import json
 
     card = checkpoint.with_suffix(".json")
     if not card.is_file():
         return False
     recorded = json.loads(card.read_text()).get("config", {})
-    return all(recorded.get(name, {}) == value for name, value in tables.items() if value)
+    return all(recorded.get(name) == value for name, value in model_tables(config, model).items())
