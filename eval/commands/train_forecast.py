@@ -5,6 +5,11 @@ for ``--resume``), ``log.jsonl``, ``run.json`` (config, seed, versions),
 ``metrics.json`` (the model and the CV / CTRV baselines on the test split, with
 bootstrap 95% intervals) and ``forecasts-test.jsonl`` (format in
 ``forecasting/inference.py``).
+
+``--kind av2`` reads a folder of Argoverse 2 sensor logs instead: tracks from each
+log's ``annotations.feather`` at its 10 Hz annotation frames, with the log's map as
+the ``gt`` source; the last log (by id) is the test split, the others train, the
+last part of each train log is val (``vmn.datasets.av2.forecast_splits``).
 """
 from __future__ import annotations
 
@@ -26,8 +31,10 @@ from forecasting.samples import ForecastDataConfig, extract_samples
 from forecasting.train import ForecastTrainConfig, train
 from vmn.config import from_dict
 from vmn.io import write_json
+from vmn.types import Frame
 
 NAME = "train-forecast"
+KINDS = ("synthetic", "av2")
 HELP = "Train the mmTransformer-style forecaster with a map source (none, gt, pred, perturbed) and score it"
 METRICS_SCHEMA_VERSION = 1
 
@@ -36,7 +43,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map-source", required=True, choices=MAP_SOURCES, help="map the model trains with")
     parser.add_argument("--data", required=True, type=Path,
                         help="a `vmnbench generate` dataset, or a folder of <split>/frames.jsonl "
-                             "(see forecasting/frames_io.py)")
+                             "(see forecasting/frames_io.py); with --kind av2, a folder of Argoverse 2 sensor logs")
+    parser.add_argument("--kind", default="synthetic", choices=KINDS,
+                        help="dataset kind (default: synthetic); av2: sensor logs sorted by id, the last one "
+                             "tests, the others train (their last part: val)")
     parser.add_argument("--out", required=True, type=Path, help="run folder to write")
     parser.add_argument("--eval-map-source", choices=MAP_SOURCES,
                         help="map the test split is scored with (default: the training one)")
@@ -62,9 +72,10 @@ def run(args: argparse.Namespace, config: dict) -> int:
     from eval.config import write_run_info
     write_run_info(args.out, config, args.seed, " ".join(["vmnbench"] + sys.argv[1:]))
     started = time.time()
-    train_samples = extract_samples(load_split(args.data, "train"), train_source, data_config)
-    val_samples = extract_samples(load_split(args.data, "val"), train_source, data_config)
-    test_samples = extract_samples(load_split(args.data, "test"), eval_source, data_config)
+    frames = _split_frames(args.data, args.kind, data_config)
+    train_samples = extract_samples(frames["train"], train_source, data_config)
+    val_samples = extract_samples(frames["val"], train_source, data_config)
+    test_samples = extract_samples(frames["test"], eval_source, data_config)
     print(f"samples: {len(train_samples)} train, {len(val_samples)} val, {len(test_samples)} test "
           f"(map source {args.map_source}, scored with {eval_source_name})")
     if not test_samples:
@@ -96,6 +107,15 @@ def run(args: argparse.Namespace, config: dict) -> int:
     print(format_table(forecasting))
     print(f"wrote {args.out / 'metrics.json'}")
     return 0
+
+
+def _split_frames(data: Path, kind: str, data_config: ForecastDataConfig) -> dict[str, list[Frame]]:
+    """{"train", "val", "test"} -> frames."""
+    if kind == "av2":
+        from vmn.datasets.av2 import forecast_splits
+
+        return forecast_splits(data, horizon_s=data_config.future_steps * data_config.dt)
+    return {split: load_split(data, split) for split in ("train", "val", "test")}
 
 
 def _source(name: str, args: argparse.Namespace):

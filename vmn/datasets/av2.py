@@ -16,6 +16,12 @@ Map conversion (the rules MapTR uses for Argoverse 2):
 
 Elements are moved into the ego frame with the ego's planar pose (x, y, yaw; roll
 and pitch change BEV positions by millimetres at 30 m) and clipped to the window.
+
+Forecasting on sensor logs (``annotation_frames``, ``forecast_splits``): one
+sensorless ``Frame`` per annotation timestamp (10 Hz), frame id ``<log id>/<timestamp
+ns>``, carrying the log's tracks and its converted map at the ego pose, so that
+``forecasting.samples.extract_samples`` cuts history/future windows from it as from
+synthetic frames. The split rule for a folder of logs is in ``forecast_splits``.
 """
 from __future__ import annotations
 
@@ -211,6 +217,76 @@ def log_frames(log_dir: str | Path, window: Window = DEFAULT_WINDOW, classes=MAP
         frames.append(Frame(frame_id, t_ns * 1e-9, [], read_lidar(sweep), pose,
                             map_at_pose(city_map, pose, frame_id, window, classes), tracks))
     return frames
+
+
+def find_logs(root: str | Path) -> list[Path]:
+    """Sensor-log folders at or below ``root`` (any depth), sorted by log id.
+
+    A log folder holds ``annotations.feather`` and ``city_SE3_egovehicle.feather``;
+    ``root`` itself may be one.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: no such folder")
+    logs = {p.parent for p in root.rglob("annotations.feather") if (p.parent / "city_SE3_egovehicle.feather").is_file()}
+    ids = [log.name for log in logs]
+    repeated = sorted({i for i in ids if ids.count(i) > 1})
+    if repeated:
+        raise ValueError(f"{root}: log {repeated[0]} appears in more than one folder")
+    return sorted(logs, key=lambda log: log.name)
+
+
+def annotation_frames(log_dir: str | Path, window: Window = DEFAULT_WINDOW, classes=LABELS,
+                      reader: str = "plain") -> list[Frame]:
+    """One sensorless ``Frame`` per annotation timestamp of a sensor log, for forecasting.
+
+    Frame ids are ``<log id>/<timestamp ns>``; a frame's agents are the whole tracks
+    (``annotation_tracks``) of the objects annotated at its timestamp, plus the ego,
+    and its map is the log's map in its ego frame, centrelines included by default
+    (as in the synthetic ground truth the forecaster trains on).
+    """
+    log_dir = Path(log_dir)
+    city_map = load_city_map(find_map_archive(log_dir), reader)
+    pose_times, poses = read_poses(log_dir)
+    tracks = annotation_tracks(log_dir)
+    frames = []
+    for step, t_ns in enumerate(np.unique(_read_feather(log_dir / "annotations.feather")["timestamp_ns"])):
+        pose = pose_at(pose_times, poses, t_ns)
+        frame_id = f"{log_dir.name}/{t_ns}"
+        # Only objects seen now can be forecast or be neighbours; leaving the others out
+        # changes no sample and spares the sampler most of its work.
+        present = [t for t in tracks if t.valid[step]]
+        frames.append(Frame(frame_id, t_ns * 1e-9, [], np.zeros((0, 4), np.float32), pose,
+                            map_at_pose(city_map, pose, frame_id, window, classes), present))
+    return frames
+
+
+def forecast_splits(root: str | Path, horizon_s: float = 3.0, val_fraction: float = 0.2,
+                    window: Window = DEFAULT_WINDOW, classes=LABELS) -> dict[str, list[Frame]]:
+    """Train / val / test frames (``annotation_frames``) of the sensor logs under ``root``.
+
+    The rule, deterministic: logs sorted by id; the last log is the test split, the
+    others train. Of each train log, the frames in the last ``val_fraction`` of the
+    time that has a full future (``horizon_s`` seconds) after it are val, and only
+    frames whose future ends before that part begins are train, so no val target
+    is a train target.
+    With the sample's two logs: train and val from 7fab2350, test on adcf7d18.
+    """
+    logs = find_logs(root)
+    if len(logs) < 2:
+        raise ValueError(f"{root}: forecasting needs at least two Argoverse 2 sensor logs (annotations.feather "
+                         f"+ city_SE3_egovehicle.feather), found {len(logs)}")
+    if not 0 < val_fraction < 1:
+        raise ValueError(f"val_fraction: expected a value in (0, 1), got {val_fraction}")
+    splits = {"train": [], "val": [], "test": annotation_frames(logs[-1], window, classes)}
+    for log in logs[:-1]:
+        frames = annotation_frames(log, window, classes)
+        # Frames later than last_start have no full future; val takes the last part of the rest.
+        start, last_start = frames[0].timestamp, frames[-1].timestamp - horizon_s
+        val_start = last_start - val_fraction * (last_start - start)
+        splits["val"] += [f for f in frames if f.timestamp >= val_start]
+        splits["train"] += [f for f in frames if f.timestamp + horizon_s < val_start]
+    return splits
 
 
 def annotation_tracks(log_dir: str | Path) -> list[AgentTrack]:
