@@ -34,6 +34,8 @@ class PlannerConfig:
     speed_fractions: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
     min_lane_width: float = 2.5                # m between two lines that bound one lane
     max_lane_width: float = 6.0                # highway-env racetrack lanes are 5 m wide
+    max_lane_distance: float = 3.0             # m: a lane centre further from the ego is not its lane
+    successor_gap: float = 1.0                 # m between a lane segment's end and the next one's start
     station_spacing: float = 2.0               # m between cross-sections when deriving lane centres
     path_length: float = 80.0                  # m of reference path kept ahead
     idm_accel: float = 1.5                     # m/s^2
@@ -44,11 +46,14 @@ class PlannerConfig:
     max_decel: float = 6.0                     # m/s^2 the rollout may brake with
     corridor_margin: float = 0.5               # m beyond the two half-widths for an agent to count as ahead
     drivable_half_width: float = 2.0           # m either side of a lane centre that is drivable
-    lookahead_min: float = 4.0                 # m, pure pursuit
-    lookahead_time: float = 0.8                # s, pure pursuit lookahead grows with speed
-    wheelbase: float = 2.5                     # m
-    ego_length: float = 4.6
-    ego_width: float = 1.9
+    # Pure pursuit drives inside a curve of radius R on a circle of radius sqrt(R^2 - L^2):
+    # a short lookahead L keeps highway-env's 15-20 m hairpins within the lane.
+    lookahead_min: float = 3.0                 # m, pure pursuit
+    lookahead_time: float = 0.4                # s, pure pursuit lookahead grows with speed
+    # highway-env's vehicles are 5 m x 2 m, and its kinematic bicycle turns at
+    # speed * sin(beta) / (length / 2) with beta = atan(tan(steering) / 2).
+    ego_length: float = 5.0
+    ego_width: float = 2.0
 
 
 @dataclass
@@ -83,17 +88,22 @@ def lane_centerlines(vector_map: VectorMap | None, cfg: PlannerConfig) -> list[n
     if not lines:
         lines = _centres_between_lines([e.points for e in vector_map.elements
                                         if e.label in ("divider", "boundary")], vector_map, cfg)
-    forward = []
-    for line in lines:
-        if len(line) >= 2 and np.linalg.norm(line[-1] - line[0]) > 1.0:
-            forward.append(line if line[-1, 0] >= line[0, 0] else line[::-1])
-    return forward
+    return [_pointing_forward(line) for line in lines if len(line) >= 2 and _length(line) > 1.0]
+
+
+def _pointing_forward(line: np.ndarray) -> np.ndarray:
+    """``line`` ordered the way the ego drives: by its direction where it passes closest to the
+    ego, not by its end points, which a hairpin or roundabout brings back behind the start."""
+    nearest = int(np.argmin(np.hypot(line[:, 0], line[:, 1])))
+    tangent = line[min(nearest + 1, len(line) - 1)] - line[max(nearest - 1, 0)]
+    return line if tangent[0] >= 0 else line[::-1]
 
 
 def _centres_between_lines(lines: list[np.ndarray], vector_map: VectorMap, cfg: PlannerConfig) -> list[np.ndarray]:
     """Lane centres from the lines that cross the ego's cross-section (x = 0): two neighbouring
     lines a lane width apart bound a lane, whose centre runs midway between them, each point
     of one line paired with its nearest point on the other (so the centre follows curves)."""
+    lines = _joined(lines, cfg.successor_gap)
     crossings = sorted((y, k) for k, line in enumerate(lines) for y in _crossings_at(line, 0.0))
     centres = []
     for (y_a, a), (y_b, b) in zip(crossings[:-1], crossings[1:]):
@@ -102,6 +112,32 @@ def _centres_between_lines(lines: list[np.ndarray], vector_map: VectorMap, cfg: 
             if centre is not None:
                 centres.append(centre)
     return centres
+
+
+def _joined(lines: list[np.ndarray], gap: float) -> list[np.ndarray]:
+    """Lines whose ends meet (within ``gap``) joined into one: maps cut a divider or boundary
+    where a lane segment ends (highway-env's straight and curved pieces), and a lane centre
+    derived from the pieces would stop at each cut."""
+    lines = [np.asarray(line, dtype=np.float64) for line in lines if len(line) >= 2]
+    joined = True
+    while joined:
+        joined = False
+        for i in range(len(lines)):
+            for j in range(len(lines)):
+                if i == j:
+                    continue
+                a, b = lines[i], lines[j]
+                for first, second in ((a, b), (a, b[::-1]), (a[::-1], b), (a[::-1], b[::-1])):
+                    if np.hypot(*(first[-1] - second[0])) < gap:
+                        lines[i] = np.vstack([first, second[1:]])
+                        del lines[j]
+                        joined = True
+                        break
+                if joined:
+                    break
+            if joined:
+                break
+    return lines
 
 
 def _midline(line_a: np.ndarray, line_b: np.ndarray, cfg: PlannerConfig) -> np.ndarray | None:
@@ -144,9 +180,9 @@ def reference_path(centerlines: list[np.ndarray], yaw_rate: float, speed: float,
                    cfg: PlannerConfig) -> tuple[np.ndarray, bool]:
     """The centre line the ego drives on (nearest to it and pointing its way), from the ego on;
     else an arc continuing its yaw rate. Returns ``(path [N, 2], from_map)``."""
-    best, best_distance = None, 2.0  # a lane centre more than 2 m away is not the ego's lane
-    for line in centerlines:
-        dense = resample_polyline(line, max(int(np.ceil(_length(line))) + 1, 2))
+    best, best_distance = None, cfg.max_lane_distance
+    for k, line in enumerate(centerlines):
+        dense = _chained(k, centerlines, cfg)
         nearest = int(np.argmin(np.hypot(dense[:, 0], dense[:, 1])))
         if nearest == len(dense) - 1:
             continue
@@ -180,7 +216,6 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
     agents = [AgentForecast(_padded(a.trajectory, len(times)), a.length, a.width, a.kind) for a in agents]
     agent_traces = [_agent_trace(a, times) for a in agents]
     score_cfg = ScoreConfig()
-    reference = shapely.LineString(path)
     best = None
     for offset in offsets:
         shifted = _offset_path(path, offset)
@@ -195,9 +230,9 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
                 shapely.points(ego.corners().reshape(-1, 2)), drivable)))
             multiplier = float(not collided) * float(outside <= score_cfg.drivable_tolerance)
             ttc_ok = float(min_time_to_collision(ego, near, score_cfg).min() >= score_cfg.ttc_threshold)
-            # Progress along the unshifted path: an offset to the outside of a curve is longer,
-            # not further.
-            progress = reference.project(shapely.Point(xy[-1])) / max(speed_limit * cfg.horizon, 1e-6)
+            # Progress is the distance driven along the proposal's own path: measured along the
+            # unshifted one, an offset to the inside of a curve would look further.
+            progress = s[-1] / max(speed_limit * cfg.horizon, 1e-6)
             weighted = (5 * min(progress, 1.0) + 5 * ttc_ok + 2 * comfort_score(ego, score_cfg)) / 12
             # Prefer the lane centre on ties: PDM-Closed scores offsets the same way.
             score = multiplier * weighted - 1e-3 * abs(offset)
@@ -265,6 +300,24 @@ def _idm_rollout(path, agents, speed, target, times, cfg):
         s[k + 1] = s[k] + 0.5 * (v[k] + v[k + 1]) * cfg.step
     accel[-1] = accel[-2] if len(times) > 1 else 0.0
     return s, v, accel
+
+
+def _chained(first: int, centerlines: list[np.ndarray], cfg: PlannerConfig) -> np.ndarray:
+    """Centre line ``first`` followed by the lines that continue it (starting within
+    ``cfg.successor_gap`` of its end), resampled every metre: a map cuts a lane into segments
+    (highway-env's lanes end where a curve starts), the ego drives across the joins."""
+    chain, used = [centerlines[first]], {first}
+    while sum(_length(c) for c in chain) < cfg.path_length:
+        end = chain[-1][-1]
+        following = [k for k, c in enumerate(centerlines)
+                     if k not in used and np.hypot(*(c[0] - end)) < cfg.successor_gap]
+        if not following:
+            break
+        used.add(following[0])
+        chain.append(centerlines[following[0]])
+    line = np.vstack(chain)
+    line = line[np.r_[True, np.hypot(*np.diff(line, axis=0).T) > 1e-6]]
+    return resample_polyline(line, max(int(np.ceil(_length(line))) + 1, 2))
 
 
 def _project(line, trajectory: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -336,7 +389,15 @@ def _pure_pursuit(trajectory: np.ndarray, speed: float, cfg: PlannerConfig) -> f
     if np.hypot(*target) < 1e-3:
         return 0.0
     alpha = np.arctan2(target[1], target[0])
-    return float(np.arctan2(2 * cfg.wheelbase * np.sin(alpha), max(np.hypot(*target), 1e-3)))
+    curvature = 2 * np.sin(alpha) / max(np.hypot(*target), 1e-3)
+    return steering_for_curvature(curvature, cfg.ego_length)
+
+
+def steering_for_curvature(curvature: float, length: float) -> float:
+    """The steering angle at which highway-env's bicycle model drives an arc of ``curvature``
+    (yaw rate = speed * curvature = speed * sin(beta) / (length / 2), tan(steering) = 2 tan(beta))."""
+    beta = np.arcsin(np.clip(curvature * length / 2, -1.0, 1.0))
+    return float(np.arctan(2 * np.tan(beta)))
 
 
 def _length(line: np.ndarray) -> float:

@@ -61,3 +61,33 @@ def test_a_map_without_the_ego_lane_falls_back_to_its_own_heading():
     result = plan(far_lanes, [], speed=10.0, speed_limit=LIMIT, yaw_rate=0.05)
     assert not result.used_map
     assert result.trajectory[-1, 1] > 0  # it keeps turning left with its own yaw rate
+
+
+@pytest.mark.parametrize("radius", [12.0, 25.0, 80.0])
+def test_steering_drives_highway_envs_bicycle_on_the_asked_arc(radius):
+    """highway-env turns at speed * sin(beta) / (length / 2): the controller must invert that
+    model (a textbook 2.5 m wheelbase would under-steer by half and leave hairpins)."""
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.kinematics import Vehicle
+
+    from sim.closedloop.planner import steering_for_curvature
+
+    vehicle = Vehicle(Road(RoadNetwork.straight_road_network(1, length=1000)), [0.0, 0.0], 0.0, 10.0)
+    vehicle.act({"steering": steering_for_curvature(1 / radius, vehicle.LENGTH), "acceleration": 0.0})
+    for _ in range(20):
+        vehicle.step(0.1)
+    # 2 s at 10 m/s on a circle of the radius asked for turns the heading by 20 m / radius.
+    assert vehicle.heading == pytest.approx(20.0 / radius, rel=1e-6)
+
+
+def test_a_lane_cut_into_pieces_still_gives_one_centre_through_the_cut():
+    """Maps cut dividers and boundaries where a lane segment ends; the centre derived between
+    them must run on past the cut (it used to stop there and leave the planner without a lane)."""
+    elements = []
+    for y, label in ((-LANE / 2, "boundary"), (LANE / 2, "boundary")):
+        elements.append(MapElement(label, np.array([[-20.0, y], [2.0, y]])))
+        elements.append(MapElement(label, np.array([[2.3, y], [30.0, y + 3.0]])))   # the next segment
+    centres = lane_centerlines(VectorMap("test/000000", elements), PlannerConfig())
+    assert len(centres) == 1 and centres[0][:, 0].max() > 25.0
+    result = plan(VectorMap("test/000000", elements), [], speed=10.0, speed_limit=LIMIT)
+    assert result.used_map and result.trajectory[-1, 0] > 30.0
