@@ -49,6 +49,7 @@ class BenchmarkConfig:
     closed_loop_episodes: int = 0
     closed_loop_perturbation: str = "lateral_shift"
     closed_loop_strengths: tuple[float, ...] = (0.5, 1.0)
+    real_data: str = ""                              # Argoverse 2 logs: adds the real-data section
 
 
 def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: bool = False,
@@ -100,6 +101,8 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
         metrics["closed_loop"] = _closed_loop(config, bench, seed, forecasters, map_pt)
         stages.timings["closed-loop"] = time.perf_counter() - started
     stages.timings["evaluate"] = evaluate_seconds
+    if bench.real_data:
+        metrics["real_data"] = _real_data(config, bench, seed, map_pt, out_dir, stages)
     metrics["timings"] = {name: round(seconds, 1) for name, seconds in stages.timings.items()}
 
     figure_dir = out_dir / "figures"
@@ -114,6 +117,19 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
     with atomic_output(out_dir / "report.md") as handle:
         handle.write(render_report(metrics, out_dir))
     return metrics
+
+
+def _real_data(config, bench, seed, map_pt, out_dir, stages) -> dict:
+    """The real-data section (``eval/realdata.py``) on ``bench.real_data``'s Argoverse 2 logs."""
+    import json
+
+    from eval.realdata import real_data_report
+
+    key = {"root": str(Path(bench.real_data).resolve()), "seed": seed,
+           "map": file_hash(map_pt) if map_pt is not None else None, **model_tables(config, "forecast")}
+    stages.run("real-data", key, [out_dir / "real_data.json"],
+               lambda: real_data_report(bench.real_data, out_dir, config, map_pt, seed=seed))
+    return json.loads((out_dir / "real_data.json").read_text())
 
 
 def _generate(config: dict, bench: BenchmarkConfig, seed: int, stages: Stages) -> Path:

@@ -37,6 +37,10 @@ def render_report(metrics: dict, run_dir: Path | None = None) -> str:
             parts += lines + [""]
     if run_dir is not None:
         parts += _figures_section(Path(run_dir))
+    if metrics.get("real_data"):
+        from eval.realdata import render_real_data
+
+        parts += ["", render_real_data(metrics["real_data"])]
     return "\n".join(parts).rstrip() + "\n"
 
 

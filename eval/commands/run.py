@@ -18,6 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "several files, e.g. the shards of `predict-map --shard`, are merged) "
                              "instead of the built-in VectorMapNet")
     parser.add_argument("--workers", type=int, help="parallel processes for data generation")
+    parser.add_argument("--real-data", type=Path, metavar="AV2_ROOT",
+                        help="a folder of Argoverse 2 sensor logs: add the real-data section to the report "
+                             "(sets benchmark.real_data)")
 
 
 def run(args: argparse.Namespace, config: dict) -> int:
@@ -27,6 +30,10 @@ def run(args: argparse.Namespace, config: dict) -> int:
         raise ValueError("--config: a benchmark needs a config, e.g. configs/default.toml")
     if args.workers is not None:
         config.setdefault("benchmark", {})["workers"] = args.workers
+    if args.real_data is not None:
+        if not args.real_data.is_dir():
+            raise FileNotFoundError(f"--real-data {args.real_data}: no such folder")
+        config.setdefault("benchmark", {})["real_data"] = str(args.real_data)
     metrics = run_benchmark(config, args.out, seed=args.seed, retrain=args.retrain, pred_maps=args.pred_maps,
                             config_path=args.config)
     f = metrics["forecasting"]

@@ -144,3 +144,6 @@ def test_real_data_report_writes_figures_markdown_and_finite_numbers(short_root,
     for figure in metrics["figures"]:
         assert f"({figure})" in text and (out / figure).is_file()
     assert json.loads((out / "real_data.json").read_text())["forecasting"]["gt"]["samples"] == m["samples"]
+    from eval.report import render_report
+    report = render_report({"real_data": metrics}, out)
+    assert "## Real data: Argoverse 2" in report and "Domain gap" in report
