@@ -158,17 +158,23 @@ def _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, p
     from vmn.datasets import open_dataset
 
     map_pt = _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, log)
-    paths = {split: out_dir / "maps" / f"pred-{split}.jsonl" for split in SPLITS}
+    # Train and val maps only feed the training of the predicted-map forecaster: with a shipped
+    # one, the test split is all there is to predict.
+    shipped = Path(bench.checkpoints) / "forecast-pred.pt"
+    needed = ("test",) if shipped.is_file() and not stages.force and _card_matches(shipped, config, "forecast") \
+        else SPLITS
+    paths = {split: out_dir / "maps" / f"pred-{split}.jsonl" for split in needed}
 
     def predict():
         from vmn.model.checkpoint import load_model
         from vmn.model.predict import predict_frames
 
         model = load_model(map_pt)
-        for split in SPLITS:
+        for split in needed:
             write_maps(paths[split], predict_frames(model, open_dataset(data_dir, split), progress=True))
 
-    stages.run("predict-map", {"checkpoint": file_hash(map_pt), "data": data_hash}, list(paths.values()), predict)
+    stages.run("predict-map", {"checkpoint": file_hash(map_pt), "data": data_hash, "splits": list(needed)},
+               list(paths.values()), predict)
     return paths, map_pt
 
 

@@ -12,6 +12,12 @@ import importlib
 import os
 import sys
 
+# Before torch loads OpenMP: idle OpenMP threads sleep instead of spinning. On a small shared
+# machine, spinning threads fight every other process for the cores; VectorMapNet training with
+# 2 threads beside one other busy process measured 15 s a step against 1.7 s with 1 thread and
+# passive waiting (BENCHMARKS.md). A user's own setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 #: Implemented subcommands, in the order ``--help`` lists them.
 COMMAND_MODULES = [
     "eval.commands.generate",
