@@ -200,7 +200,7 @@ def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, s
     from forecasting.inference import load_model
     from forecasting.map_sources import build_map_source
     from forecasting.model import ForecastModelConfig
-    from forecasting.samples import extract_samples
+    from forecasting.samples import extract_samples, extract_training_samples
     from forecasting.train import ForecastTrainConfig, train
 
     tables = {"forecast_model": config.get("forecast_model", {}), "forecast_train": config.get("forecast_train", {}),
@@ -215,7 +215,7 @@ def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, s
     def work():
         map_source = build_map_source(source, pred_maps=pred_paths["train"] if source == "pred" else None)
         val_source = build_map_source(source, pred_maps=pred_paths["val"] if source == "pred" else None)
-        train(extract_samples(frames["train"], map_source, data_config),
+        train(extract_training_samples(frames["train"], map_source, data_config),
               extract_samples(frames["val"], val_source, data_config),
               from_dict(ForecastModelConfig, tables["forecast_model"], "forecast_model"),
               from_dict(ForecastTrainConfig, tables["forecast_train"], "forecast_train"),

@@ -17,7 +17,9 @@ over ``LABELS``. Ground truth has scores 1.0; predicted maps bring their own, so
 the model can learn how far to trust an element.
 
 Each element is resampled to V vertices evenly spaced by arc length, and the P
-elements nearest to the agent are kept.
+elements nearest to the agent are kept (distance from the agent to the element's
+segments, not to its vertices: a long lane drawn with two points passes right by
+the agent although both its vertices are far away).
 """
 from __future__ import annotations
 
@@ -48,6 +50,17 @@ def resample_with_scores(points: np.ndarray, scores: np.ndarray, n: int) -> tupl
     return xy, np.interp(targets, arc, scores)
 
 
+def distance_to_origin(points: np.ndarray) -> float:
+    """Distance from (0, 0) to the polyline ``points`` [N, 2] (its segments; one point is a point)."""
+    if len(points) == 1:
+        return float(np.hypot(*points[0]))
+    start, step = points[:-1], np.diff(points, axis=0)
+    length2 = np.maximum((step ** 2).sum(axis=1), 1e-12)
+    along = np.clip(-(start * step).sum(axis=1) / length2, 0.0, 1.0)
+    closest = start + along[:, None] * step
+    return float(np.min(np.hypot(closest[:, 0], closest[:, 1])))
+
+
 def encode_map(vector_map: VectorMap, max_polylines: int, points_per_polyline: int) -> tuple[np.ndarray, np.ndarray]:
     """A map (already in the agent frame) -> ([P, V, MAP_FEATURES], valid [P])."""
     features = np.zeros((max_polylines, points_per_polyline, MAP_FEATURES), dtype=np.float32)
@@ -55,7 +68,7 @@ def encode_map(vector_map: VectorMap, max_polylines: int, points_per_polyline: i
     elements = vector_map.elements
     if not elements:
         return features, valid
-    distance = [float(np.min(np.hypot(e.points[:, 0], e.points[:, 1]))) for e in elements]
+    distance = [distance_to_origin(e.points) for e in elements]
     for slot, index in enumerate(np.argsort(distance, kind="stable")[:max_polylines]):
         element = elements[index]
         scores = element.point_scores if element.point_scores is not None else np.ones(len(element.points))

@@ -14,6 +14,13 @@ with its current step observed, enough observed history, and a complete future,
 
 The agent frame: origin at the agent's current position, x along its heading.
 Times are matched by timestamp (within half a step), never by index.
+
+Training can cut more samples than there are frames: a frame's tracks span a
+few seconds around its timestamp and the map is static in the world, so a
+sample can also be cut at ``frame.timestamp - k * dt`` (``time_offsets_steps``,
+set from ``[forecast_data] train_offsets_steps``) with the same frame's map.
+Validation and test samples are always cut at the frame times only, so their
+numbers do not depend on this option.
 """
 from __future__ import annotations
 
@@ -37,6 +44,10 @@ class ForecastDataConfig:
     min_history_steps: int = 2       # observed history steps needed (velocity needs two)
     neighbor_radius: float = 30.0    # metres from the agent at the current step
     max_neighbors: int = 8           # nearest ones kept
+    # Training only (see the module docstring): cut training samples at frame.timestamp - k * dt
+    # for every k listed, 0 being the frame time. Frames are 2 Hz keyframes of 10 Hz tracks, so
+    # k = 1..4 are new times between frames; k = 5 would repeat the previous frame's time.
+    train_offsets_steps: tuple[int, ...] = (0, 1, 2, 3, 4)
 
     def __post_init__(self):
         if self.history_steps < 1 or self.future_steps < 1:
@@ -45,6 +56,11 @@ class ForecastDataConfig:
             raise ValueError("forecast_data: need 1 <= min_history_steps <= history_steps")
         if self.dt <= 0 or self.neighbor_radius <= 0 or self.max_neighbors < 0:
             raise ValueError("forecast_data: dt and neighbor_radius must be > 0, max_neighbors >= 0")
+        self.train_offsets_steps = tuple(self.train_offsets_steps)
+        offsets = self.train_offsets_steps
+        if (not offsets or len(set(offsets)) != len(offsets)
+                or not all(isinstance(k, int) and k >= 0 for k in offsets)):
+            raise ValueError(f"forecast_data: train_offsets_steps must be distinct integers >= 0, got {offsets!r}")
 
 
 @dataclass
@@ -149,25 +165,39 @@ def build_sample(track: AgentTrack, others: Sequence[AgentTrack], now: float, fr
 
 
 def extract_samples(frames: Iterable[Frame], map_source: Callable[[Frame], VectorMap | None],
-                    config: ForecastDataConfig = ForecastDataConfig()) -> list[ForecastSample]:
-    """All samples of ``frames`` (see the module docstring); ``map_source(frame)`` gives the ego map."""
+                    config: ForecastDataConfig = ForecastDataConfig(),
+                    time_offsets_steps: Sequence[int] = (0,)) -> list[ForecastSample]:
+    """All samples of ``frames`` (see the module docstring); ``map_source(frame)`` gives the ego map.
+
+    ``time_offsets_steps``: cut at ``frame.timestamp - k * config.dt`` for each k; the default
+    (the frame time only) is what validation and test use. Training passes
+    ``config.train_offsets_steps`` (``extract_training_samples``).
+    """
     samples = []
     for frame in frames:
         world_from_ego = se2_from_pose(frame.ego_pose)
         ego_from_world = invert(world_from_ego)
         window = frame.gt_map.window
         ego_map, asked = None, False
-        for track in frame.agents:
-            if track.track_id == "ego" or track.agent_type == "ego":
-                continue
-            current, current_valid = states_at(track, np.array([frame.timestamp]), config.dt / 2)
-            if not current_valid[0] or not window.contains(apply(ego_from_world, current[:, :2]))[0]:
-                continue
-            if not asked:
-                ego_map, asked = map_source(frame), True  # only for frames with agents in view
-            others = [t for t in frame.agents if t is not track]
-            sample = build_sample(track, others, frame.timestamp, frame.frame_id, ego_map,
-                                  world_from_ego, config)
-            if sample is not None:
-                samples.append(sample)
+        for k in time_offsets_steps:
+            now = frame.timestamp - k * config.dt
+            for track in frame.agents:
+                if track.track_id == "ego" or track.agent_type == "ego":
+                    continue
+                # The window is the ego's at the frame time: the map covers it, whatever the offset.
+                current, current_valid = states_at(track, np.array([now]), config.dt / 2)
+                if not current_valid[0] or not window.contains(apply(ego_from_world, current[:, :2]))[0]:
+                    continue
+                if not asked:
+                    ego_map, asked = map_source(frame), True  # only for frames with agents in view
+                others = [t for t in frame.agents if t is not track]
+                sample = build_sample(track, others, now, frame.frame_id, ego_map, world_from_ego, config)
+                if sample is not None:
+                    samples.append(sample)
     return samples
+
+
+def extract_training_samples(frames: Iterable[Frame], map_source: Callable[[Frame], VectorMap | None],
+                             config: ForecastDataConfig = ForecastDataConfig()) -> list[ForecastSample]:
+    """The training split's samples: ``extract_samples`` at every ``config.train_offsets_steps``."""
+    return extract_samples(frames, map_source, config, config.train_offsets_steps)

@@ -29,14 +29,15 @@ from forecasting.samples import ForecastDataConfig, ForecastSample
 class ForecastTrainConfig:
     """The ``[forecast_train]`` table. Defaults are the CPU preset."""
 
-    epochs: int = 30
+    epochs: int = 6                    # of 5x the keyframe samples (train_offsets_steps)
     batch_size: int = 64
     lr: float = 1e-3
     min_lr_fraction: float = 0.05    # the cosine schedule ends at lr * this
     weight_decay: float = 1e-4
     grad_clip: float = 1.0
     confidence_weight: float = 1.0
-    num_threads: int = 2
+    # One thread: the preset is timed on a 2-core machine that also trains the map model.
+    num_threads: int = 1
 
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.num_threads < 1:

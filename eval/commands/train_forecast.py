@@ -27,7 +27,7 @@ from forecasting.inference import forecast_records, load_model, write_forecasts
 from forecasting.map_sources import MAP_SOURCES, build_map_source
 from forecasting.model import ForecastModelConfig
 from forecasting.perturb import PERTURBATIONS
-from forecasting.samples import ForecastDataConfig, extract_samples
+from forecasting.samples import ForecastDataConfig, extract_samples, extract_training_samples
 from forecasting.train import ForecastTrainConfig, train
 from vmn.config import from_dict
 from vmn.io import write_json
@@ -73,7 +73,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
     write_run_info(args.out, config, args.seed, " ".join(["vmnbench"] + sys.argv[1:]))
     started = time.time()
     frames = _split_frames(args.data, args.kind, data_config)
-    train_samples = extract_samples(frames["train"], train_source, data_config)
+    train_samples = extract_training_samples(frames["train"], train_source, data_config)
     val_samples = extract_samples(frames["val"], train_source, data_config)
     test_samples = extract_samples(frames["test"], eval_source, data_config)
     print(f"samples: {len(train_samples)} train, {len(val_samples)} val, {len(test_samples)} test "

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from forecasting.encoding import MAP_FEATURES, collate, encode_map
+from forecasting.encoding import MAP_FEATURES, collate, distance_to_origin, encode_map
 from forecasting.map_sources import GroundTruthMap, NoMap
 from forecasting.model import ForecastModelConfig, build
 from forecasting.rts import assign_regions, fit_region_centers, rts_loss, select_modes
@@ -40,6 +40,19 @@ def test_map_encoding_features():
     assert not features[2].any()
     features, valid = encode_map(vector_map, max_polylines=1, points_per_polyline=5)
     assert valid.tolist() == [True] and features[0, 0, 0] == 0.0             # only the nearest kept
+
+
+def test_nearest_elements_by_distance_to_their_segments():
+    # A long two-point lane passing 1 m beside the agent is nearer than a short one 5 m ahead,
+    # although both of the lane's vertices are 40 m away.
+    vector_map = VectorMap("s/1", [
+        MapElement("divider", [[5.0, 0.0], [6.0, 0.0]]),
+        MapElement("centerline", [[-40.0, 1.0], [40.0, 1.0]]),
+    ])
+    features, valid = encode_map(vector_map, max_polylines=1, points_per_polyline=5)
+    assert valid.tolist() == [True] and features[0, 0, 6 + LABELS.index("centerline")] == 1
+    assert distance_to_origin(np.array([[3.0, 4.0]])) == 5.0
+    assert distance_to_origin(np.array([[3.0, 4.0], [6.0, 8.0]])) == 5.0    # the nearest end of a segment
 
 
 def test_shapes_and_cumulative_offsets(samples):

@@ -5,7 +5,7 @@ from hypothesis import strategies as st
 
 from forecast_helpers import frame_with, straight_track, times
 from forecasting.map_sources import GroundTruthMap, NoMap
-from forecasting.samples import ForecastDataConfig, extract_samples, states_at
+from forecasting.samples import ForecastDataConfig, extract_samples, extract_training_samples, states_at
 from forecasting.transforms import apply, invert, se2, se2_from_pose, transform_map
 
 coords = st.floats(-1e3, 1e3, allow_nan=False)
@@ -116,3 +116,29 @@ def test_times_matched_by_timestamp_not_index():
 def test_bad_config_is_refused():
     with pytest.raises(ValueError, match="min_history_steps"):
         ForecastDataConfig(min_history_steps=20)
+
+
+def test_training_offsets_cut_earlier_samples_with_the_frame_map():
+    t = times()   # 0 .. 4 s; the frame is at 1.0 s, so 1 s of history and 3 s of future just fit
+    agents = [straight_track("ego", 0, 0, 0, 10.0, t, "ego"), straight_track("a", 0, 3, 0, 10.0, times(-1.0, 4.0))]
+    frame = frame_with(agents, now=1.0)
+    config = ForecastDataConfig(train_offsets_steps=(0, 2))
+    # Validation and test: the frame time only, whatever the option says.
+    np.testing.assert_allclose([s.future_timestamps[0] for s in extract_samples([frame], GroundTruthMap(), config)],
+                               [1.1])
+    samples = extract_training_samples([frame], GroundTruthMap(), config)
+    np.testing.assert_allclose([s.future_timestamps[0] for s in samples], [1.1, 0.9])
+    early = samples[1]
+    assert early.frame_id == frame.frame_id
+    # Cut at 0.8 s the agent stands 2 m further back: the frame's (static) map moves with it.
+    np.testing.assert_allclose(early.world_from_agent[:2, 2], [8.0, 3.0], atol=1e-9)
+    np.testing.assert_allclose(early.map.elements[0].points, samples[0].map.elements[0].points + [2.0, 0.0],
+                               atol=1e-9)
+    # The future ends at 3.8 s, still inside the track (which ends at 4 s).
+    np.testing.assert_allclose(early.future[-1], [30.0, 0.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("offsets", [(), (0, 0), (-1,), (1.5,)])
+def test_bad_training_offsets_are_refused(offsets):
+    with pytest.raises(ValueError, match="train_offsets_steps"):
+        ForecastDataConfig(train_offsets_steps=offsets)
