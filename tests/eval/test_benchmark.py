@@ -101,3 +101,29 @@ def test_the_gate_catches_a_degraded_mapper(quick_run, perfect_maps, tmp_path):
 def test_run_command_refuses_a_missing_config(tmp_path, capsys):
     assert main(["run", "--out", str(tmp_path)]) == 2
     assert "--config" in capsys.readouterr().err
+
+
+def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path):
+    """scripts/ship_checkpoints.py packs a run's models with cards; a fresh run with them as
+    benchmark.checkpoints trains nothing and scores the same; another config trains again."""
+    import subprocess
+    import sys
+
+    config, root, out, metrics, _ = quick_run
+    shipped = tmp_path / "shipped"
+    done = subprocess.run([sys.executable, str(ROOT / "scripts" / "ship_checkpoints.py"), "--run", str(out),
+                           "--out", str(shipped)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    card = json.loads((shipped / "map.json").read_text())
+    assert card["data_manifest"] == metrics["run"]["data_manifest"] and card["training"]
+    assert card["test_metrics"]["chamfer"] == metrics["map"]["chamfer"]["mAP"]
+    logs = []
+    with_shipped = {**config, "benchmark": {**config["benchmark"], "checkpoints": str(shipped)}}
+    again = run_benchmark(with_shipped, tmp_path / "run", seed=0, config_path=str(QUICK), log=logs.append)
+    assert any("using the shipped checkpoint" in line for line in logs)
+    assert not any(line.startswith("[train-") and "running" in line for line in logs)
+    assert again["forecasting"] == metrics["forecasting"] and again["map"] == metrics["map"]
+    other = {**with_shipped, "forecast_train": {**config["forecast_train"], "lr": 0.001}}
+    from eval.benchmark import _card_matches
+    assert not _card_matches(shipped / "forecast-gt.pt", other, "forecast")
+    assert _card_matches(shipped / "forecast-gt.pt", with_shipped, "forecast")

@@ -1,0 +1,109 @@
+"""Copy the models a benchmark run trained into a checkpoint folder, each with its card.
+
+    .venv/bin/python scripts/ship_checkpoints.py --run runs/default-train --out checkpoints/default \
+        [--map-run runs/default-map] [--forecast-run none=runs/default-forecast-none ...]
+
+``vmnbench run`` loads ``<benchmark.checkpoints>/map.pt`` and ``forecast-{none,gt,pred}.pt``
+instead of training them when each card (the ``.json`` beside it) records the same config
+tables as the run. This script writes those cards from what produced the models, so nothing
+in a card is typed by hand:
+
+- ``config``: the tables the model was trained with (``map_model``/``map_train``, or
+  ``forecast_model``/``forecast_train``/``forecast_data``), from the training run's
+  ``run.json``, with every default filled in (``eval.benchmark.model_tables``);
+- ``data_manifest``: the hash of the dataset's ``manifest.json``;
+- ``command``, ``seed``, ``git_commit``: how it was trained (from the run's ``run.json``);
+- ``training``: the training history (map) or log (forecasters);
+- ``test_metrics``: the benchmark run's test-split numbers for that model.
+
+By default the map model comes from ``RUN/map`` and the forecasters from
+``RUN/forecast-<source>``; ``--map-run`` and ``--forecast-run`` name runs of
+``vmnbench train-map`` / ``vmnbench train-forecast`` instead (same config tables, same data).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from eval.benchmark import model_tables  # noqa: E402
+from vmn.io import write_json  # noqa: E402
+
+SOURCES = ("none", "gt", "pred")
+
+
+def _json(path: Path) -> dict:
+    if not path.is_file():
+        raise SystemExit(f"error: {path}: no such file")
+    return json.loads(path.read_text())
+
+
+def _copy(source: Path, target: Path) -> None:
+    if not source.is_file():
+        raise SystemExit(f"error: {source}: no such file (did the run finish?)")
+    partial = target.with_name(target.name + ".partial")
+    shutil.copyfile(source, partial)
+    partial.replace(target)
+
+
+def ship_map(bench_run: Path, map_run: Path | None, metrics: dict, out: Path) -> None:
+    run_dir = map_run or bench_run / "map"
+    summary = _json(run_dir / "map.json")
+    info = _json((map_run or bench_run) / "run.json")
+    tables = model_tables(info["config"], "map")
+    if json.loads(json.dumps(summary["config"])) != tables:
+        raise SystemExit(f"error: {run_dir}/map.json: the model was trained with other tables than run.json records")
+    card = {"model": "VectorMapNet", "config": tables, "seed": summary["seed"],
+            "data_manifest": metrics["run"]["data_manifest"], "command": info.get("command"),
+            "git_commit": info.get("git_commit"), "training": summary["history"],
+            "test_metrics": {m: metrics["map"][m]["mAP"] for m in ("chamfer", "frechet")}
+            | {f"{m}_per_class": {c: v["AP"] for c, v in metrics["map"][m]["per_class"].items()}
+               for m in ("chamfer", "frechet")}}
+    _copy(run_dir / "map.pt", out / "map.pt")
+    write_json(out / "map.json", card)
+
+
+def ship_forecaster(source: str, bench_run: Path, forecast_run: Path | None, metrics: dict, out: Path) -> None:
+    run_dir = forecast_run or bench_run / f"forecast-{source}"
+    info = _json((forecast_run or bench_run) / "run.json")
+    log_path = run_dir / "log.jsonl"
+    log = [json.loads(line) for line in log_path.read_text().splitlines()] if log_path.is_file() else []
+    card = {"model": f"forecaster, map source {source}", "config": model_tables(info["config"], "forecast"),
+            "seed": info.get("seed"), "data_manifest": metrics["run"]["data_manifest"],
+            "command": info.get("command"), "git_commit": info.get("git_commit"), "training": log,
+            "test_metrics": metrics["forecasting"][source]}
+    _copy(run_dir / "model.pt", out / f"forecast-{source}.pt")
+    write_json(out / f"forecast-{source}.json", card)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--run", required=True, type=Path, help="a finished `vmnbench run` folder (metrics.json)")
+    parser.add_argument("--out", required=True, type=Path, help="checkpoint folder to write")
+    parser.add_argument("--map-run", type=Path, help="a `vmnbench train-map` run folder, instead of RUN/map")
+    parser.add_argument("--forecast-run", action="append", default=[], metavar="SOURCE=DIR",
+                        help="a `vmnbench train-forecast` run folder for one source (repeatable)")
+    args = parser.parse_args(argv)
+    forecast_runs = {}
+    for item in args.forecast_run:
+        source, _, folder = item.partition("=")
+        if source not in SOURCES or not folder:
+            raise SystemExit(f"error: --forecast-run {item!r}: expected SOURCE=DIR with SOURCE in {SOURCES}")
+        forecast_runs[source] = Path(folder)
+    metrics = _json(args.run / "metrics.json")
+    args.out.mkdir(parents=True, exist_ok=True)
+    ship_map(args.run, args.map_run, metrics, args.out)
+    for source in SOURCES:
+        ship_forecaster(source, args.run, forecast_runs.get(source), metrics, args.out)
+    print(f"wrote {args.out}: map.pt and forecast-{{{','.join(SOURCES)}}}.pt with their cards")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
