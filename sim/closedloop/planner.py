@@ -119,25 +119,24 @@ def _joined(lines: list[np.ndarray], gap: float) -> list[np.ndarray]:
     where a lane segment ends (highway-env's straight and curved pieces), and a lane centre
     derived from the pieces would stop at each cut."""
     lines = [np.asarray(line, dtype=np.float64) for line in lines if len(line) >= 2]
-    joined = True
-    while joined:
-        joined = False
-        for i in range(len(lines)):
-            for j in range(len(lines)):
-                if i == j:
-                    continue
-                a, b = lines[i], lines[j]
-                for first, second in ((a, b), (a, b[::-1]), (a[::-1], b), (a[::-1], b[::-1])):
-                    if np.hypot(*(first[-1] - second[0])) < gap:
-                        lines[i] = np.vstack([first, second[1:]])
-                        del lines[j]
-                        joined = True
-                        break
-                if joined:
-                    break
-            if joined:
-                break
+    while (join := _first_join(lines, gap)) is not None:
+        i, j, line = join
+        lines[i] = line
+        del lines[j]
     return lines
+
+
+def _first_join(lines: list[np.ndarray], gap: float) -> tuple[int, int, np.ndarray] | None:
+    """The first pair (i, j) where one end of line i meets one end of line j, and the two as
+    one line; None when no ends meet."""
+    for i, a in enumerate(lines):
+        for j, b in enumerate(lines):
+            if i == j:
+                continue
+            for first, second in ((a, b), (a, b[::-1]), (a[::-1], b), (a[::-1], b[::-1])):
+                if np.hypot(*(first[-1] - second[0])) < gap:
+                    return i, j, np.vstack([first, second[1:]])
+    return None
 
 
 def _midline(line_a: np.ndarray, line_b: np.ndarray, cfg: PlannerConfig) -> np.ndarray | None:
