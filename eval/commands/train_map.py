@@ -18,6 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt if it exists")
     parser.add_argument("--stop-after", type=int, default=None, metavar="EPOCHS",
                         help="stop after this many epochs in this call (resume later with --resume)")
+    parser.add_argument("--init-from", type=Path, default=None, metavar="MAP_PT",
+                        help="start from the weights of a finished map.pt with the same [map_model] "
+                             "(a warm restart: fresh optimizer and schedule; recorded in the cards)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -41,7 +44,8 @@ def run(args: argparse.Namespace, config: dict) -> int:
             "data_manifest_sha256": hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else None,
             "git_commit": git_commit()}
     summary = train(model_cfg, train_cfg, train_frames, val_frames, args.out, seed=args.seed, resume=args.resume,
-                    progress=not args.no_progress, stop_after_epochs=args.stop_after, card=card)
+                    progress=not args.no_progress, stop_after_epochs=args.stop_after, card=card,
+                    init_from=args.init_from)
     if summary["complete"]:
         print(f"wrote {args.out / 'map.pt'} ({len(summary['history'])} epochs)")
     else:

@@ -1,4 +1,5 @@
 """VectorMapNet training: overfitting, determinism, resume, two stages, checkpoints, CLI, DDP."""
+import json
 import os
 import subprocess
 import sys
@@ -101,6 +102,26 @@ def test_resume_with_a_shortened_schedule_equals_a_fresh_short_run(frames, tmp_p
     assert summary["complete"] and summary["schedule_changes"][0]["at_epoch"] == 2
     a, b = _state(tmp_path / "short" / "map.pt"), _state(tmp_path / "cut" / "map.pt")
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_init_from_is_a_recorded_warm_restart(frames, tmp_path):
+    """--init-from starts from the given weights (not a fresh init), records where they came
+    from, keeps that record across --resume, and refuses a model of another [map_model]."""
+    config = tiny_model_config("lidar")
+    train(config, tiny_train_config(1), frames, [], tmp_path / "first", seed=0, **QUIET)
+    train(config, tiny_train_config(1), frames, [], tmp_path / "fresh", seed=0, **QUIET)
+    train(config, tiny_train_config(2), frames, [], tmp_path / "warm", seed=0, stop_after_epochs=1,
+          init_from=tmp_path / "first" / "map.pt", **QUIET)
+    summary = train(config, tiny_train_config(2), frames, [], tmp_path / "warm", seed=0, resume=True, **QUIET)
+    assert summary["complete"] and summary["init_from"]["checkpoint"] == str(tmp_path / "first" / "map.pt")
+    assert len(summary["init_from"]["history"]) == 1 and len(summary["history"]) == 2
+    card = json.loads((tmp_path / "warm" / "map.json").read_text())
+    assert card["init_from"]["sha256"] == summary["init_from"]["sha256"]
+    fresh, warm = _state(tmp_path / "fresh" / "map.pt"), _state(tmp_path / "warm" / "map.pt")
+    assert not all(torch.equal(fresh[k], warm[k]) for k in fresh)
+    with pytest.raises(ValueError, match="same \\[map_model\\]"):
+        train(tiny_model_config("camera"), tiny_train_config(1), frames, [], tmp_path / "other",
+              init_from=tmp_path / "first" / "map.pt", **QUIET)
 
 
 def test_second_stage_trains_only_the_generator(frames, tmp_path):

@@ -9,6 +9,8 @@ process trains on its shard of every epoch's batches with DistributedDataParalle
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import os
 from pathlib import Path
@@ -61,14 +63,17 @@ def _set_stage(model: VectorMapNet, stage: int) -> None:
 def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_frames: Sequence[Frame],
           val_frames: Sequence[Frame], out_dir: str | os.PathLike, seed: int = 0, resume: bool = False,
           progress: bool = True, log: Callable[[str], None] = print,
-          stop_after_epochs: int | None = None, card: dict | None = None) -> dict:
+          stop_after_epochs: int | None = None, card: dict | None = None,
+          init_from: str | os.PathLike | None = None) -> dict:
     """Train and return the summary written to ``out_dir/map.json`` (config, history, final metrics).
 
     Writes ``out_dir/last.pt`` (full training state, after every ``checkpoint_every`` epochs)
     and, once the schedule is complete, ``out_dir/map.pt`` (the final weights), each with a JSON
     card beside it. ``stop_after_epochs`` ends this call early (a time-boxed chunk of a long run
     on a shared CPU); ``resume=True`` continues from ``last.pt`` exactly where it stopped.
-    ``card`` adds entries (e.g. the data manifest hash) to the JSON cards.
+    ``card`` adds entries (e.g. the data manifest hash) to the JSON cards. ``init_from`` starts
+    a fresh schedule (new optimizer, warm-up, decays) from a finished ``map.pt`` of the same
+    ``[map_model]``: a warm restart, recorded in the cards as ``init_from`` with that model's history.
     """
     if len(train_frames) == 0:
         raise ValueError("train_frames: the training split is empty")
@@ -78,7 +83,7 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
     torch.manual_seed(seed)
     model = VectorMapNet(model_config)
     optimizer = torch.optim.AdamW(model.parameters(), lr=train_config.lr, weight_decay=train_config.weight_decay)
-    start_epoch, step, history, schedule_changes = 0, 0, [], []
+    start_epoch, step, history, schedule_changes, warm_start = 0, 0, [], [], None
     last_path = out_dir / "last.pt"
     if resume and last_path.is_file():
         state = load_checkpoint(last_path)
@@ -95,10 +100,17 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
                                       weight_decay=train_config.weight_decay)
         optimizer.load_state_dict(state["optimizer"])
         start_epoch, step, history = state["epoch"], state["step"], list(state["history"])
+        warm_start = state.get("init_from")
         torch.set_rng_state(state["rng"])
         log(f"resumed from {last_path} at epoch {start_epoch}")
-    elif resume:
-        log(f"no {last_path} to resume from: starting afresh")
+    else:
+        if resume:
+            log(f"no {last_path} to resume from: starting afresh")
+        if init_from is not None:
+            warm_start = _load_init(model, init_from, config["map_model"])
+            log(f"initialised from {init_from} ({len(warm_start['history'])} epochs of training)")
+    if warm_start is not None:
+        card = {**(card or {}), "init_from": warm_start}
     total_epochs = train_config.epochs + train_config.finetune_epochs
     steps_per_epoch = len(epoch_batches(len(train_frames), train_config, seed, 0, rank, world))
     wrapped, wrapped_stage = model, None
@@ -142,7 +154,7 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
             if (epoch + 1) % train_config.checkpoint_every == 0 or last_epoch:
                 state = {"config": config, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
                          "epoch": epoch + 1, "step": step, "rng": torch.get_rng_state(), "history": history,
-                         "schedule_changes": schedule_changes}
+                         "schedule_changes": schedule_changes, "init_from": warm_start}
                 save_checkpoint(last_path, state, {**(card or {}), "config": config, "seed": seed,
                                                    "history": history, "schedule_changes": schedule_changes})
     summary = {**(card or {}), "config": config, "seed": seed, "history": history,
@@ -154,6 +166,19 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
     if world > 1:
         dist.barrier()
     return summary
+
+
+def _load_init(model: VectorMapNet, path: str | os.PathLike, model_table: dict) -> dict:
+    """Load a finished model's weights into ``model``; return its provenance for the cards."""
+    state = load_checkpoint(path)
+    if state["config"].get("map_model") != model_table:
+        raise ValueError(f"{path}: --init-from needs a model trained with the same [map_model] as this run")
+    model.load_state_dict(model_from_state(state, str(path)).state_dict())
+    card_path = Path(path).with_suffix(".json")
+    earlier = json.loads(card_path.read_text()) if card_path.is_file() else {}
+    return {"checkpoint": str(path), "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
+            "config": state["config"], "history": earlier.get("history", []),
+            "init_from": earlier.get("init_from")}
 
 
 #: [map_train] fields that may change on --resume: they shape the rest of the schedule, and
