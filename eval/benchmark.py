@@ -48,7 +48,7 @@ class BenchmarkConfig:
     workers: int = 1
     closed_loop_episodes: int = 0
     closed_loop_perturbation: str = "lateral_shift"
-    closed_loop_strengths: tuple[float, ...] = (0.5, 1.0)
+    closed_loop_strengths: tuple[float, ...] = (0.5, 1.0, 1.5)
     real_data: str = ""                              # Argoverse 2 logs: adds the real-data section
 
 
@@ -99,6 +99,8 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
     if bench.closed_loop_episodes > 0:
         started = time.perf_counter()
         metrics["closed_loop"] = _closed_loop(config, bench, seed, forecasters, map_pt)
+        metrics["closed_loop_sensitivity"] = _closed_loop_sensitivity(metrics["closed_loop"], bench, frames["test"],
+                                                                      gt_test, seed)
         stages.timings["closed-loop"] = time.perf_counter() - started
     stages.timings["evaluate"] = evaluate_seconds
     if bench.real_data:
@@ -271,8 +273,7 @@ def _sensitivity(gt_model, test_frames, gt_test, bench, data_config, seed, metri
             if family in ("dropout", "class_flip", "truncation") and strength > 1:
                 continue
             source = build_map_source("perturbed", perturbation=family, strength=strength, seed=seed)
-            perturbed = [source(f) for f in test_frames]
-            quality = map_ap(perturbed, gt_test, "chamfer")["mAP"]
+            quality = _perturbed_quality(source, test_frames, gt_test)
             samples = extract_samples(test_frames, source, data_config)
             trajs, probs = gt_model.predict_samples(samples)
             result = score(trajs, probs, np.stack([s.future for s in samples]), seed)
@@ -283,6 +284,29 @@ def _sensitivity(gt_model, test_frames, gt_test, bench, data_config, seed, metri
             log(f"[sensitivity] {family} {strength:g}: mAP {100 * quality:.1f}, minFDE {result['minFDE']:.3f}")
         curves[family] = points
     return {"spearman_map_vs_minFDE": spearman(map_quality, downstream), "curves": curves}
+
+
+def _perturbed_quality(source, test_frames, gt_test) -> float:
+    """Chamfer mAP of a perturbed map source on the test frames."""
+    return map_ap([source(f) for f in test_frames], gt_test, "chamfer")["mAP"]
+
+
+def _closed_loop_sensitivity(closed_loop: dict, bench, test_frames, gt_test, seed) -> dict:
+    """Closed-loop score against map mAP over the perturbation levels (ground truth = level 0),
+    with their Spearman correlation; a level's mAP is that of the same perturbation on the
+    test split's maps."""
+    from forecasting.map_sources import build_map_source
+
+    points = [{"setting": "gt", "strength": 0.0, "mAP": 1.0, "score": closed_loop["gt"]["score"]}]
+    for strength in bench.closed_loop_strengths:
+        source = build_map_source("perturbed", perturbation=bench.closed_loop_perturbation, strength=strength,
+                                  seed=seed)
+        name = f"{bench.closed_loop_perturbation}@{strength:g}"
+        points.append({"setting": name, "strength": strength,
+                       "mAP": _perturbed_quality(source, test_frames, gt_test),
+                       "score": closed_loop[name]["score"]})
+    return {"perturbation": bench.closed_loop_perturbation, "points": points,
+            "spearman_map_vs_score": spearman([p["mAP"] for p in points], [p["score"] for p in points])}
 
 
 def _closed_loop(config, bench, seed, forecasters, map_pt) -> dict:
@@ -315,7 +339,8 @@ def _closed_loop(config, bench, seed, forecasters, map_pt) -> dict:
         forecaster = forecasters["none"] if loop.map_source == "none" else forecasters.get(loop.map_source,
                                                                                           forecasters["gt"])
         results[name] = run_closed_loop(loop, bench.closed_loop_episodes, seed, forecaster, planner,
-                                        map_model=map_model, sensors=sensor_config(config.get("sensors")))["summary"]
+                                        map_model=map_model, sensors=sensor_config(config.get("sensors")),
+                                        workers=bench.workers)["summary"]
     return results
 
 

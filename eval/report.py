@@ -116,9 +116,18 @@ def _closed_loop_section(metrics: dict) -> list[str]:
     if not settings:
         return []
     lines = ["## Closed loop (nuPlan-style score)", "",
+             "Settings from best to worst score (95% bootstrap intervals over episodes).", "",
              "| map | " + " | ".join(CLOSED_LOOP_COLUMNS) + " |", "|---|" + "---|" * len(CLOSED_LOOP_COLUMNS)]
-    for name, values in settings.items():
+    for name, values in sorted(settings.items(), key=lambda item: -item[1].get("score", 0.0)):
         lines.append(f"| {name} | " + " | ".join(_value_with_ci(values, c) for c in CLOSED_LOOP_COLUMNS) + " |")
+    sweep = metrics.get("closed_loop_sensitivity")
+    if sweep:
+        lines += ["", f"Closed-loop score against map quality ({sweep['perturbation']}; Chamfer mAP of the "
+                      f"same perturbation on the test maps):", "",
+                  "| setting | map mAP | score |", "|---|---|---|"]
+        lines += [f"| {p['setting']} | {_pct(p['mAP'])} | {_num(p['score'], 3)} |" for p in sweep["points"]]
+        lines += ["", f"Spearman correlation between map mAP and closed-loop score: "
+                      f"{_num(sweep.get('spearman_map_vs_score'), 3)}"]
     return lines
 
 

@@ -24,16 +24,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="forecast checkpoint (forecast-*.pt); default: constant velocity")
     parser.add_argument("--plots", type=int, default=3, help="trace plots of the first N episodes (default: 3)")
     parser.add_argument("--out", required=True, type=Path, help="output directory")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="episodes driven in parallel processes (default: 1; each uses one core)")
     parser.add_argument("--shard", metavar="i/N", help="drive only shard i of N of the episodes (see vmn/shards.py) "
                         "into OUT/episodes.shard-i-of-N.jsonl; the shard that finds all N files present writes "
                         "the merged episodes.jsonl and metrics.json")
 
 
 def run(args: argparse.Namespace, config: dict) -> int:
-    from sim.closedloop.env import ClosedLoopConfig, MapClosedLoopEnv
+    from sim.closedloop.env import ClosedLoopConfig
     from sim.closedloop.planner import PlannerConfig
     from sim.closedloop.plots import plot_trace
-    from sim.closedloop.runner import drive_episode, summarize
+    from sim.closedloop.runner import drive_episodes, summarize
     from vmn.shards import parse_shard, shard_items, shard_suffix
 
     table = dict(config.get("closed_loop", {}))
@@ -59,22 +61,20 @@ def run(args: argparse.Namespace, config: dict) -> int:
         map_model = load_model(args.map_model)
     from sim.config import sensor_config
 
-    env = MapClosedLoopEnv(loop_config, forecaster, map_model, sensor_config(config.get("sensors")))
     write_run_info(args.out, config, args.seed, "closed-loop")
     (args.out / "figures").mkdir(parents=True, exist_ok=True)
-    from tqdm import tqdm
-
     shard = parse_shard(args.shard)
+    seeds = [args.seed + k for k in shard_items(range(episodes), shard)]
     results = []
     with atomic_output(args.out / f"episodes{shard_suffix(shard)}.jsonl") as handle:
-        for k in tqdm(shard_items(range(episodes), shard), desc=f"closed loop ({loop_config.map_source})"):
-            trace = {} if k < args.plots else None
-            result = drive_episode(env, args.seed + k, planner, trace=trace)
+        for result, trace in drive_episodes(loop_config, seeds, forecaster, planner, map_model,
+                                            sensor_config(config.get("sensors")), args.workers,
+                                            trace_seeds=range(args.seed, args.seed + args.plots)):
             results.append(result)
             handle.write(json.dumps(result) + "\n")
             if trace is not None:
+                k = result["seed"] - args.seed
                 plot_trace(trace, result, args.out / "figures" / f"trace-{loop_config.map_source}-{k:03d}.png")
-    env.close()
     if shard is not None:
         results = _merged_shards(args.out, shard[1])
         if results is None:

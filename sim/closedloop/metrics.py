@@ -15,10 +15,12 @@ the world frame, metres and seconds; traces are sampled at a fixed step.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 import shapely
-from scipy.signal import savgol_filter
+from scipy.ndimage import convolve1d
+from scipy.signal import savgol_coeffs
 
 
 @dataclass
@@ -72,11 +74,36 @@ class Trace:
 
 
 def box_corners(x, y, heading, length, width) -> np.ndarray:
-    """[T, 4, 2] corners of oriented boxes centred at (x, y)."""
+    """[..., 4, 2] corners, in order around each box, of oriented boxes centred at (x, y) [...]."""
     half = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * [length / 2, width / 2]
-    cos, sin = np.cos(heading)[:, None], np.sin(heading)[:, None]
-    return np.stack([x[:, None] + cos * half[:, 0] - sin * half[:, 1],
-                     y[:, None] + sin * half[:, 0] + cos * half[:, 1]], axis=-1)
+    cos, sin = np.cos(heading)[..., None], np.sin(heading)[..., None]
+    return np.stack([x[..., None] + cos * half[:, 0] - sin * half[:, 1],
+                     y[..., None] + sin * half[:, 0] + cos * half[:, 1]], axis=-1)
+
+
+def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[...] whether rectangles ``a`` and ``b`` ([..., 4, 2] corners in order) touch or overlap.
+
+    The separating-axis test: two convex shapes are apart exactly when their projections
+    onto some edge normal of one of them are apart. The same answer as
+    ``shapely.intersects`` on the polygons, without building them (the planner asks this
+    thousands of times a step)."""
+    a, b = np.broadcast_arrays(a, b)
+    shape = a.shape[:-2]
+    a, b = a.reshape(-1, 4, 2), b.reshape(-1, 4, 2)
+    centre_a, centre_b = a.mean(axis=-2), b.mean(axis=-2)
+    radius_a = np.linalg.norm(a[..., 0, :] - centre_a, axis=-1)
+    radius_b = np.linalg.norm(b[..., 0, :] - centre_b, axis=-1)
+    overlap = np.linalg.norm(centre_a - centre_b, axis=-1) <= radius_a + radius_b   # circumcircles meet
+    if overlap.any():
+        a, b = a[overlap], b[overlap]
+        edges = np.concatenate([a[:, 1:3] - a[:, 0:2], b[:, 1:3] - b[:, 0:2]], axis=1)
+        normals = np.stack([-edges[..., 1], edges[..., 0]], axis=-1)                 # [N, 4 axes, 2]
+        on_a = np.einsum("nac,nkc->nak", normals, a)                                  # [N, 4 axes, 4 corners]
+        on_b = np.einsum("nac,nkc->nak", normals, b)
+        apart = (on_a.max(-1) < on_b.min(-1)) | (on_b.max(-1) < on_a.min(-1))
+        overlap[overlap] = ~apart.any(-1)
+    return overlap.reshape(shape)
 
 
 def at_fault_collisions(ego: Trace, agents: list[Trace], cfg: ScoreConfig = ScoreConfig()) -> list[dict]:
@@ -85,15 +112,15 @@ def at_fault_collisions(ego: Trace, agents: list[Trace], cfg: ScoreConfig = Scor
     As in nuPlan, the ego is not at fault when stopped, or when the other party
     hits it from behind (the contact lies behind the ego's rear axle region).
     """
-    ego_boxes = shapely.polygons(ego.corners())
+    ego_corners = ego.corners()
     events = []
     for agent in agents:
-        boxes = shapely.polygons(agent.corners())
-        touching = shapely.intersects(ego_boxes, boxes) & agent.valid & ego.valid
+        corners = agent.corners()
+        touching = boxes_overlap(ego_corners, corners) & agent.valid & ego.valid
         if not touching.any():
             continue
         t = int(np.argmax(touching))
-        contact = shapely.centroid(shapely.intersection(ego_boxes[t], boxes[t]))
+        contact = shapely.centroid(shapely.intersection(shapely.Polygon(ego_corners[t]), shapely.Polygon(corners[t])))
         dx, dy = shapely.get_x(contact) - ego.x[t], shapely.get_y(contact) - ego.y[t]
         longitudinal = np.cos(ego.heading[t]) * dx + np.sin(ego.heading[t]) * dy
         rear_ended = longitudinal < -ego.length / 4
@@ -133,22 +160,20 @@ def min_time_to_collision(ego: Trace, agents: list[Trace], cfg: ScoreConfig = Sc
     (inf when none within the horizon, or while the ego is stopped). Agents already in
     contact or behind the ego are left out, as nuPlan does."""
     horizons = np.arange(0.0, cfg.ttc_horizon + 1e-9, cfg.ttc_step)
-    ttc = np.full(len(ego.timestamps), np.inf)
-    moving = ego.speed > cfg.stopped_speed
-    for h in horizons[::-1]:
-        ego_boxes = shapely.polygons(_projected(ego, h))
-        hit = np.zeros(len(ttc), dtype=bool)
-        for agent in agents:
-            ahead = _ahead_of(ego, agent)
-            hit |= shapely.intersects(ego_boxes, shapely.polygons(_projected(agent, h))) & agent.valid & ahead
-        ttc = np.where(hit & moving, h, ttc)
-    return ttc
+    ego_boxes = _projected(ego, horizons)
+    hit = np.zeros((len(horizons), len(ego.timestamps)), dtype=bool)
+    for agent in agents:
+        hit |= boxes_overlap(ego_boxes, _projected(agent, horizons)) & agent.valid & _ahead_of(ego, agent)
+    hit &= ego.speed > cfg.stopped_speed
+    return np.where(hit.any(axis=0), horizons[np.argmax(hit, axis=0)], np.inf)
 
 
-def _projected(trace: Trace, horizon: float) -> np.ndarray:
-    x = trace.x + np.cos(trace.heading) * trace.speed * horizon
-    y = trace.y + np.sin(trace.heading) * trace.speed * horizon
-    return box_corners(x, y, trace.heading, trace.length, trace.width)
+def _projected(trace: Trace, horizons: np.ndarray) -> np.ndarray:
+    """[H, T, 4, 2] the trace's boxes moved ahead at constant velocity by each horizon (s)."""
+    reach = trace.speed * horizons[:, None]
+    x = trace.x + np.cos(trace.heading) * reach
+    y = trace.y + np.sin(trace.heading) * reach
+    return box_corners(x, y, np.broadcast_to(trace.heading, x.shape), trace.length, trace.width)
 
 
 def _ahead_of(ego: Trace, agent: Trace) -> np.ndarray:
@@ -174,11 +199,18 @@ def comfort_terms(ego: Trace, window_s: float = 1.5) -> dict[str, np.ndarray]:
         lon_jerk, yaw_accel = np.gradient(lon_accel, t), np.gradient(yaw_rate, t)
     else:
         def derivative(values, order):
-            return savgol_filter(values, window, 2, deriv=order, delta=dt, mode="mirror")
+            return convolve1d(values, _savgol_kernel(window, order, dt), mode="mirror")
         lon_accel, lon_jerk = derivative(ego.speed, 1), derivative(ego.speed, 2)
         yaw_rate, yaw_accel = derivative(heading, 1), derivative(heading, 2)
     return {"lon_accel": lon_accel, "lat_accel": ego.speed * yaw_rate, "lon_jerk": lon_jerk,
             "yaw_rate": yaw_rate, "yaw_accel": yaw_accel}
+
+
+@lru_cache(maxsize=32)
+def _savgol_kernel(window: int, derivative: int, delta: float) -> np.ndarray:
+    """What ``scipy.signal.savgol_filter(..., polyorder=2, mode="mirror")`` convolves with;
+    computed once, not at every one of the planner's thousands of comfort checks."""
+    return savgol_coeffs(window, 2, deriv=derivative, delta=delta)
 
 
 def comfort_score(ego: Trace, cfg: ScoreConfig) -> float:

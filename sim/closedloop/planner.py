@@ -36,6 +36,7 @@ class PlannerConfig:
     max_lane_width: float = 6.0                # highway-env racetrack lanes are 5 m wide
     max_lane_distance: float = 3.0             # m: a lane centre further from the ego is not its lane
     successor_gap: float = 1.0                 # m between a lane segment's end and the next one's start
+    max_join_turn: float = 0.6                 # rad: lines meeting end to end at a sharper angle stay apart
     station_spacing: float = 2.0               # m between cross-sections when deriving lane centres
     path_length: float = 80.0                  # m of reference path kept ahead
     idm_accel: float = 1.5                     # m/s^2
@@ -103,7 +104,7 @@ def _centres_between_lines(lines: list[np.ndarray], vector_map: VectorMap, cfg: 
     """Lane centres from the lines that cross the ego's cross-section (x = 0): two neighbouring
     lines a lane width apart bound a lane, whose centre runs midway between them, each point
     of one line paired with its nearest point on the other (so the centre follows curves)."""
-    lines = _joined(lines, cfg.successor_gap)
+    lines = _joined(lines, cfg.successor_gap, cfg.max_join_turn)
     crossings = sorted((y, k) for k, line in enumerate(lines) for y in _crossings_at(line, 0.0))
     centres = []
     for (y_a, a), (y_b, b) in zip(crossings[:-1], crossings[1:]):
@@ -114,29 +115,41 @@ def _centres_between_lines(lines: list[np.ndarray], vector_map: VectorMap, cfg: 
     return centres
 
 
-def _joined(lines: list[np.ndarray], gap: float) -> list[np.ndarray]:
-    """Lines whose ends meet (within ``gap``) joined into one: maps cut a divider or boundary
-    where a lane segment ends (highway-env's straight and curved pieces), and a lane centre
-    derived from the pieces would stop at each cut."""
+def _joined(lines: list[np.ndarray], gap: float, max_turn: float) -> list[np.ndarray]:
+    """Lines whose ends meet (within ``gap``) and continue each other (turning by at most
+    ``max_turn`` rad) joined into one: maps cut a divider or boundary where a lane segment
+    ends (highway-env's straight and curved pieces), and a lane centre derived from the pieces
+    would stop at each cut. Where several lines meet at one point (the tip of an on-ramp's
+    gore: the road edge, the ramp's edge and the dashed line that follows), the straightest
+    continuation is joined; the ramp's edge, which turns back, is not."""
     lines = [np.asarray(line, dtype=np.float64) for line in lines if len(line) >= 2]
-    while (join := _first_join(lines, gap)) is not None:
+    while (join := _straightest_join(lines, gap, max_turn)) is not None:
         i, j, line = join
         lines[i] = line
         del lines[j]
     return lines
 
 
-def _first_join(lines: list[np.ndarray], gap: float) -> tuple[int, int, np.ndarray] | None:
-    """The first pair (i, j) where one end of line i meets one end of line j, and the two as
-    one line; None when no ends meet."""
+def _straightest_join(lines: list[np.ndarray], gap: float, max_turn: float
+                      ) -> tuple[int, int, np.ndarray] | None:
+    """The pair (i, j) where an end of line i meets an end of line j with the smallest turn
+    (at most ``max_turn``), and the two as one line; None when no ends meet so."""
+    best, best_cos = None, np.cos(max_turn)
     for i, a in enumerate(lines):
         for j, b in enumerate(lines):
             if i == j:
                 continue
             for first, second in ((a, b), (a, b[::-1]), (a[::-1], b), (a[::-1], b[::-1])):
-                if np.hypot(*(first[-1] - second[0])) < gap:
-                    return i, j, np.vstack([first, second[1:]])
-    return None
+                if np.hypot(*(first[-1] - second[0])) >= gap:
+                    continue
+                cos = _cos_between(first[-1] - first[-2], second[1] - second[0])
+                if cos >= best_cos:
+                    best, best_cos = (i, j, np.vstack([first, second[1:]])), cos
+    return best
+
+
+def _cos_between(u: np.ndarray, v: np.ndarray) -> float:
+    return float(np.dot(u, v) / (np.linalg.norm(u) * np.linalg.norm(v) + 1e-12))
 
 
 def _midline(line_a: np.ndarray, line_b: np.ndarray, cfg: PlannerConfig) -> np.ndarray | None:
@@ -215,12 +228,11 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
     agents = [AgentForecast(_padded(a.trajectory, len(times)), a.length, a.width, a.kind) for a in agents]
     agent_traces = [_agent_trace(a, times) for a in agents]
     score_cfg = ScoreConfig()
+    targets = np.asarray(cfg.speed_fractions) * speed_limit
     best = None
     for offset in offsets:
         shifted = _offset_path(path, offset)
-        for fraction in cfg.speed_fractions:
-            target = fraction * speed_limit
-            s, v, accel = _idm_rollout(shifted, agents, speed, target, times, cfg)
+        for target, s, v, accel in zip(targets, *_idm_rollouts(shifted, agents, speed, targets, times, cfg)):
             xy, heading = _along(shifted, s)
             ego = Trace(times, xy[:, 0], xy[:, 1], heading, v, cfg.ego_length, cfg.ego_width)
             near = _near(ego, agent_traces, score_cfg)
@@ -236,7 +248,7 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
             # Prefer the lane centre on ties: PDM-Closed scores offsets the same way.
             score = multiplier * weighted - 1e-3 * abs(offset)
             if best is None or score > best[0]:
-                best = (score, offset, target, xy, v, accel[0])
+                best = (score, offset, float(target), xy, v, accel[0])
     score, offset, target, xy, v, acceleration = best
     return Plan(xy, v, float(acceleration), _pure_pursuit(xy, speed, cfg), float(score), offset, target, from_map)
 
@@ -271,33 +283,35 @@ def _follow_leader(agents: list[AgentForecast], cfg: PlannerConfig) -> np.ndarra
     return _extended(best, cfg.path_length) if len(best) >= 2 else None
 
 
-def _idm_rollout(path, agents, speed, target, times, cfg):
-    """Arc length, speed and acceleration along ``path`` under IDM behind the corridor's leader."""
-    s, v = np.zeros(len(times)), np.zeros(len(times))
-    accel = np.zeros(len(times))
-    v[0] = speed
+def _idm_rollouts(path, agents, speed, targets, times, cfg):
+    """Arc length, speed and acceleration [F, T] along ``path`` under IDM towards each of the
+    F target speeds, behind whichever agent leads in the corridor at each step."""
+    count, steps = len(targets), len(times)
+    s, v, accel = np.zeros((count, steps)), np.zeros((count, steps)), np.zeros((count, steps))
+    v[:, 0] = speed
     line = shapely.LineString(path)
-    stations = [_project(line, a.trajectory) for a in agents]
-    for k in range(len(times) - 1):
-        gap, leader_speed = np.inf, 0.0
-        for agent, (along, lateral) in zip(agents, stations):
-            half = (cfg.ego_width + agent.width) / 2 + cfg.corridor_margin
-            ahead = along[k] - s[k]
-            if abs(lateral[k]) < half and ahead > 0:
-                distance = ahead - (cfg.ego_length + agent.length) / 2
-                if distance < gap:
-                    gap = distance
-                    leader_speed = (along[min(k + 1, len(along) - 1)] - along[k]) / cfg.step
-        free = 1.0 - (v[k] / max(target, 0.1)) ** cfg.idm_delta
-        interaction = 0.0
-        if np.isfinite(gap):
-            desired = cfg.idm_min_gap + max(0.0, v[k] * cfg.idm_time_headway + v[k] * (v[k] - leader_speed)
-                                            / (2 * np.sqrt(cfg.idm_accel * cfg.idm_comfort_decel)))
-            interaction = (desired / max(gap, 0.1)) ** 2
-        accel[k] = np.clip(cfg.idm_accel * (free - interaction), -cfg.max_decel, cfg.idm_accel)
-        v[k + 1] = max(0.0, v[k] + accel[k] * cfg.step)
-        s[k + 1] = s[k] + 0.5 * (v[k] + v[k + 1]) * cfg.step
-    accel[-1] = accel[-2] if len(times) > 1 else 0.0
+    if agents:
+        along, lateral = map(np.stack, zip(*(_project(line, a.trajectory) for a in agents)))   # [A, T]
+        half = np.array([(cfg.ego_width + a.width) / 2 + cfg.corridor_margin for a in agents])
+        reach = np.array([(cfg.ego_length + a.length) / 2 for a in agents])
+        agent_speed = np.diff(along, axis=1, append=along[:, -1:]) / cfg.step
+    rows = np.arange(count)
+    for k in range(steps - 1):
+        gap, leader_speed = np.full(count, np.inf), np.zeros(count)
+        if agents:
+            ahead = along[None, :, k] - s[:, k, None]                                      # [F, A]
+            distance = np.where((np.abs(lateral[:, k]) < half) & (ahead > 0), ahead - reach, np.inf)
+            leader = np.argmin(distance, axis=1)
+            gap, leader_speed = distance[rows, leader], agent_speed[leader, k]
+        free = 1.0 - (v[:, k] / np.maximum(targets, 0.1)) ** cfg.idm_delta
+        desired = cfg.idm_min_gap + np.maximum(0.0, v[:, k] * cfg.idm_time_headway + v[:, k] * (v[:, k] - leader_speed)
+                                               / (2 * np.sqrt(cfg.idm_accel * cfg.idm_comfort_decel)))
+        with np.errstate(divide="ignore"):
+            interaction = np.where(np.isfinite(gap), (desired / np.maximum(gap, 0.1)) ** 2, 0.0)
+        accel[:, k] = np.clip(cfg.idm_accel * (free - interaction), -cfg.max_decel, cfg.idm_accel)
+        v[:, k + 1] = np.maximum(0.0, v[:, k] + accel[:, k] * cfg.step)
+        s[:, k + 1] = s[:, k] + 0.5 * (v[:, k] + v[:, k + 1]) * cfg.step
+    accel[:, -1] = accel[:, -2] if steps > 1 else 0.0
     return s, v, accel
 
 

@@ -69,14 +69,56 @@ def drive_episode(env: MapClosedLoopEnv, seed: int, planner: PlannerConfig = Pla
                     "steps": len(used_map), "seconds": seconds}
 
 
+def drive_episodes(config: ClosedLoopConfig, seeds, forecaster=None, planner: PlannerConfig = PlannerConfig(),
+                   map_model=None, sensors=None, workers: int = 1, trace_seeds=(), progress: bool = True):
+    """Yield ``(metrics, trace or None)`` for each episode seed, in order; a trace (see
+    ``drive_episode``) for the seeds in ``trace_seeds``. With ``workers`` > 1 the episodes are
+    driven in that many forked processes, each with its own environment; every episode is
+    seeded on its own, so the results are those of one process."""
+    seeds, traced = list(seeds), set(trace_seeds)
+    jobs = [(seed, seed in traced) for seed in seeds]
+    bar = tqdm(total=len(jobs), desc=f"closed loop ({config.map_source})", disable=not progress)
+    state = (config, forecaster, map_model, sensors, planner)
+    if workers > 1 and len(jobs) > 1:
+        import multiprocessing
+
+        # fork: the workers inherit the loaded models instead of unpickling them.
+        with multiprocessing.get_context("fork").Pool(min(workers, len(jobs)), _start_worker, state) as pool:
+            for result in pool.imap(_drive_job, jobs):
+                bar.update()
+                yield result
+    else:
+        env = MapClosedLoopEnv(config, forecaster, map_model, sensors)
+        for seed, keep_trace in jobs:
+            trace = {} if keep_trace else None
+            yield drive_episode(env, seed, planner, trace=trace), trace
+            bar.update()
+        env.close()
+    bar.close()
+
+
+_WORKER: dict = {}  # a worker process's environment and planner
+
+
+def _start_worker(config, forecaster, map_model, sensors, planner) -> None:
+    import torch
+
+    torch.set_num_threads(1)  # one core per worker process
+    _WORKER.update(env=MapClosedLoopEnv(config, forecaster, map_model, sensors), planner=planner)
+
+
+def _drive_job(job: tuple[int, bool]) -> tuple[dict, dict | None]:
+    seed, keep_trace = job
+    trace = {} if keep_trace else None
+    return drive_episode(_WORKER["env"], seed, _WORKER["planner"], trace=trace), trace
+
+
 def run_closed_loop(config: ClosedLoopConfig, episodes: int, seed: int = 0, forecaster=None,
                     planner: PlannerConfig = PlannerConfig(), progress: bool = True, map_model=None,
-                    sensors=None) -> dict:
+                    sensors=None, workers: int = 1) -> dict:
     """Episodes ``seed .. seed + episodes - 1``; returns per-episode metrics and their means."""
-    env = MapClosedLoopEnv(config, forecaster, map_model, sensors)
-    results = [drive_episode(env, seed + k, planner)
-               for k in tqdm(range(episodes), desc=f"closed loop ({config.map_source})", disable=not progress)]
-    env.close()
+    results = [result for result, _ in drive_episodes(config, range(seed, seed + episodes), forecaster, planner,
+                                                      map_model, sensors, workers, progress=progress)]
     return {"summary": summarize(results), "episodes": results}
 
 

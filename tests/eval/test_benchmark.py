@@ -36,6 +36,10 @@ def test_run_writes_metrics_report_and_figures(quick_run):
     counts = {s["num_samples"] for s in on_disk["forecasting"].values()}
     assert len(counts) == 1 and counts.pop() > 0  # every setting scored on the same samples
     assert set(on_disk["closed_loop"]) >= {"gt", "none"}
+    sweep = on_disk["closed_loop_sensitivity"]
+    assert sweep["points"][0] == {"setting": "gt", "strength": 0.0, "mAP": 1.0,
+                                  "score": on_disk["closed_loop"]["gt"]["score"]}
+    assert [p["mAP"] for p in sweep["points"]] == sorted((p["mAP"] for p in sweep["points"]), reverse=True)
     assert 0.0 <= on_disk["map"]["chamfer"]["mAP"] <= 1.0
     report = (out / "report.md").read_text()
     assert "## Motion forecasting" in report and "## Closed loop" in report

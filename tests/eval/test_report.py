@@ -17,7 +17,12 @@ METRICS = {
     "paired": {"pred_vs_none": {"minFDE": {"mean_diff": -0.3, "ci95": [-0.4, -0.2], "p_value": 0.0004}}},
     "sensitivity": {"spearman_map_vs_minFDE": -0.95,
                     "curves": {"lateral_shift": [{"strength": 0.5, "mAP": 0.6, "minFDE": 2.1, "MR": 0.3}]}},
-    "closed_loop": {"gt": {"episodes": 50, "score": 0.9, "at_fault_collisions": 0}},
+    "closed_loop": {"none": {"episodes": 50, "score": 0.5, "at_fault_collisions": 0},
+                    "gt": {"episodes": 50, "score": 0.9, "at_fault_collisions": 0}},
+    "closed_loop_sensitivity": {"perturbation": "lateral_shift", "spearman_map_vs_score": 1.0,
+                                "points": [{"setting": "gt", "strength": 0.0, "mAP": 1.0, "score": 0.9},
+                                           {"setting": "lateral_shift@1", "strength": 1.0, "mAP": 0.72,
+                                            "score": 0.7}]},
     "timings": {"generate": 12.5},
 }
 
@@ -27,8 +32,11 @@ def test_report_shows_every_section_in_percent():
     for fragment in ["## Map quality", "| 50.0 | 25.0 | - | 37.5 |", "trajectories only", "2.500 [2.400, 2.600]",
                      "40.000", "Gap closure", "minFDE 0.60 (paper 0.53)", "pred vs none", "< 0.001",
                      "Spearman correlation between map mAP and minFDE over all perturbations: -0.950",
-                     "| lateral_shift | 0.5 | 60.0 |", "## Closed loop", "| generate | 12.5 |", "abc123"]:
+                     "| lateral_shift | 0.5 | 60.0 |", "## Closed loop", "| generate | 12.5 |", "abc123",
+                     "| lateral_shift@1 | 72.0 | 0.700 |",
+                     "Spearman correlation between map mAP and closed-loop score: 1.000"]:
         assert fragment in text, fragment
+    assert text.index("| gt | 50") < text.index("| none | 50"), "closed-loop settings ordered by score"
 
 
 def test_sections_without_metrics_are_left_out():

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from sim.closedloop.env import ClosedLoopConfig, MapClosedLoopEnv
-from sim.closedloop.runner import drive_episode
+from sim.closedloop.runner import drive_episode, drive_episodes
 
 # The ego starts at 25 m/s; at the 5 m/s^2 highway-env allows, it needs ~63 m to stop.
 SHORT = dict(scenarios=("highway",), duration_s=8.0, vehicles_count=4, lanes=2)
@@ -33,6 +33,18 @@ def test_episodes_are_deterministic_under_a_seed():
     second = drive_episode(MapClosedLoopEnv(config), seed=5)
     assert first.pop("seconds").keys() == second.pop("seconds").keys()  # timings differ run to run
     assert first == second
+
+
+def test_parallel_episodes_equal_sequential_ones():
+    """Two worker processes drive the same episodes, in the same order, as one process does."""
+    config = ClosedLoopConfig(map_source="gt", **{**SHORT, "duration_s": 2.0})
+    runs = [list(drive_episodes(config, [4, 5, 6], workers=workers, trace_seeds=[5], progress=False))
+            for workers in (1, 2)]
+    for (one, one_trace), (two, two_trace) in zip(*runs):
+        one.pop("seconds"), two.pop("seconds")
+        assert one == two
+        assert (one_trace is None) == (two_trace is None) == (one["seed"] != 5)
+    np.testing.assert_allclose(runs[0][1][1]["ego"], runs[1][1][1]["ego"])
 
 
 def test_registered_environment_and_bad_config():

@@ -2,8 +2,12 @@
 import numpy as np
 import pytest
 import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.signal import savgol_filter
 
-from sim.closedloop.metrics import ScoreConfig, Trace, closed_loop_score, comfort_terms
+from sim.closedloop.metrics import (ScoreConfig, Trace, box_corners, boxes_overlap, closed_loop_score, comfort_terms,
+                                    min_time_to_collision)
 
 DT = 0.1
 ROAD = shapely.box(-10, -4, 500, 4)          # a straight road, 8 m wide, along +x
@@ -85,3 +89,45 @@ def test_speeding_and_harsh_braking_cost_their_terms():
 def test_bad_reference_progress_is_refused():
     with pytest.raises(ValueError, match="reference_progress"):
         score(drive(10.0), reference=0.0)
+
+
+boxes = st.tuples(st.floats(-10, 10), st.floats(-10, 10), st.floats(-np.pi, np.pi),
+                  st.floats(0.5, 6.0), st.floats(0.5, 3.0))
+
+
+@settings(max_examples=300, deadline=None)
+@given(boxes, boxes)
+def test_box_overlap_agrees_with_shapely(first, second):
+    corners = [box_corners(np.array(x), np.array(y), np.array(h), length, width)
+               for x, y, h, length, width in (first, second)]
+    a, b = (shapely.Polygon(c) for c in corners)
+    if abs(a.distance(b)) < 1e-7 and a.intersection(b).area < 1e-7:
+        return  # touching within rounding: either answer is right
+    assert bool(boxes_overlap(*corners)) == a.intersects(b)
+
+
+def test_time_to_collision_matches_shapely_projection():
+    """The vectorised TTC against a direct shapely check at every horizon: an ego closing at
+    4 m/s on a slower car ahead, a car in the next lane and a car behind that do not count."""
+    ego = drive(np.linspace(12.0, 8.0, 50))
+    others = [drive(8.0, x0=25.0), drive(12.0, y=3.5, x0=5.0), drive(14.0, x0=-9.0)]
+    cfg = ScoreConfig()
+    expected = np.full(50, np.inf)
+    for t in range(50):
+        for h in np.arange(0.0, cfg.ttc_horizon + 1e-9, cfg.ttc_step)[::-1]:
+            def box(trace):
+                x = trace.x[t] + np.cos(trace.heading[t]) * trace.speed[t] * h
+                y = trace.y[t] + np.sin(trace.heading[t]) * trace.speed[t] * h
+                return shapely.Polygon(box_corners(np.array(x), np.array(y), np.array(trace.heading[t]),
+                                                   trace.length, trace.width))
+            if any(box(ego).intersects(box(o)) and o.x[t] > ego.x[t] for o in others):
+                expected[t] = h
+    ttc = min_time_to_collision(ego, others, cfg)
+    assert np.isfinite(ttc).any() and np.isinf(ttc).any()
+    np.testing.assert_allclose(ttc, expected)
+
+
+def test_comfort_derivatives_are_savitzky_golay():
+    ego = drive(10.0 + np.sin(np.arange(50) * 0.3))
+    expected = savgol_filter(ego.speed, 15, 2, deriv=2, delta=DT, mode="mirror")
+    np.testing.assert_allclose(comfort_terms(ego)["lon_jerk"], expected, atol=1e-9)

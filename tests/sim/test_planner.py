@@ -91,3 +91,21 @@ def test_a_lane_cut_into_pieces_still_gives_one_centre_through_the_cut():
     assert len(centres) == 1 and centres[0][:, 0].max() > 25.0
     result = plan(VectorMap("test/000000", elements), [], speed=10.0, speed_limit=LIMIT)
     assert result.used_map and result.trajectory[-1, 0] > 30.0
+
+
+def test_at_an_on_ramp_gore_the_lane_continues_straight():
+    """Where an on-ramp joins (highway-env's merge), the road edge, the ramp's edge (turning
+    back at the gore's tip) and the dashed line that follows all meet at one point. The
+    lane's right line must continue along the dashed line, not back along the ramp: joined
+    the wrong way, the ego's lane centre bent onto the ramp and ran out of road at its end."""
+    tip = 20.0
+    elements = [MapElement("divider", np.array([[-30.0, LANE / 2], [30.0, LANE / 2]])),
+                MapElement("boundary", np.array([[-30.0, -LANE / 2], [tip, -LANE / 2]])),
+                MapElement("boundary", np.array([[tip, -LANE / 2], [-30.0, -LANE / 2 - 6.0]])),  # ramp edge
+                MapElement("divider", np.array([[tip, -LANE / 2], [30.0, -LANE / 2]])),
+                MapElement("boundary", np.array([[-30.0, -LANE / 2 - 10.0], [30.0, -1.5 * LANE]]))]
+    result = plan(VectorMap("test/000000", elements), [], speed=15.0, speed_limit=LIMIT)
+    assert result.used_map
+    path = result.trajectory
+    assert np.all(np.diff(path[:, 0]) > 0) and path[-1, 0] > 40.0, "the path must run on past the gore"
+    assert np.abs(path[:, 1]).max() < 0.5, "and stay in its lane"
