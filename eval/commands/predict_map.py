@@ -12,10 +12,13 @@ HELP = "predict vectorized maps with a VectorMapNet checkpoint; writes JSON Line
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, type=Path, help="map.pt from `vmnbench train-map`")
-    parser.add_argument("--data", required=True, type=Path, help="dataset root")
+    parser.add_argument("--data", "--root", dest="data", required=True, type=Path, metavar="ROOT",
+                        help="dataset root (--root is the same option)")
     parser.add_argument("--split", default="test", help="split to predict (default: test)")
     parser.add_argument("--out", required=True, type=Path, help="output maps, JSON Lines")
-    parser.add_argument("--kind", default="synthetic", help="dataset kind (default: synthetic)")
+    parser.add_argument("--kind", "--dataset", dest="kind", default="synthetic",
+                        help="dataset kind: synthetic (default), av2 (one sensor log) or nuscenes "
+                             "(--dataset is the same option)")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--shard", metavar="i/N", help="predict only shard i of N of the frames (see vmn/shards.py); "

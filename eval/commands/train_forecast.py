@@ -10,6 +10,14 @@ bootstrap 95% intervals) and ``forecasts-test.jsonl`` (format in
 log's ``annotations.feather`` at its 10 Hz annotation frames, with the log's map as
 the ``gt`` source; the last log (by id) is the test split, the others train, the
 last part of each train log is val (``vmn.datasets.av2.forecast_splits``).
+``--kind av2-scenarios`` reads Argoverse 2 motion-forecasting scenarios: one frame a
+scenario at its last observed step, seen from the focal track, its split the nearest
+folder named train / val / test below the root, test for loose scenarios
+(``vmn.datasets.av2.scenario_splits``).
+
+``--test-data ROOT2 [--test-kind KIND]`` scores on the test split of another dataset
+instead (e.g. train on sensor logs, score on scenarios); ``--dataset`` and ``--root``
+are the same options as ``--kind`` and ``--data``.
 """
 from __future__ import annotations
 
@@ -34,19 +42,30 @@ from vmn.io import write_json
 from vmn.types import Frame
 
 NAME = "train-forecast"
-KINDS = ("synthetic", "av2")
+KINDS = ("synthetic", "av2", "av2-scenarios")
 HELP = "Train the mmTransformer-style forecaster with a map source (none, gt, pred, perturbed) and score it"
 METRICS_SCHEMA_VERSION = 1
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map-source", required=True, choices=MAP_SOURCES, help="map the model trains with")
-    parser.add_argument("--data", required=True, type=Path,
+    parser.add_argument("--data", "--root", dest="data", required=True, type=Path, metavar="ROOT",
                         help="a `vmnbench generate` dataset, or a folder of <split>/frames.jsonl "
-                             "(see forecasting/frames_io.py); with --kind av2, a folder of Argoverse 2 sensor logs")
-    parser.add_argument("--kind", default="synthetic", choices=KINDS,
-                        help="dataset kind (default: synthetic); av2: sensor logs sorted by id, the last one "
-                             "tests, the others train (their last part: val)")
+                             "(see forecasting/frames_io.py); with --kind av2, a folder of Argoverse 2 sensor logs; "
+                             "with --kind av2-scenarios, a folder of Argoverse 2 forecasting scenarios "
+                             "(--root is the same option)")
+    parser.add_argument("--kind", "--dataset", dest="kind", default="synthetic", choices=KINDS, metavar="KIND",
+                        help="dataset kind: synthetic (default), av2 or av2-scenarios (--dataset is the same "
+                             "option). av2: sensor logs sorted by id, the last one tests, the others train "
+                             "(their last part: val). "
+                             "av2-scenarios: each scenario's split is the nearest folder named train, val or test "
+                             "below ROOT (the official ROOT/{train,val,test}/<id>/ layout); loose scenarios test")
+    parser.add_argument("--test-data", type=Path, metavar="ROOT2",
+                        help="score on the test split of this dataset instead of ROOT's, e.g. forecasting "
+                             "scenarios for a model trained on sensor logs (a folder of loose scenarios is "
+                             "all test)")
+    parser.add_argument("--test-kind", choices=KINDS, metavar="KIND",
+                        help="dataset kind of --test-data, as for --kind (default: --kind)")
     parser.add_argument("--out", required=True, type=Path, help="run folder to write")
     parser.add_argument("--eval-map-source", choices=MAP_SOURCES,
                         help="map the test split is scored with (default: the training one)")
@@ -66,20 +85,30 @@ def run(args: argparse.Namespace, config: dict) -> int:
     if (args.map_source == "none") != (eval_source_name == "none"):
         raise ValueError(f"--eval-map-source {eval_source_name}: a model trained with map source "
                          f"{args.map_source!r} cannot be scored with {eval_source_name!r}")
+    if args.test_kind and not args.test_data:
+        raise ValueError("--test-kind goes with --test-data")
     train_source = _source(args.map_source, args)
     eval_source = _source(eval_source_name, args)
+    test_root, test_kind = args.test_data or args.data, args.test_kind or args.kind
 
     from eval.config import write_run_info
     write_run_info(args.out, config, args.seed, " ".join(["vmnbench"] + sys.argv[1:]))
     started = time.time()
     frames = _split_frames(args.data, args.kind, data_config)
+    if args.kind == "av2-scenarios" and not (frames["train"] and frames["val"]):
+        raise ValueError(f"{args.data}: training needs scenarios under a folder named train and under one named "
+                         f"val (found {len(frames['train'])} and {len(frames['val'])}); a scenario's split is the "
+                         f"nearest folder named train, val or test below the root, and loose scenarios are test "
+                         f"only (score them with --test-data)")
+    if args.test_data:
+        frames["test"] = _split_frames(test_root, test_kind, data_config)["test"]
     train_samples = extract_training_samples(frames["train"], train_source, data_config)
     val_samples = extract_samples(frames["val"], train_source, data_config)
     test_samples = extract_samples(frames["test"], eval_source, data_config)
     print(f"samples: {len(train_samples)} train, {len(val_samples)} val, {len(test_samples)} test "
-          f"(map source {args.map_source}, scored with {eval_source_name})")
+          f"(map source {args.map_source}, scored with {eval_source_name} on {test_kind} {test_root})")
     if not test_samples:
-        raise ValueError(f"{args.data}/test: no forecasting samples")
+        raise ValueError(f"{test_root}: the test split has no forecasting samples")
 
     result = train(train_samples, val_samples, model_config, train_config, data_config, args.out,
                    args.map_source, seed=args.seed, resume=args.resume, progress=not args.no_progress)
@@ -98,6 +127,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
         "schema_version": METRICS_SCHEMA_VERSION,
         "forecasting": forecasting,
         "map_source": args.map_source, "eval_map_source": eval_source_name,
+        "test_data": {"root": str(test_root), "kind": test_kind},
         "perturbation": ({"name": args.perturbation, "strength": args.strength}
                          if "perturbed" in (args.map_source, eval_source_name) else None),
         "validation_best": result["best"],
@@ -111,10 +141,16 @@ def run(args: argparse.Namespace, config: dict) -> int:
 
 def _split_frames(data: Path, kind: str, data_config: ForecastDataConfig) -> dict[str, list[Frame]]:
     """{"train", "val", "test"} -> frames."""
+    horizon_s = data_config.future_steps * data_config.dt
     if kind == "av2":
         from vmn.datasets.av2 import forecast_splits
 
-        return forecast_splits(data, horizon_s=data_config.future_steps * data_config.dt)
+        return forecast_splits(data, horizon_s=horizon_s)
+    if kind == "av2-scenarios":
+        from vmn.datasets.av2 import scenario_splits
+
+        return scenario_splits(data, history_s=(data_config.history_steps - 1) * data_config.dt,
+                               horizon_s=horizon_s)
     return {split: load_split(data, split) for split in ("train", "val", "test")}
 
 

@@ -96,10 +96,12 @@ def test_scenario_tracks_have_full_windows_on_the_map():
     np.testing.assert_allclose(np.diff(focal_track.timestamps), 0.1, atol=1e-6)
     city_map = load_city_map(find_map_archive(scenario))
     assert shapely.contains_xy(city_map.drivable_area, focal_track.x, focal_track.y).mean() >= 0.95
-    (frame,) = scenario_frames(scenario)
+    (frame,) = scenario_frames(scenario, viewpoint="av")
     assert frame.gt_map.of_class("divider") and frame.agents is not None
     ego = by_id["ego"]
     np.testing.assert_allclose(frame.ego_pose[:2, 3], [ego.x[49], ego.y[49]])
+    (focal_frame,) = scenario_frames(scenario)   # the default viewpoint: the focal track
+    np.testing.assert_allclose(focal_frame.ego_pose[:2, 3], [focal_track.x[49], focal_track.y[49]])
 
 
 def test_missing_files_are_reported(tmp_path):

@@ -22,10 +22,16 @@ sensorless ``Frame`` per annotation timestamp (10 Hz), frame id ``<log id>/<time
 ns>``, carrying the log's tracks and its converted map at the ego pose, so that
 ``forecasting.samples.extract_samples`` cuts history/future windows from it as from
 synthetic frames. The split rule for a folder of logs is in ``forecast_splits``.
+
+Forecasting on motion-forecasting scenarios (``scenario_frames``, ``find_scenarios``,
+``scenario_splits``): one sensorless ``Frame`` per scenario, at its last observed step
+(49), seen from the focal track; the split of a scenario follows the folder layout
+(rule in ``scenario_splits``).
 """
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,6 +54,9 @@ AGENT_TYPES = {
     "BICYCLIST": "cyclist", "WHEELED_RIDER": "cyclist", "PEDESTRIAN": "pedestrian",
     "WHEELCHAIR": "pedestrian", "STROLLER": "pedestrian",
 }
+#: Steps of an Argoverse 2 scenario: 5 s observed, then 6 s of future, at 10 Hz.
+SCENARIO_OBSERVED_STEPS, SCENARIO_FUTURE_STEPS, SCENARIO_DT = 50, 60, 0.1
+SCENARIO_SPLITS = ("train", "val", "test")
 SCENARIO_TYPES = {"vehicle": "car", "bus": "bus", "pedestrian": "pedestrian", "cyclist": "cyclist",
                   "motorcyclist": "cyclist", "riderless_bicycle": "cyclist"}
 
@@ -344,29 +353,106 @@ def scenario_tracks(scenario_dir: str | Path) -> tuple[list[AgentTrack], str]:
     return tracks, str(table["focal_track_id"].iloc[0])
 
 
-def scenario_frames(scenario_dir: str | Path, keyframe_steps=(49,), window: Window = DEFAULT_WINDOW,
-                    classes=MAP_CLASSES) -> list[Frame]:
+def scenario_frames(scenario_dir: str | Path, keyframe_steps=(SCENARIO_OBSERVED_STEPS - 1,),
+                    window: Window = DEFAULT_WINDOW, classes=MAP_CLASSES, viewpoint: str = "focal") -> list[Frame]:
     """Sensorless ``Frame``s of a forecasting scenario at the given time steps, for forecasting.
 
-    The ego pose comes from the AV track; the ground-truth map from the scenario's
-    map archive. Step 49 is the last observed step of an Argoverse 2 scenario.
+    A frame's ``ego_pose`` is the viewpoint its map window is centred on, at the keyframe:
+    ``viewpoint="focal"`` the focal track's pose, ``"av"`` the autonomous vehicle's. The
+    focal view is the default because the official protocol scores the focal track,
+    and the AV is often too far from it for a 60 x 30 m window (102 m in the sample
+    scenario); the AV view is what an online mapper on the AV would see. Either way
+    the AV stays the ``ego`` track, a neighbour that is never a forecast target.
+    The ground-truth map comes from the scenario's map archive. Step 49 is the last
+    observed step of an Argoverse 2 scenario. Frame ids: ``<scenario id>/<step, 6 digits>``.
     """
+    if viewpoint not in ("focal", "av"):
+        raise ValueError(f"viewpoint: expected 'focal' or 'av', got {viewpoint!r}")
     scenario_dir = Path(scenario_dir)
-    tracks, _ = scenario_tracks(scenario_dir)
-    ego = next(t for t in tracks if t.track_id == "ego")
+    tracks, focal = scenario_tracks(scenario_dir)
+    centre_id = focal if viewpoint == "focal" else "ego"
+    centre = next((t for t in tracks if t.track_id == centre_id), None)
+    if centre is None:
+        raise ValueError(f"{scenario_dir}: no track {centre_id!r} (the {viewpoint} viewpoint)")
     city_map = load_city_map(find_map_archive(scenario_dir))
     frames = []
     for step in keyframe_steps:
-        if not ego.valid[step]:
-            raise ValueError(f"{scenario_dir}: the AV has no pose at step {step}")
+        if not centre.valid[step]:
+            raise ValueError(f"{scenario_dir}: track {centre_id!r} (the {viewpoint} viewpoint) has no pose "
+                             f"at step {step}")
         pose = np.eye(4)
-        cos, sin = np.cos(ego.heading[step]), np.sin(ego.heading[step])
+        cos, sin = np.cos(centre.heading[step]), np.sin(centre.heading[step])
         pose[:2, :2] = [[cos, -sin], [sin, cos]]
-        pose[:2, 3] = ego.x[step], ego.y[step]
+        pose[:2, 3] = centre.x[step], centre.y[step]
         frame_id = f"{scenario_dir.name}/{step:06d}"
-        frames.append(Frame(frame_id, float(ego.timestamps[step]), [], np.zeros((0, 4), np.float32), pose,
+        frames.append(Frame(frame_id, float(centre.timestamps[step]), [], np.zeros((0, 4), np.float32), pose,
                             map_at_pose(city_map, pose, frame_id, window, classes), tracks))
     return frames
+
+
+def find_scenarios(root: str | Path) -> list[Path]:
+    """Scenario folders at or below ``root`` (any depth, symlinks followed), sorted by scenario id.
+
+    A scenario folder holds ``scenario_*.parquet`` and ``log_map_archive_*.json``; its
+    name is the scenario id, which must be unique under ``root``.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: no such folder")
+    found = []
+    for folder, subfolders, files in os.walk(root, followlinks=True):
+        here = Path(folder).resolve()
+        # Datasets are often linked in; only a link to a folder above this one would loop forever.
+        subfolders[:] = [d for d in subfolders if not here.is_relative_to(Path(folder, d).resolve())]
+        if (any(f.startswith("scenario_") and f.endswith(".parquet") for f in files)
+                and any(f.startswith("log_map_archive_") and f.endswith(".json") for f in files)):
+            found.append(Path(folder))
+    if not found:
+        raise ValueError(f"{root}: no Argoverse 2 forecasting scenarios (folders holding scenario_*.parquet "
+                         f"and log_map_archive_*.json)")
+    by_id: dict[str, list[Path]] = {}
+    for folder in found:
+        by_id.setdefault(folder.name, []).append(folder)
+    repeated = sorted(i for i, folders in by_id.items() if len(folders) > 1)
+    if repeated:
+        where = ", ".join(str(f) for f in sorted(by_id[repeated[0]]))
+        raise ValueError(f"{root}: scenario {repeated[0]} appears in more than one folder ({where})")
+    return sorted(found, key=lambda folder: folder.name)
+
+
+def scenario_splits(root: str | Path, history_s: float = 1.0, horizon_s: float = 3.0,
+                    window: Window = DEFAULT_WINDOW, classes=LABELS,
+                    viewpoint: str = "focal") -> dict[str, list[Frame]]:
+    """Train / val / test frames (``scenario_frames``) of the scenarios under ``root``.
+
+    The split rule: a scenario's split is the name of the nearest folder called
+    ``train``, ``val`` or ``test`` between ``root`` (excluded) and the scenario folder,
+    as in the official layout ``root/{train,val,test}/<scenario id>/``. A scenario under
+    no such folder is ``test`` (evaluation only): pointing ``root`` at one split's
+    folder, or at loose scenarios, gives test frames only. The official test split
+    hides the future (its scenarios end at step 49), so it yields no scored samples;
+    score on the val folder instead (e.g. ``root/val`` as a test root).
+
+    Each scenario gives one frame, at step 49 (the last observed step), whatever the
+    split. That is the official protocol's forecast time: histories end at the last
+    observed step and futures cover the steps the official test split hides, so every
+    scored sample is cut where the official benchmark forecasts from. Training also
+    cuts samples a few steps earlier (``train_offsets_steps``). ``history_s`` (the
+    current step excluded) and ``horizon_s`` are checked against the 4.9 s of history
+    and 6 s of future that a scenario has around step 49. Centrelines are in the map
+    by default, as for the sensor logs (``annotation_frames``).
+    """
+    has_history, has_future = (SCENARIO_OBSERVED_STEPS - 1) * SCENARIO_DT, SCENARIO_FUTURE_STEPS * SCENARIO_DT
+    if history_s > has_history + 1e-9 or horizon_s > has_future + 1e-9:
+        raise ValueError(f"Argoverse 2 scenarios have {has_history:.1f} s of history and {has_future:.1f} s of "
+                         f"future around their last observed step; asked for {history_s:.1f} s and "
+                         f"{horizon_s:.1f} s")
+    splits = {name: [] for name in SCENARIO_SPLITS}
+    for scenario in find_scenarios(root):
+        between = scenario.relative_to(root).parent.parts
+        split = next((name for name in reversed(between) if name in SCENARIO_SPLITS), "test")
+        splits[split] += scenario_frames(scenario, window=window, classes=classes, viewpoint=viewpoint)
+    return splits
 
 
 def _track(track_id, agent_type, seconds, steps, xy, heading, length, width, speed=None):
