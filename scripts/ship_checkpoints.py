@@ -14,6 +14,8 @@ in a card is typed by hand:
 - ``data_manifest``: the hash of the dataset's ``manifest.json``;
 - ``command``, ``seed``, ``git_commit``: how it was trained (from the run's ``run.json``);
 - ``training``: the training history (map) or log (forecasters);
+- ``init_from``, ``schedule_changes`` (map): the model a warm start began from (its own
+  card's command, history and metrics), and schedule edits made on ``--resume``;
 - ``test_metrics``: the benchmark run's test-split numbers for that model.
 
 By default the map model comes from ``RUN/map`` and the forecasters from
@@ -61,6 +63,7 @@ def ship_map(bench_run: Path, map_run: Path | None, metrics: dict, out: Path) ->
     card = {"model": "VectorMapNet", "config": tables, "seed": summary["seed"],
             "data_manifest": metrics["run"]["data_manifest"], "command": info.get("command"),
             "git_commit": info.get("git_commit"), "training": summary["history"],
+            "schedule_changes": summary.get("schedule_changes", []), "init_from": summary.get("init_from"),
             "test_metrics": {m: metrics["map"][m]["mAP"] for m in ("chamfer", "frechet")}
             | {f"{m}_per_class": {c: v["AP"] for c, v in metrics["map"][m]["per_class"].items()}
                for m in ("chamfer", "frechet")}}

@@ -3,8 +3,10 @@
 Every planning step, in the ego frame (x forward, y left):
 1. a reference path: the map's lane centre line nearest the ego (``centerline``
    elements when the map has them, else centres of lanes found between
-   neighbouring dividers and boundaries); without a usable map, an arc that
-   continues the ego's own recent yaw rate;
+   neighbouring dividers and boundaries); when this step's map shows no lane,
+   the lane path of an earlier step (``memory``, moved with the ego), as long as
+   the ego is still on it; without either, the path of the vehicle ahead or an
+   arc that continues the ego's own recent yaw rate;
 2. proposals: the path shifted by each lateral offset, driven by IDM towards
    each fraction of the speed limit, behind the nearest forecast agent in the
    corridor;
@@ -37,6 +39,7 @@ class PlannerConfig:
     max_lane_distance: float = 3.0             # m: a lane centre further from the ego is not its lane
     successor_gap: float = 1.0                 # m between a lane segment's end and the next one's start
     max_join_turn: float = 0.6                 # rad: lines meeting end to end at a sharper angle stay apart
+    memory_tail: float = 10.0                  # m of a remembered lane kept behind the ego (its drivable area)
     station_spacing: float = 2.0               # m between cross-sections when deriving lane centres
     path_length: float = 80.0                  # m of reference path kept ahead
     idm_accel: float = 1.5                     # m/s^2
@@ -78,7 +81,9 @@ class Plan:
     score: float
     offset: float
     target_speed: float
-    used_map: bool
+    used_map: bool                             # the reference path came from this step's map
+    reference: np.ndarray | None = None        # [N, 2] that lane path (ego frame), to remember
+    used_memory: bool = False                  # the reference path was an earlier step's lane
 
 
 def lane_centerlines(vector_map: VectorMap | None, cfg: PlannerConfig) -> list[np.ndarray]:
@@ -214,16 +219,26 @@ def reference_path(centerlines: list[np.ndarray], yaw_rate: float, speed: float,
 
 
 def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float, speed_limit: float,
-         yaw_rate: float = 0.0, cfg: PlannerConfig = PlannerConfig()) -> Plan:
-    """Choose the best proposal for the next ``cfg.horizon`` seconds."""
+         yaw_rate: float = 0.0, cfg: PlannerConfig = PlannerConfig(), memory: np.ndarray | None = None) -> Plan:
+    """Choose the best proposal for the next ``cfg.horizon`` seconds.
+
+    ``memory`` [N, 2] is an earlier plan's ``reference`` (a lane path from an earlier map)
+    moved into the current ego frame: a predicted map that misses the ego's lane for a few
+    steps then costs less than losing the lane (the arc fallback keeps any turn it is in)."""
     centerlines = lane_centerlines(vector_map, cfg)
     path, from_map = reference_path(centerlines, yaw_rate, speed, cfg)
-    if not from_map:
+    from_memory = False
+    if not from_map and memory is not None and len(memory) >= 2:
+        remembered, from_memory = reference_path([memory], yaw_rate, speed, cfg)
+        if from_memory:
+            path, centerlines = remembered, [memory]
+    if not (from_map or from_memory):
         leader_path = _follow_leader(agents, cfg)
         path = path if leader_path is None else leader_path
-    drivable = _drivable_area(centerlines, cfg) if from_map else None
-    # Without a map there is no lane to be offset from: a shifted path would drift further each replan.
-    offsets = cfg.lateral_offsets if from_map else (0.0,)
+    on_lane = from_map or from_memory
+    drivable = _drivable_area(centerlines, cfg) if on_lane else None
+    # Without a lane there is nothing to be offset from: a shifted path would drift further each replan.
+    offsets = cfg.lateral_offsets if on_lane else (0.0,)
     times = np.arange(0.0, cfg.horizon + 1e-9, cfg.step)
     agents = [AgentForecast(_padded(a.trajectory, len(times)), a.length, a.width, a.kind) for a in agents]
     agent_traces = [_agent_trace(a, times) for a in agents]
@@ -250,7 +265,8 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
             if best is None or score > best[0]:
                 best = (score, offset, float(target), xy, v, accel[0])
     score, offset, target, xy, v, acceleration = best
-    return Plan(xy, v, float(acceleration), _pure_pursuit(xy, speed, cfg), float(score), offset, target, from_map)
+    return Plan(xy, v, float(acceleration), _pure_pursuit(xy, speed, cfg), float(score), offset, target, from_map,
+                _with_tail(path, cfg.memory_tail) if on_lane else None, from_memory)
 
 
 def _near(ego: Trace, agents: list[Trace], score_cfg: ScoreConfig) -> list[Trace]:
@@ -373,6 +389,13 @@ def _offset_path(path: np.ndarray, offset: float) -> np.ndarray:
 def _drivable_area(centerlines: list[np.ndarray], cfg: PlannerConfig):
     return shapely.union_all([shapely.LineString(_extended(c, _length(c) + cfg.path_length))
                               .buffer(cfg.drivable_half_width, cap_style="flat") for c in centerlines])
+
+
+def _with_tail(path: np.ndarray, length: float) -> np.ndarray:
+    """``path`` (starting at the ego) with a straight piece ``length`` metres behind it."""
+    direction = path[1] - path[0]
+    direction = direction / (np.linalg.norm(direction) + 1e-9)
+    return np.vstack([path[0] - direction * length, path])
 
 
 def _padded(trajectory: np.ndarray, n: int) -> np.ndarray:

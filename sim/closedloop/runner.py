@@ -37,35 +37,42 @@ def agents_in_ego_frame(observation: dict, step: float) -> list[AgentForecast]:
 
 def drive_episode(env: MapClosedLoopEnv, seed: int, planner: PlannerConfig = PlannerConfig(),
                   options: dict | None = None, trace: dict | None = None) -> dict:
-    """One episode with the suite's planner; returns the episode's metrics (plus ``used_map``,
-    the fraction of steps planned on a lane from the map, and the ego's final speed).
+    """One episode with the suite's planner; returns the episode's metrics (plus ``used_map``
+    and ``used_memory``, the fractions of steps planned on a lane from that step's map or
+    from the lane remembered from an earlier one, and the ego's final speed).
 
     ``trace``, if given, is filled for plotting: the ego's world positions, the maps it
     saw (world frame, every ``TRACE_MAP_EVERY`` steps) and the scene's true static map.
     """
     observation, info = env.reset(seed=seed, options=options)
-    used_map, planning = [], 0.0
+    used_map, used_memory, planning = [], [], 0.0
+    lane_memory = None  # [N, 2] world frame: the last lane path the planner drove on
     if trace is not None:
         trace.update(ego=[], seen=[], static=env.static, scenario=info["scenario"], seed=seed)
     step = 1.0 / env.config.hz
     speed_limit = SCENARIOS[info["scenario"]][1]
     while True:
         speed, yaw_rate = observation["ego"][0], observation["ego"][1]
+        pose = observation["ego_pose"]
         started = time.perf_counter()
+        memory = None if lane_memory is None else world_to_ego_xy(lane_memory, pose)
         chosen = plan(observation["map"], agents_in_ego_frame(observation, step), speed, speed_limit, yaw_rate,
-                      planner)
+                      planner, memory)
+        if chosen.reference is not None:
+            lane_memory = chosen.reference @ pose[:2, :2].T + pose[:2, 3]
         planning += time.perf_counter() - started
         used_map.append(chosen.used_map)
+        used_memory.append(chosen.used_memory)
         if trace is not None:
             trace["ego"].append(observation["ego_pose"][:2, 3].copy())
             if len(trace["ego"]) % TRACE_MAP_EVERY == 1 and observation["map"] is not None:
-                pose = observation["ego_pose"]
                 trace["seen"] += [(e.label, e.points @ pose[:2, :2].T + pose[:2, 3]) for e in observation["map"].elements]
         observation, _, crashed, finished, info = env.step([chosen.acceleration, chosen.steering])
         if crashed or finished:
             seconds = {**env.timings, "planner": planning}
             return {"scenario": info["scenario"], "seed": seed, **info["metrics"],
-                    "used_map": float(np.mean(used_map)), "final_speed": float(observation["ego"][0]),
+                    "used_map": float(np.mean(used_map)), "used_memory": float(np.mean(used_memory)),
+                    "final_speed": float(observation["ego"][0]),
                     "steps": len(used_map), "seconds": seconds}
 
 

@@ -109,3 +109,20 @@ def test_at_an_on_ramp_gore_the_lane_continues_straight():
     path = result.trajectory
     assert np.all(np.diff(path[:, 0]) > 0) and path[-1, 0] > 40.0, "the path must run on past the gore"
     assert np.abs(path[:, 1]).max() < 0.5, "and stay in its lane"
+
+
+def test_a_remembered_lane_carries_the_ego_through_a_map_that_misses_it():
+    """A curve seen on an earlier step, then a map without lanes: the planner keeps to the
+    remembered lane (curving with it) instead of falling back to its yaw-rate arc; a memory
+    the ego has left (here 5 m to its side) is not used."""
+    s = np.linspace(-10.0, 60.0, 71)  # as the runner keeps it: from 10 m behind the ego
+    radius = 80.0
+    curve = np.stack([radius * np.sin(s / radius), radius * (1 - np.cos(s / radius))], axis=1)
+    empty = VectorMap("test/000000", [])
+    result = plan(empty, [], speed=10.0, speed_limit=LIMIT, yaw_rate=0.0, memory=curve)
+    assert result.used_memory and not result.used_map and result.reference is not None
+    assert result.trajectory[-1, 1] > 3.0, "follows the remembered curve to the left"
+    assert result.steering > 0.0
+    away = plan(empty, [], speed=10.0, speed_limit=LIMIT, yaw_rate=0.0, memory=curve + [0.0, 5.0])
+    assert not away.used_memory and away.reference is None
+    assert abs(away.trajectory[-1, 1]) < 0.5, "without a usable memory: straight on (zero yaw rate)"

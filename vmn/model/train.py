@@ -176,8 +176,10 @@ def _load_init(model: VectorMapNet, path: str | os.PathLike, model_table: dict) 
     model.load_state_dict(model_from_state(state, str(path)).state_dict())
     card_path = Path(path).with_suffix(".json")
     earlier = json.loads(card_path.read_text()) if card_path.is_file() else {}
+    # A training run's card calls its epochs "history"; a shipped card (scripts/ship_checkpoints.py) "training".
     return {"checkpoint": str(path), "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
-            "config": state["config"], "history": earlier.get("history", []),
+            "config": state["config"], "history": earlier.get("history", earlier.get("training", [])),
+            "command": earlier.get("command"), "test_metrics": earlier.get("test_metrics"),
             "init_from": earlier.get("init_from")}
 
 
