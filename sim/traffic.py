@@ -178,7 +178,7 @@ def simulate(scene: RoadScene, static: StaticMap, rng: np.random.Generator, *, w
 
     entries = _entry_lanes(network)
     next_spawn = {index: float(rng.uniform(*SPAWN_HEADWAY)) for index in entries}
-    crossings = [_crossing_axis(ring) for ring in static.crossings]
+    crossings = [crossing_axis(ring) for ring in static.crossings]
     pedestrians: list[Pedestrian] = []
     dt = 1.0 / (hz * substeps)
     steps_warm, steps_rec = int(round(warmup_s * hz)), int(round(duration_s * hz))
@@ -189,7 +189,7 @@ def simulate(scene: RoadScene, static: StaticMap, rng: np.random.Generator, *, w
         for _ in range(substeps):
             road.act()
             road.step(dt)
-            pedestrians = _walk(road, pedestrians, dt)
+            pedestrians = walk(road, pedestrians, dt)
         _spawn(entries, next_spawn, time, network, road, ego, rng, new_vehicle)
         if dormant:
             near = np.linalg.norm(np.array([v.position for v in dormant]) - ego.position, axis=1) < ACTIVE_RADIUS
@@ -198,7 +198,7 @@ def simulate(scene: RoadScene, static: StaticMap, rng: np.random.Generator, *, w
                 if np.min(np.linalg.norm(active - v.position, axis=1)) > 15.0:  # else traffic took its place
                     road.vehicles.append(v)
             dormant = [v for v, n in zip(dormant, near) if not n]
-        for ped in _new_pedestrians(road, crossings, ego, rng, pedestrian_rate / 60.0 / hz, counter):
+        for ped in new_pedestrians(road, crossings, ego, rng, pedestrian_rate / 60.0 / hz, counter):
             sizes[ped.track[0]] = ped.track
             pedestrians.append(ped)
             road.objects.append(ped)
@@ -263,7 +263,7 @@ def _speed_up_lane_lookup(network) -> None:
     network.get_closest_lane_index = closest
 
 
-def _walk(road, pedestrians: list, dt: float) -> list:
+def walk(road, pedestrians: list, dt: float) -> list:
     """Move the walkers; those that arrived leave the road."""
     walking = []
     for pedestrian in pedestrians:
@@ -274,7 +274,7 @@ def _walk(road, pedestrians: list, dt: float) -> list:
     return walking
 
 
-def _new_pedestrians(road, crossings, ego, rng, probability: float, counter: dict) -> list:
+def new_pedestrians(road, crossings, ego, rng, probability: float, counter: dict) -> list:
     """Walkers that step onto the crossings near the ego this step (one draw per crossing)."""
     out = []
     ego_world = _to_hw(ego.position)  # the same mirror maps world -> highway-env and back
@@ -297,7 +297,7 @@ def _to_hw(point) -> np.ndarray:
     return np.array([point[0], -point[1]], dtype=float)
 
 
-def _crossing_axis(ring: np.ndarray):
+def crossing_axis(ring: np.ndarray):
     """World points 1.5 m beyond both ends of a crossing, and its half extent along the road."""
     a, b, c, d = ring[:4]
     start, end = (a + d) / 2, (b + c) / 2

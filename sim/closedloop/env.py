@@ -30,8 +30,14 @@ from sim.roads import RoadScene
 from sim.static_map import build_static_map
 from vmn.types import AgentTrack, Forecast, VectorMap, Window
 
-#: highway-env scenarios the loop drives in, with their speed limits (m/s).
-SCENARIOS = {"highway": ("highway-v0", 30.0), "merge": ("merge-v0", 30.0), "racetrack": ("racetrack-v0", 10.0)}
+#: highway-env's stock tasks the loop drives in, with their speed limits (m/s).
+STOCK_SCENARIOS = {"highway": ("highway-v0", 30.0), "merge": ("merge-v0", 30.0), "racetrack": ("racetrack-v0", 10.0)}
+#: The suite's procedural layouts (``sim/roads.py``; each generated road brings its speed limit),
+#: with mid-block crossings and pedestrians walking over them.
+PROCEDURAL_SCENARIOS = ("proc_road",)
+SCENARIOS = (*STOCK_SCENARIOS, *PROCEDURAL_SCENARIOS)
+PROCEDURAL_TRAFFIC_RADIUS = 250.0   # m around the ego's start where procedural roads get traffic
+PROCEDURAL_GAP = (25.0, 60.0)       # m between vehicles placed on a procedural lane
 HISTORY_STEPS = 11
 #: Stages whose seconds an episode accumulates in ``env.timings`` (the planner is the client's).
 TIMED_STAGES = ("simulation", "map", "sensors", "map_model", "forecast")
@@ -59,6 +65,9 @@ class ClosedLoopConfig:
     # With map_source = "pred": run the map model every N steps; in between, the last
     # predicted map is moved into the current ego frame (as a stack would do with odometry).
     perception_every: int = 5
+    # Procedural roads: mid-block crossings and how often a walker steps onto each.
+    crossings_per_km: float = 10.0
+    pedestrians_per_crossing_min: float = 4.0
 
 
 class ConstantVelocity:
@@ -106,14 +115,16 @@ class MapClosedLoopEnv(gym.Env):
         super().reset(seed=seed)
         seed = int(self.np_random.integers(0, 2**31 - 1)) if seed is None else seed
         self.scenario = self.config.scenarios[seed % len(self.config.scenarios)]
-        self.highway = _make_highway(self.scenario, self.config, seed)
+        self.highway, scene = _make_highway(self.scenario, self.config, seed)
+        self.speed_limit = scene.speed_limit
         self.episode_seed = seed
         self.timings = dict.fromkeys(TIMED_STAGES, 0.0)
         env = self.highway.unwrapped
         if options and options.get("stopped_car_ahead"):
             _place_stopped_car(env, float(options["stopped_car_ahead"]))
-        scene = RoadScene(self.scenario, env.road.network, SCENARIOS[self.scenario][1])
-        self.static = build_static_map(scene, np.random.default_rng(seed), 0.0, 0.0, 0.0)
+        crossings = self.config.crossings_per_km if self.scenario in PROCEDURAL_SCENARIOS else 0.0
+        self.static = build_static_map(scene, np.random.default_rng(seed), crossings, 0.0, 0.0)
+        self.walkers = Walkers(self.static, self.config, seed)
         self.extractor = MapExtractor(self.static, self.window, self.config.simplify_tolerance)
         self.perception, self.last_prediction = None, None
         if self.config.map_source == "pred":
@@ -126,7 +137,7 @@ class MapClosedLoopEnv(gym.Env):
         self.step_index, self.time = 0, 0.0
         self.records: dict[int, list] = {}
         self._record()
-        return self._observation(), {"scenario": self.scenario}
+        return self._observation(), {"scenario": self.scenario, "speed_limit": self.speed_limit}
 
     def step(self, action):
         acceleration, steering = np.clip(np.asarray(action, dtype=np.float64), self.action_space.low,
@@ -141,13 +152,14 @@ class MapClosedLoopEnv(gym.Env):
             warnings.simplefilter("ignore")
             env.road.act()
             env.road.step(1.0 / self.config.hz)
+        self.walkers.step(env.road, env.vehicle, 1.0 / self.config.hz)
         crashed = env.vehicle.crashed
         self._lap("simulation", clock)
         self.step_index += 1
         self.time = self.step_index / self.config.hz
         self._record()
         done = bool(crashed) or self.time >= self.config.duration_s - 1e-9
-        info = {"scenario": self.scenario}
+        info = {"scenario": self.scenario, "speed_limit": self.speed_limit}
         if done:
             info["metrics"] = self.metrics()
         return self._observation(), 0.0, bool(crashed), done and not crashed, info
@@ -155,7 +167,7 @@ class MapClosedLoopEnv(gym.Env):
     def metrics(self) -> dict:
         ego, agents = self._traces()
         return closed_loop_score(ego, agents, self.drivable, self.route, self.reference_progress,
-                                 SCENARIOS[self.scenario][1])
+                                 self.speed_limit)
 
     def ego_pose(self) -> np.ndarray:
         vehicle = self.highway.unwrapped.vehicle
@@ -223,10 +235,11 @@ class MapClosedLoopEnv(gym.Env):
 
     def _record(self) -> None:
         env = self.highway.unwrapped
-        for vehicle in env.road.vehicles:
-            self.records.setdefault(id(vehicle), []).append(
-                (self.time, vehicle.position[0], -vehicle.position[1], -vehicle.heading, vehicle.speed,
-                 vehicle.LENGTH, vehicle.WIDTH, vehicle is env.vehicle))
+        for agent in [*env.road.vehicles, *self.walkers.walking]:
+            kind = "pedestrian" if agent in self.walkers.walking else "vehicle"
+            self.records.setdefault(id(agent), []).append(
+                (self.time, agent.position[0], -agent.position[1], -agent.heading, agent.speed,
+                 agent.LENGTH, agent.WIDTH, agent is env.vehicle, kind))
 
     def _tracks(self, pose: np.ndarray) -> list[AgentTrack]:
         """Observed histories (last ``HISTORY_STEPS``) of the ego (track ``ego``) and of the agents
@@ -240,7 +253,9 @@ class MapClosedLoopEnv(gym.Env):
                     last[1] - ego_xy[0], last[2] - ego_xy[1]) > self.config.perception_radius):
                 continue
             recent = np.array([r[:5] for r in rows[-HISTORY_STEPS:]])
-            tracks.append(AgentTrack("ego" if is_ego else f"veh-{key}", "ego" if is_ego else "car", recent[:, 0],
+            kind = "ego" if is_ego else "pedestrian" if last[8] == "pedestrian" else "car"
+            prefix = "ped" if kind == "pedestrian" else "veh"
+            tracks.append(AgentTrack("ego" if is_ego else f"{prefix}-{key}", kind, recent[:, 0],
                                      recent[:, 1], recent[:, 2], recent[:, 3], recent[:, 4], last[5], last[6],
                                      np.ones(len(recent), dtype=bool)))
         return tracks
@@ -260,7 +275,8 @@ class MapClosedLoopEnv(gym.Env):
                 table[int(round(row[0] * self.config.hz))] = row[:5]
             valid = ~np.isnan(table[:, 0])
             table = np.nan_to_num(table)
-            trace = Trace(times, table[:, 1], table[:, 2], table[:, 3], table[:, 4], rows[0][5], rows[0][6], valid)
+            trace = Trace(times, table[:, 1], table[:, 2], table[:, 3], table[:, 4], rows[0][5], rows[0][6], valid,
+                          kind=rows[0][8])
             if rows[0][7]:
                 ego = trace
             else:
@@ -274,29 +290,102 @@ class MapClosedLoopEnv(gym.Env):
 
 def _make_highway(scenario: str, config: ClosedLoopConfig, seed: int):
     """The scenario after its own reset, with the ego swapped for a plain kinematic vehicle
-    driven by ``ContinuousAction`` (some stock tasks cannot reset with continuous actions)."""
+    driven by ``ContinuousAction`` (some stock tasks cannot reset with continuous actions);
+    returns ``(env, RoadScene)``. A procedural scenario is highway-v0 with its road replaced."""
     import highway_env  # noqa: F401  (registers the environments)
     from highway_env.envs.common.action import ContinuousAction
     from highway_env.vehicle.kinematics import Vehicle
 
-    env_id, _ = SCENARIOS[scenario]
+    procedural = scenario in PROCEDURAL_SCENARIOS
+    env_id = "highway-v0" if procedural else STOCK_SCENARIOS[scenario][0]
     settings = {"simulation_frequency": int(config.hz), "policy_frequency": int(config.hz),
                 "duration": config.duration_s + 1.0, "offscreen_rendering": True}
     if scenario == "highway":
         settings.update(lanes_count=config.lanes, vehicles_count=config.vehicles_count,
                         vehicles_density=config.vehicles_density)
+    if procedural:
+        settings.update(lanes_count=1, vehicles_count=1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         env = gym.make(env_id, config=settings)
         env.reset(seed=seed)
     inner = env.unwrapped
+    if procedural:
+        scene = _procedural_road(inner, scenario, config, np.random.default_rng(seed))
+    else:
+        scene = RoadScene(scenario, inner.road.network, STOCK_SCENARIOS[scenario][1])
     old = inner.vehicle
     ego = Vehicle(inner.road, old.position, old.heading, old.speed)
     inner.road.vehicles[inner.road.vehicles.index(old)] = ego
     inner.controlled_vehicles = [ego]
     inner.action_type = ContinuousAction(inner, longitudinal=True, lateral=True)
     inner.action_type.controlled_vehicle = ego
-    return env
+    return env, scene
+
+
+def _procedural_road(inner, layout: str, config: ClosedLoopConfig, rng: np.random.Generator) -> RoadScene:
+    """Replace highway-v0's road with a generated one: the ego on a lane of its first piece,
+    up to ``vehicles_count`` IDM/MOBIL vehicles on the lanes around it, routed like the
+    dataset's traffic."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    from sim.roads import build_road
+    from sim.traffic import FastRoad
+
+    scene = build_road(layout, rng)
+    network = scene.network
+    road = FastRoad(network=network, np_random=inner.np_random, record_history=False)
+    inner.road = road
+    lanes = [(a, b, i) for a, targets in network.graph.items() for b, ls in targets.items() for i in range(len(ls))]
+    first = [index for index in lanes if index[0] == "f0"]
+    lane = network.get_lane(first[int(rng.integers(len(first)))])
+    start = 10.0
+    ego = IDMVehicle(road, lane.position(start, 0.0), lane.heading_at(start), 0.8 * scene.speed_limit)
+    road.vehicles.append(ego)
+    inner.controlled_vehicles = [ego]
+    places = []
+    for index in lanes:
+        other = network.get_lane(index)
+        s = float(rng.uniform(0.0, PROCEDURAL_GAP[1]))
+        while s < other.length - 5.0:
+            distance = float(np.linalg.norm(other.position(s, 0.0) - ego.position))
+            if 15.0 < distance < PROCEDURAL_TRAFFIC_RADIUS:
+                places.append((index, s))
+            s += float(rng.uniform(*PROCEDURAL_GAP))
+    for k in rng.permutation(len(places))[:config.vehicles_count]:
+        index, s = places[k]
+        other = network.get_lane(index)
+        vehicle = IDMVehicle(road, other.position(s, 0.0), other.heading_at(s),
+                             scene.speed_limit * float(rng.uniform(0.6, 0.9)))
+        vehicle.randomize_behavior()
+        if scene.destinations:
+            vehicle.plan_route_to(scene.destinations[int(rng.integers(len(scene.destinations)))])
+        road.vehicles.append(vehicle)
+    return scene
+
+
+class Walkers:
+    """Pedestrians crossing the static map's crosswalks (none on stock scenarios), as road
+    objects the ego can hit; their own seeded draws, so they do not change the traffic."""
+
+    def __init__(self, static, config: ClosedLoopConfig, seed: int):
+        from sim.traffic import crossing_axis
+
+        self.crossings = [crossing_axis(ring) for ring in static.crossings]
+        self.probability = config.pedestrians_per_crossing_min / 60.0 / config.hz
+        self.rng = np.random.default_rng([seed, 1])
+        self.walking: list = []
+        self.counter = {"ped": 0}
+
+    def step(self, road, ego, dt: float) -> None:
+        from sim.traffic import new_pedestrians, walk
+
+        if not self.crossings:
+            return
+        self.walking = walk(road, self.walking, dt)
+        for pedestrian in new_pedestrians(road, self.crossings, ego, self.rng, self.probability, self.counter):
+            self.walking.append(pedestrian)
+            road.objects.append(pedestrian)
 
 
 def _place_stopped_car(env, distance: float) -> None:
@@ -337,10 +426,11 @@ def _idm_reference_progress(scenario: str, config: ClosedLoopConfig, seed: int, 
     import shapely
     from highway_env.vehicle.behavior import IDMVehicle
 
-    env = _make_highway(scenario, config, seed).unwrapped
+    highway, scene = _make_highway(scenario, config, seed)
+    env = highway.unwrapped
     road = env.road
     ego = IDMVehicle(road, env.vehicle.position, env.vehicle.heading, env.vehicle.speed)
-    ego.target_speed = SCENARIOS[scenario][1]
+    ego.target_speed = scene.speed_limit
     road.vehicles[road.vehicles.index(env.vehicle)] = ego
     line = shapely.LineString(route)
     start = line.project(shapely.Point(ego.position[0], -ego.position[1]))

@@ -88,13 +88,21 @@ class Plan:
 
 def lane_centerlines(vector_map: VectorMap | None, cfg: PlannerConfig) -> list[np.ndarray]:
     """Lane centre lines in the ego frame, each ordered forward (increasing x on average)."""
+    return [centre for centre, _ in lane_corridors(vector_map, cfg)]
+
+
+def lane_corridors(vector_map: VectorMap | None, cfg: PlannerConfig) -> list[tuple[np.ndarray, float]]:
+    """``(centre line, half width)`` of each lane: the half width is half the gap between the
+    two lines bounding the lane at the ego (at most ``cfg.drivable_half_width``, which is also
+    what a map's own ``centerline`` elements get), so a 3 m lane is not taken for a 4 m one."""
     if vector_map is None:
         return []
-    lines = [e.points for e in vector_map.elements if e.label == "centerline"]
-    if not lines:
-        lines = _centres_between_lines([e.points for e in vector_map.elements
-                                        if e.label in ("divider", "boundary")], vector_map, cfg)
-    return [_pointing_forward(line) for line in lines if len(line) >= 2 and _length(line) > 1.0]
+    corridors = [(e.points, cfg.drivable_half_width) for e in vector_map.elements if e.label == "centerline"]
+    if not corridors:
+        corridors = _centres_between_lines([e.points for e in vector_map.elements
+                                            if e.label in ("divider", "boundary")], vector_map, cfg)
+    return [(_pointing_forward(line), min(half, cfg.drivable_half_width)) for line, half in corridors
+            if len(line) >= 2 and _length(line) > 1.0]
 
 
 def _pointing_forward(line: np.ndarray) -> np.ndarray:
@@ -105,10 +113,12 @@ def _pointing_forward(line: np.ndarray) -> np.ndarray:
     return line if tangent[0] >= 0 else line[::-1]
 
 
-def _centres_between_lines(lines: list[np.ndarray], vector_map: VectorMap, cfg: PlannerConfig) -> list[np.ndarray]:
-    """Lane centres from the lines that cross the ego's cross-section (x = 0): two neighbouring
-    lines a lane width apart bound a lane, whose centre runs midway between them, each point
-    of one line paired with its nearest point on the other (so the centre follows curves)."""
+def _centres_between_lines(lines: list[np.ndarray], vector_map: VectorMap,
+                           cfg: PlannerConfig) -> list[tuple[np.ndarray, float]]:
+    """Lane centres (with half the lane's width) from the lines that cross the ego's
+    cross-section (x = 0): two neighbouring lines a lane width apart bound a lane, whose centre
+    runs midway between them, each point of one line paired with its nearest point on the
+    other (so the centre follows curves)."""
     lines = _joined(lines, cfg.successor_gap, cfg.max_join_turn)
     crossings = sorted((y, k) for k, line in enumerate(lines) for y in _crossings_at(line, 0.0))
     centres = []
@@ -116,7 +126,7 @@ def _centres_between_lines(lines: list[np.ndarray], vector_map: VectorMap, cfg: 
         if a != b and cfg.min_lane_width <= y_b - y_a <= cfg.max_lane_width:
             centre = _midline(lines[a], lines[b], cfg)
             if centre is not None:
-                centres.append(centre)
+                centres.append((centre, (y_b - y_a) / 2))
     return centres
 
 
@@ -225,18 +235,19 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
     ``memory`` [N, 2] is an earlier plan's ``reference`` (a lane path from an earlier map)
     moved into the current ego frame: a predicted map that misses the ego's lane for a few
     steps then costs less than losing the lane (the arc fallback keeps any turn it is in)."""
-    centerlines = lane_centerlines(vector_map, cfg)
+    corridors = lane_corridors(vector_map, cfg)
+    centerlines = [centre for centre, _ in corridors]
     path, from_map = reference_path(centerlines, yaw_rate, speed, cfg)
     from_memory = False
     if not from_map and memory is not None and len(memory) >= 2:
         remembered, from_memory = reference_path([memory], yaw_rate, speed, cfg)
         if from_memory:
-            path, centerlines = remembered, [memory]
+            path, corridors = remembered, [(memory, cfg.drivable_half_width)]
     if not (from_map or from_memory):
         leader_path = _follow_leader(agents, cfg)
         path = path if leader_path is None else leader_path
     on_lane = from_map or from_memory
-    drivable = _drivable_area(centerlines, cfg) if on_lane else None
+    drivable = _drivable_area(corridors, cfg) if on_lane else None
     # Without a lane there is nothing to be offset from: a shifted path would drift further each replan.
     offsets = cfg.lateral_offsets if on_lane else (0.0,)
     times = np.arange(0.0, cfg.horizon + 1e-9, cfg.step)
@@ -386,9 +397,9 @@ def _offset_path(path: np.ndarray, offset: float) -> np.ndarray:
     return path + offset * normal
 
 
-def _drivable_area(centerlines: list[np.ndarray], cfg: PlannerConfig):
+def _drivable_area(corridors: list[tuple[np.ndarray, float]], cfg: PlannerConfig):
     return shapely.union_all([shapely.LineString(_extended(c, _length(c) + cfg.path_length))
-                              .buffer(cfg.drivable_half_width, cap_style="flat") for c in centerlines])
+                              .buffer(half, cap_style="flat") for c, half in corridors])
 
 
 def _with_tail(path: np.ndarray, length: float) -> np.ndarray:

@@ -6,7 +6,7 @@ import time
 import numpy as np
 from tqdm import tqdm
 
-from sim.closedloop.env import SCENARIOS, ClosedLoopConfig, MapClosedLoopEnv
+from sim.closedloop.env import ClosedLoopConfig, MapClosedLoopEnv
 from sim.closedloop.planner import AgentForecast, PlannerConfig, plan
 from vmn.geometry import world_to_ego_xy
 
@@ -50,7 +50,7 @@ def drive_episode(env: MapClosedLoopEnv, seed: int, planner: PlannerConfig = Pla
     if trace is not None:
         trace.update(ego=[], seen=[], static=env.static, scenario=info["scenario"], seed=seed)
     step = 1.0 / env.config.hz
-    speed_limit = SCENARIOS[info["scenario"]][1]
+    speed_limit = info["speed_limit"]
     while True:
         speed, yaw_rate = observation["ego"][0], observation["ego"][1]
         pose = observation["ego_pose"]

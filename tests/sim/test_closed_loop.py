@@ -83,3 +83,44 @@ def test_pred_maps_come_from_live_sensor_frames():
     frame = mapper.frames[0]
     assert len(frame.cameras) == 6 and frame.cameras[0].image.shape == (18, 32, 3) and len(frame.lidar) > 100
     assert result["used_map"] == 1.0 and result["drivable_area_compliance"] == 1.0
+
+
+PROCEDURAL = dict(scenarios=("proc_road",), duration_s=3.0, vehicles_count=4, crossings_per_km=40.0,
+                  pedestrians_per_crossing_min=600.0)  # a walker steps onto each crossing every step
+
+
+def test_procedural_road_brings_its_speed_limit_crossings_and_walkers():
+    env = MapClosedLoopEnv(ClosedLoopConfig(map_source="gt", **PROCEDURAL))
+    _, info = env.reset(seed=4)
+    assert info["scenario"] == "proc_road" and info["speed_limit"] in (14.0, 20.0, 25.0, 30.0)
+    assert env.static.crossings and env.walkers.crossings
+    kinds = set()
+    for _ in range(10):
+        observation, _, crashed, _, _ = env.step(np.array([0.0, 0.0]))
+        kinds |= {t.agent_type for t in observation["tracks"]}
+        assert not crashed
+    assert "pedestrian" in kinds and "car" in kinds
+    ego, agents = env._traces()
+    assert any(a.kind == "pedestrian" for a in agents)
+
+
+def test_hitting_a_walker_is_an_at_fault_collision():
+    """A walker steps out 9 m ahead of an ego that does not brake: the episode ends in a crash
+    that the score counts against the ego."""
+    from sim.traffic import Pedestrian
+
+    env = MapClosedLoopEnv(ClosedLoopConfig(map_source="gt", **{**PROCEDURAL, "pedestrians_per_crossing_min": 0.0}))
+    env.reset(seed=4)
+    road, ego = env.highway.unwrapped.road, env.highway.unwrapped.vehicle
+    ahead = np.array([np.cos(ego.heading), np.sin(ego.heading)])
+    side = np.array([-ahead[1], ahead[0]])
+    walker = Pedestrian(road, ego.position + 9.0 * ahead, ego.position + 9.0 * ahead + 3.0 * side, 1.0)
+    walker.LENGTH = walker.WIDTH = 0.5
+    road.objects.append(walker)
+    env.walkers.walking.append(walker)
+    for _ in range(30):
+        _, _, crashed, finished, info = env.step(np.array([0.0, 0.0]))
+        if crashed or finished:
+            break
+    assert crashed
+    assert info["metrics"]["at_fault_collisions"] >= 1 and info["metrics"]["score"] == 0.0
