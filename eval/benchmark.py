@@ -80,12 +80,13 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
     metrics: dict = {"schema_version": METRICS_SCHEMA_VERSION,
                      "run": {"config_path": config_path, "seed": seed, "data": str(data_dir),
                              "data_manifest": data_hash, "pred_maps": _paths_text(pred_maps),
+                             "map_checkpoint": file_hash(map_pt) if map_pt is not None else None,
                              "git_commit": run_info["git_commit"], "vmnbench_version": run_info["vmnbench_version"]}}
     started = time.perf_counter()
     metrics["map"] = {m: map_ap(pred_test, gt_test, m) for m in ("chamfer", "frechet")}
 
     forecasters = {source: _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, seed,
-                                       stages, data_config) for source in ("none", "gt", "pred")}
+                                       stages, data_config, map_pt) for source in ("none", "gt", "pred")}
     forecasting, errors, test_samples = _evaluate_forecasters(forecasters, frames["test"], pred_paths["test"],
                                                               data_config, config, seed)
     metrics["forecasting"] = forecasting
@@ -162,9 +163,7 @@ def _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, p
     map_pt = _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, log)
     # Train and val maps only feed the training of the predicted-map forecaster: with a shipped
     # one, the test split is all there is to predict.
-    shipped = Path(bench.checkpoints) / "forecast-pred.pt"
-    needed = ("test",) if shipped.is_file() and not stages.force and _card_matches(shipped, config, "forecast") \
-        else SPLITS
+    needed = ("test",) if _shipped_forecaster("pred", config, bench, stages, map_pt) else SPLITS
     paths = {split: out_dir / "maps" / f"pred-{split}.jsonl" for split in needed}
 
     def predict():
@@ -198,7 +197,23 @@ def _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, l
     return run_dir / "map.pt"
 
 
-def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, seed, stages, data_config):
+def _shipped_forecaster(source, config, bench, stages, map_pt) -> Path | None:
+    """The shipped ``forecast-<source>.pt`` if its card records this run's config tables and,
+    for ``pred`` with the built-in VectorMapNet, was trained on the predictions of this run's
+    map checkpoint (a new map model makes the old predicted-map forecaster stale); else None."""
+    import json
+
+    shipped = Path(bench.checkpoints) / f"forecast-{source}.pt"
+    if not shipped.is_file() or stages.force or not _card_matches(shipped, config, "forecast"):
+        return None
+    if source == "pred" and map_pt is not None:
+        card = json.loads(shipped.with_suffix(".json").read_text())
+        if card.get("map_checkpoint") != file_hash(map_pt):
+            return None
+    return shipped
+
+
+def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, seed, stages, data_config, map_pt):
     from forecasting.inference import load_model
     from forecasting.map_sources import build_map_source
     from forecasting.model import ForecastModelConfig
@@ -207,8 +222,8 @@ def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, s
 
     tables = {"forecast_model": config.get("forecast_model", {}), "forecast_train": config.get("forecast_train", {}),
               "forecast_data": config.get("forecast_data", {})}
-    shipped = Path(bench.checkpoints) / f"forecast-{source}.pt"
-    if shipped.is_file() and not stages.force and _card_matches(shipped, config, "forecast"):
+    shipped = _shipped_forecaster(source, config, bench, stages, map_pt)
+    if shipped is not None:
         return load_model(shipped)
     run_dir = out_dir / f"forecast-{source}"
     key = {**tables, "source": source, "data": data_hash, "seed": seed,

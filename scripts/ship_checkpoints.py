@@ -16,7 +16,8 @@ in a card is typed by hand:
 - ``training``: the training history (map) or log (forecasters);
 - ``init_from``, ``schedule_changes`` (map): the model a warm start began from (its own
   card's command, history and metrics), and schedule edits made on ``--resume``;
-- ``test_metrics``: the benchmark run's test-split numbers for that model.
+- ``test_metrics``: the benchmark run's test-split numbers for that model;
+- ``map_checkpoint`` (forecast-pred): the hash of the map model whose predictions it trained on.
 
 By default the map model comes from ``RUN/map`` and the forecasters from
 ``RUN/forecast-<source>``; ``--map-run`` and ``--forecast-run`` name runs of
@@ -80,6 +81,8 @@ def ship_forecaster(source: str, bench_run: Path, forecast_run: Path | None, met
             "seed": info.get("seed"), "data_manifest": metrics["run"]["data_manifest"],
             "command": info.get("command"), "git_commit": info.get("git_commit"), "training": log,
             "test_metrics": metrics["forecasting"][source]}
+    if source == "pred":  # the map model whose predictions it trained on (eval.benchmark checks it)
+        card["map_checkpoint"] = metrics["run"].get("map_checkpoint")
     _copy(run_dir / "model.pt", out / f"forecast-{source}.pt")
     write_json(out / f"forecast-{source}.json", card)
 

@@ -128,6 +128,14 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     assert not any(line.startswith("[train-") and "running" in line for line in logs)
     assert again["forecasting"] == metrics["forecasting"] and again["map"] == metrics["map"]
     other = {**with_shipped, "forecast_train": {**config["forecast_train"], "lr": 0.001}}
-    from eval.benchmark import _card_matches
+    from eval.benchmark import BenchmarkConfig, _card_matches, _shipped_forecaster
+    from eval.stages import Stages
     assert not _card_matches(shipped / "forecast-gt.pt", other, "forecast")
     assert _card_matches(shipped / "forecast-gt.pt", with_shipped, "forecast")
+    # The predicted-map forecaster is only reused with the map model whose predictions it learnt on.
+    bench, stages = BenchmarkConfig(checkpoints=str(shipped)), Stages(tmp_path / "stages")
+    assert _shipped_forecaster("pred", with_shipped, bench, stages, shipped / "map.pt") == shipped / "forecast-pred.pt"
+    other_map = tmp_path / "other-map.pt"
+    other_map.write_bytes((shipped / "map.pt").read_bytes() + b"\0")
+    assert _shipped_forecaster("pred", with_shipped, bench, stages, other_map) is None
+    assert _shipped_forecaster("gt", with_shipped, bench, stages, other_map) == shipped / "forecast-gt.pt"
