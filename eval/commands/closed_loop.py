@@ -24,6 +24,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="forecast checkpoint (forecast-*.pt); default: constant velocity")
     parser.add_argument("--plots", type=int, default=3, help="trace plots of the first N episodes (default: 3)")
     parser.add_argument("--out", required=True, type=Path, help="output directory")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the episodes an interrupted run with the same config, map source, models and "
+                             "seed already drove (OUT/episodes*.progress.jsonl) and drive only the rest")
     parser.add_argument("--workers", type=int, default=1,
                         help="episodes driven in parallel processes (default: 1; each uses one core)")
     parser.add_argument("--shard", metavar="i/N", help="drive only shard i of N of the episodes (see vmn/shards.py) "
@@ -65,16 +68,28 @@ def run(args: argparse.Namespace, config: dict) -> int:
     (args.out / "figures").mkdir(parents=True, exist_ok=True)
     shard = parse_shard(args.shard)
     seeds = [args.seed + k for k in shard_items(range(episodes), shard)]
-    results = []
-    with atomic_output(args.out / f"episodes{shard_suffix(shard)}.jsonl") as handle:
-        for result, trace in drive_episodes(loop_config, seeds, forecaster, planner, map_model,
-                                            sensor_config(config.get("sensors")), args.workers,
+    key = _run_key(config, loop_config, args)
+    progress_path = args.out / f"episodes{shard_suffix(shard)}.progress.jsonl"
+    done = _finished_episodes(progress_path, key) if args.resume else {}
+    if done:
+        print(f"resuming: {len(done)} of {len(seeds)} episodes already driven ({progress_path})")
+    with atomic_output(progress_path) as handle:  # the episodes kept, before anything is driven
+        handle.write(json.dumps({"key": key}) + "\n")
+        handle.writelines(json.dumps(done[seed]) + "\n" for seed in seeds if seed in done)
+    with open(progress_path, "a") as progress:
+        for result, trace in drive_episodes(loop_config, [s for s in seeds if s not in done], forecaster, planner,
+                                            map_model, sensor_config(config.get("sensors")), args.workers,
                                             trace_seeds=range(args.seed, args.seed + args.plots)):
-            results.append(result)
-            handle.write(json.dumps(result) + "\n")
+            done[result["seed"]] = result
+            progress.write(json.dumps(result) + "\n")
+            progress.flush()  # each episode on disk as soon as it ends: an interrupted run loses none
             if trace is not None:
                 k = result["seed"] - args.seed
                 plot_trace(trace, result, args.out / "figures" / f"trace-{loop_config.map_source}-{k:03d}.png")
+    results = [done[seed] for seed in seeds]
+    with atomic_output(args.out / f"episodes{shard_suffix(shard)}.jsonl") as handle:
+        handle.writelines(json.dumps(r) + "\n" for r in results)
+    progress_path.unlink()
     if shard is not None:
         results = _merged_shards(args.out, shard[1])
         if results is None:
@@ -88,6 +103,41 @@ def run(args: argparse.Namespace, config: dict) -> int:
     print(" ".join(f"{key}={value:.3f}" if isinstance(value, float) else f"{key}={value}"
                    for key, value in summary.items()))
     return 0
+
+
+def _run_key(config: dict, loop_config, args: argparse.Namespace) -> str:
+    """What decides an episode's result: the config, the map source, the models, the seed."""
+    from dataclasses import asdict
+
+    from eval.stages import file_hash
+
+    models = {name: file_hash(path) if path is not None and Path(path).is_file() else None
+              for name, path in (("map_model", args.map_model), ("forecaster", args.forecaster))}
+    return json.dumps({"config": config, "loop": asdict(loop_config), "seed": args.seed, **models},
+                      sort_keys=True, default=str)
+
+
+def _finished_episodes(path: Path, key: str) -> dict[int, dict]:
+    """Seed -> result of the episodes in a progress file written under ``key`` (a last line cut
+    short by the interruption is dropped); nothing when the file is missing or from another run."""
+    if not path.is_file():
+        return {}
+    lines = path.read_text().splitlines()
+    try:
+        header = json.loads(lines[0]) if lines else {}
+    except json.JSONDecodeError:
+        return {}
+    if header.get("key") != key:
+        print(f"{path}: written by a run with another config, map source, model or seed; starting afresh")
+        return {}
+    done = {}
+    for line in lines[1:]:
+        try:
+            result = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        done[result["seed"]] = result
+    return done
 
 
 def _merged_shards(out: Path, count: int) -> list[dict] | None:

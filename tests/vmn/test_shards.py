@@ -75,3 +75,41 @@ def test_closed_loop_shards_merge_into_the_unsharded_episodes(tmp_path, capsys):
     capsys.readouterr()
     assert main(common + ["--out", str(tmp_path / "bad"), "--shard", "2/2"]) == 2
     assert "--shard '2/2'" in capsys.readouterr().err
+
+
+def test_an_interrupted_closed_loop_run_resumes_without_redriving(tmp_path, capsys, monkeypatch):
+    """Episodes reach disk as they end; --resume keeps them and drives the rest, and the
+    result equals an uninterrupted run. A changed config starts afresh."""
+    import sim.closedloop.runner as runner
+    from eval.cli import main
+
+    common = ["closed-loop", "--config", "configs/quick.toml", "--map-source", "gt", "--episodes", "3",
+              "--plots", "0", "--set", "closed_loop.duration_s=1.0"]
+    assert main(common + ["--out", str(tmp_path / "plain")]) == 0
+    drive = runner.drive_episodes
+
+    def interrupted(*args, **kwargs):
+        for k, item in enumerate(drive(*args, **kwargs)):
+            if k == 2:
+                raise KeyboardInterrupt
+            yield item
+
+    monkeypatch.setattr(runner, "drive_episodes", interrupted)
+    assert main(common + ["--out", str(tmp_path / "cut")]) == 130  # Ctrl-C
+    monkeypatch.setattr(runner, "drive_episodes", drive)
+    assert len((tmp_path / "cut" / "episodes.progress.jsonl").read_text().splitlines()) == 3  # key + 2
+    capsys.readouterr()
+    assert main(common + ["--out", str(tmp_path / "cut"), "--resume"]) == 0
+    assert "resuming: 2 of 3 episodes already driven" in capsys.readouterr().out
+
+    def scores(folder):
+        rows = [json.loads(line) for line in (folder / "episodes.jsonl").read_text().splitlines()]
+        return [(r["seed"], r["score"], r["progress_m"]) for r in rows]
+
+    assert scores(tmp_path / "cut") == scores(tmp_path / "plain")
+    assert not (tmp_path / "cut" / "episodes.progress.jsonl").exists()
+    monkeypatch.setattr(runner, "drive_episodes", interrupted)
+    assert main(common + ["--out", str(tmp_path / "other")]) == 130
+    monkeypatch.setattr(runner, "drive_episodes", drive)
+    assert main(common + ["--out", str(tmp_path / "other"), "--resume", "--set", "closed_loop.vehicles_count=3"]) == 0
+    assert "starting afresh" in capsys.readouterr().out
