@@ -235,8 +235,8 @@ class MapClosedLoopEnv(gym.Env):
 
     def _record(self) -> None:
         env = self.highway.unwrapped
-        for agent in [*env.road.vehicles, *self.walkers.walking]:
-            kind = "pedestrian" if agent in self.walkers.walking else "vehicle"
+        agents = [(v, "vehicle") for v in env.road.vehicles] + [(p, "pedestrian") for p in self.walkers.walking]
+        for agent, kind in agents:
             self.records.setdefault(id(agent), []).append(
                 (self.time, agent.position[0], -agent.position[1], -agent.heading, agent.speed,
                  agent.LENGTH, agent.WIDTH, agent is env.vehicle, kind))
