@@ -100,8 +100,8 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
     if bench.closed_loop_episodes > 0:
         started = time.perf_counter()
         metrics["closed_loop"] = _closed_loop(config, bench, seed, forecasters, map_pt)
-        metrics["closed_loop_sensitivity"] = _closed_loop_sensitivity(metrics["closed_loop"], bench, frames["test"],
-                                                                      gt_test, seed)
+        metrics["closed_loop_sensitivity"] = _closed_loop_sensitivity(metrics["closed_loop"], metrics["sensitivity"],
+                                                                      bench, frames["test"], gt_test, seed)
         stages.timings["closed-loop"] = time.perf_counter() - started
     stages.timings["evaluate"] = evaluate_seconds
     if bench.real_data:
@@ -306,19 +306,22 @@ def _perturbed_quality(source, test_frames, gt_test) -> float:
     return map_ap([source(f) for f in test_frames], gt_test, "chamfer")["mAP"]
 
 
-def _closed_loop_sensitivity(closed_loop: dict, bench, test_frames, gt_test, seed) -> dict:
+def _closed_loop_sensitivity(closed_loop: dict, sensitivity: dict, bench, test_frames, gt_test, seed) -> dict:
     """Closed-loop score against map mAP over the perturbation levels (ground truth = level 0),
     with their Spearman correlation; a level's mAP is that of the same perturbation on the
-    test split's maps."""
+    test split's maps (taken from the forecasting sweep when it has that level)."""
     from forecasting.map_sources import build_map_source
 
+    family = bench.closed_loop_perturbation
+    swept = {point["strength"]: point["mAP"] for point in sensitivity["curves"].get(family, [])}
     points = [{"setting": "gt", "strength": 0.0, "mAP": 1.0, "score": closed_loop["gt"]["score"]}]
     for strength in bench.closed_loop_strengths:
-        source = build_map_source("perturbed", perturbation=bench.closed_loop_perturbation, strength=strength,
-                                  seed=seed)
-        name = f"{bench.closed_loop_perturbation}@{strength:g}"
-        points.append({"setting": name, "strength": strength,
-                       "mAP": _perturbed_quality(source, test_frames, gt_test),
+        quality = swept.get(strength)
+        if quality is None:
+            source = build_map_source("perturbed", perturbation=family, strength=strength, seed=seed)
+            quality = _perturbed_quality(source, test_frames, gt_test)
+        name = f"{family}@{strength:g}"
+        points.append({"setting": name, "strength": strength, "mAP": quality,
                        "score": closed_loop[name]["score"]})
     return {"perturbation": bench.closed_loop_perturbation, "points": points,
             "spearman_map_vs_score": spearman([p["mAP"] for p in points], [p["score"] for p in points])}

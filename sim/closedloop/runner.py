@@ -64,7 +64,7 @@ def drive_episode(env: MapClosedLoopEnv, seed: int, planner: PlannerConfig = Pla
         used_map.append(chosen.used_map)
         used_memory.append(chosen.used_memory)
         if trace is not None:
-            trace["ego"].append(observation["ego_pose"][:2, 3].copy())
+            trace["ego"].append(pose[:2, 3].copy())
             if len(trace["ego"]) % TRACE_MAP_EVERY == 1 and observation["map"] is not None:
                 trace["seen"] += [(e.label, e.points @ pose[:2, :2].T + pose[:2, 3]) for e in observation["map"].elements]
         observation, _, crashed, finished, info = env.step([chosen.acceleration, chosen.steering])
@@ -96,9 +96,8 @@ def drive_episodes(config: ClosedLoopConfig, seeds, forecaster=None, planner: Pl
                 yield result
     else:
         env = MapClosedLoopEnv(config, forecaster, map_model, sensors)
-        for seed, keep_trace in jobs:
-            trace = {} if keep_trace else None
-            yield drive_episode(env, seed, planner, trace=trace), trace
+        for job in jobs:
+            yield _drive(env, planner, job)
             bar.update()
         env.close()
     bar.close()
@@ -115,9 +114,13 @@ def _start_worker(config, forecaster, map_model, sensors, planner) -> None:
 
 
 def _drive_job(job: tuple[int, bool]) -> tuple[dict, dict | None]:
+    return _drive(_WORKER["env"], _WORKER["planner"], job)
+
+
+def _drive(env: MapClosedLoopEnv, planner: PlannerConfig, job: tuple[int, bool]) -> tuple[dict, dict | None]:
     seed, keep_trace = job
     trace = {} if keep_trace else None
-    return drive_episode(_WORKER["env"], seed, _WORKER["planner"], trace=trace), trace
+    return drive_episode(env, seed, planner, trace=trace), trace
 
 
 def run_closed_loop(config: ClosedLoopConfig, episodes: int, seed: int = 0, forecaster=None,
