@@ -324,7 +324,7 @@ def _make_highway(scenario: str, config: ClosedLoopConfig, seed: int):
 
 
 def _procedural_road(inner, layout: str, config: ClosedLoopConfig, rng: np.random.Generator) -> RoadScene:
-    """Replace highway-v0's road with a generated one: the ego on a lane of its first piece,
+    """Replace highway-v0's road with a generated one: the ego on a through lane of its first piece,
     up to ``vehicles_count`` IDM/MOBIL vehicles on the lanes around it, routed like the
     dataset's traffic."""
     from highway_env.vehicle.behavior import IDMVehicle
@@ -337,8 +337,7 @@ def _procedural_road(inner, layout: str, config: ClosedLoopConfig, rng: np.rando
     road = FastRoad(network=network, np_random=inner.np_random, record_history=False)
     inner.road = road
     lanes = [(a, b, i) for a, targets in network.graph.items() for b, ls in targets.items() for i in range(len(ls))]
-    first = [index for index in lanes if index[0] == "f0"]
-    lane = network.get_lane(first[int(rng.integers(len(first)))])
+    lane = network.get_lane(("f0", "f1", int(rng.integers(_through_lanes(network)))))
     start = 10.0
     ego = IDMVehicle(road, lane.position(start, 0.0), lane.heading_at(start), 0.8 * scene.speed_limit)
     road.vehicles.append(ego)
@@ -362,6 +361,17 @@ def _procedural_road(inner, layout: str, config: ClosedLoopConfig, rng: np.rando
             vehicle.plan_route_to(scene.destinations[int(rng.integers(len(scene.destinations)))])
         road.vehicles.append(vehicle)
     return scene
+
+
+def _through_lanes(network) -> int:
+    """How many of the road's forward lanes (numbered from the left, ``f0 -> f1 -> ...``) run
+    to its end. The ego starts on one of them: like PDM-Closed, the planner follows its lane
+    and does not change lanes when that lane ends at a lane drop or an on-ramp's merge."""
+    counts, k = [], 0
+    while f"f{k + 1}" in network.graph.get(f"f{k}", {}):
+        counts.append(len(network.graph[f"f{k}"][f"f{k + 1}"]))
+        k += 1
+    return min(counts)
 
 
 class Walkers:

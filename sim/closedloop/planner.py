@@ -47,9 +47,13 @@ class PlannerConfig:
     idm_time_headway: float = 1.5              # s
     idm_min_gap: float = 2.0                   # m
     idm_delta: float = 4.0
-    max_decel: float = 6.0                     # m/s^2 the rollout may brake with
+    max_decel: float = 5.0                     # m/s^2 the rollout may brake with: what ContinuousAction allows
     corridor_margin: float = 0.5               # m beyond the two half-widths for an agent to count as ahead
     drivable_half_width: float = 2.0           # m either side of a lane centre that is drivable
+    # m a proposal's footprint may leave the planner's drivable area: none, so that the metric's
+    # 0.3 m tolerance is left for the controller's tracking error (planning to the tolerance's
+    # edge put the ego 0.37 m off the road on a curve).
+    drivable_margin: float = 0.0
     # Pure pursuit drives inside a curve of radius R on a circle of radius sqrt(R^2 - L^2):
     # a short lookahead L keeps highway-env's 15-20 m hairpins within the lane.
     lookahead_min: float = 3.0                 # m, pure pursuit
@@ -265,7 +269,7 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
             collided = bool(at_fault_collisions(ego, near, score_cfg))
             outside = 0.0 if drivable is None else float(np.max(shapely.distance(
                 shapely.points(ego.corners().reshape(-1, 2)), drivable)))
-            multiplier = float(not collided) * float(outside <= score_cfg.drivable_tolerance)
+            multiplier = float(not collided) * float(outside <= cfg.drivable_margin)
             ttc_ok = float(min_time_to_collision(ego, near, score_cfg).min() >= score_cfg.ttc_threshold)
             # Progress is the distance driven along the proposal's own path: measured along the
             # unshifted one, an offset to the inside of a curve would look further.
@@ -337,6 +341,8 @@ def _idm_rollouts(path, agents, speed, targets, times, cfg):
             interaction = np.where(np.isfinite(gap), (desired / np.maximum(gap, 0.1)) ** 2, 0.0)
         accel[:, k] = np.clip(cfg.idm_accel * (free - interaction), -cfg.max_decel, cfg.idm_accel)
         v[:, k + 1] = np.maximum(0.0, v[:, k] + accel[:, k] * cfg.step)
+        # The acceleration that reaches that speed: braking stops at standstill, never reverses.
+        accel[:, k] = (v[:, k + 1] - v[:, k]) / cfg.step
         s[:, k + 1] = s[:, k] + 0.5 * (v[:, k] + v[:, k + 1]) * cfg.step
     accel[:, -1] = accel[:, -2] if steps > 1 else 0.0
     return s, v, accel

@@ -31,7 +31,8 @@ def agents_in_ego_frame(observation: dict, step: float) -> list[AgentForecast]:
             if forecast.timestamps is not None else np.arange(len(world)) * step
         samples = np.arange(0.0, times[-1] + 1e-9, step)
         resampled = np.stack([np.interp(samples, times, world[:, 0]), np.interp(samples, times, world[:, 1])], axis=1)
-        agents.append(AgentForecast(world_to_ego_xy(resampled, pose), track.length, track.width, history=history))
+        kind = "pedestrian" if track.agent_type == "pedestrian" else "vehicle"
+        agents.append(AgentForecast(world_to_ego_xy(resampled, pose), track.length, track.width, kind, history))
     return agents
 
 

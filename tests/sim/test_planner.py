@@ -126,3 +126,25 @@ def test_a_remembered_lane_carries_the_ego_through_a_map_that_misses_it():
     away = plan(empty, [], speed=10.0, speed_limit=LIMIT, yaw_rate=0.0, memory=curve + [0.0, 5.0])
     assert not away.used_memory and away.reference is None
     assert abs(away.trajectory[-1, 1]) < 0.5, "without a usable memory: straight on (zero yaw rate)"
+
+
+def test_proposals_keep_the_whole_footprint_on_the_road():
+    """A car sits in the left half of a one-lane road. Passing it 1 m to the right would put
+    the ego's right side 0.25 m over the edge of the 3.5 m lane: within the metric's 0.3 m
+    tolerance, which is kept for the controller's tracking error, so the planner brakes."""
+    one_lane = straight_road(lanes=(0,))
+    blocker = AgentForecast(np.tile([15.0, 1.3], (41, 1)), 4.5, 1.9)
+    result = plan(one_lane, [blocker], speed=10.0, speed_limit=LIMIT)
+    assert result.offset != -1.0
+    assert result.acceleration < 0.0
+    lenient = plan(one_lane, [blocker], speed=10.0, speed_limit=LIMIT, cfg=PlannerConfig(drivable_margin=0.3))
+    assert lenient.offset == -1.0  # the check above is the margin's doing
+
+
+def test_braking_stops_at_standstill_and_never_reverses():
+    """At 0.3 m/s with a car 6 m ahead, IDM asks for hard braking; the commanded acceleration
+    only takes the speed to zero in one step (highway-env would otherwise drive backwards)."""
+    result = plan(straight_road(), [stopped_car(6.0)], speed=0.3, speed_limit=LIMIT)
+    step = PlannerConfig().step
+    assert -0.3 / step - 1e-9 <= result.acceleration < 0.0
+    assert (result.speeds >= 0.0).all()
