@@ -9,7 +9,8 @@
   log by id is the test split, the others train, the last part of each train log
   is val): the forecaster trained with trajectories only and with the real
   ground-truth map, on ``REAL_EPOCHS`` epochs of the config's ``[forecast_train]``
-  (everything else from the config), plus the constant-velocity baseline;
+  (everything else from the config), plus the constant-velocity baseline; the same
+  models also score every motion-forecasting scenario under the root, if it has any;
 - with a VectorMapNet checkpoint, its maps of the real sweeps scored with
   ``eval.metrics.map_ap`` against the converted maps, and a figure of both;
 - ``real_data.md`` (the section a person reads) and ``real_data.json`` (the
@@ -39,7 +40,7 @@ from forecasting.model import ForecastModelConfig
 from forecasting.samples import ForecastDataConfig, ForecastSample, extract_samples
 from forecasting.train import ForecastTrainConfig, train
 from vmn.config import from_dict
-from vmn.datasets.av2 import find_logs, forecast_splits, log_frames
+from vmn.datasets.av2 import find_logs, find_scenarios, forecast_splits, log_frames, scenario_splits
 from vmn.io import write_json
 from vmn.types import Camera, Frame, Window
 
@@ -150,17 +151,39 @@ def real_forecasting(av2_root: Path, out_dir: Path, config: dict, train_config: 
     test = with_map["test"]
     gt = np.stack([s.future for s in test])
     results = {"cv": score(*constant_velocity(test, model_config.num_modes, data_config.dt), gt, seed)}
+    scenarios = scenario_samples(av2_root, data_config)
+    if scenarios:
+        scenario_gt = np.stack([s.future for s in scenarios])
+        results["scenarios"] = {"cv": score(*constant_velocity(scenarios, model_config.num_modes, data_config.dt),
+                                            scenario_gt, seed)}
     for source, samples in (("none", without_map), ("gt", with_map)):
         run_dir = out_dir / f"forecast-{source}"
         train(samples["train"], samples["val"], model_config, train_config, data_config, run_dir, source,
               seed=seed, progress=progress)
-        results[source] = score(*load_forecaster(run_dir / "model.pt").predict_samples(samples["test"]), gt, seed)
-    split_info = {"horizon_s": horizon_s,
+        model = load_forecaster(run_dir / "model.pt")
+        results[source] = score(*model.predict_samples(samples["test"]), gt, seed)
+        if scenarios:
+            held_out = scenarios if source == "gt" else [dataclasses.replace(s, map=None) for s in scenarios]
+            results["scenarios"][source] = score(*model.predict_samples(held_out), scenario_gt, seed)
+    split_info = {"horizon_s": horizon_s, "scenarios": sorted({s.frame_id.split("/")[0] for s in scenarios}),
                   "split": {split: sorted({f.frame_id.split("/")[0] for f in fs}) for split, fs in frames.items()},
                   "samples": {split: len(s) for split, s in with_map.items()},
                   "test_agent_types": _counts(test),
                   "test_stationary_fraction": float(np.mean(np.hypot(*gt[:, -1].T) < STATIONARY_M))}
     return results, split_info
+
+
+def scenario_samples(root: Path, data_config: ForecastDataConfig) -> list[ForecastSample]:
+    """Samples of every motion-forecasting scenario under ``root`` (none if it holds none), cut
+    with the GT map at each scenario's forecast time. All of them are held out, whatever folder
+    they are in: the models here train on the sensor logs only."""
+    try:
+        find_scenarios(root)
+    except ValueError:
+        return []
+    splits = scenario_splits(root, history_s=(data_config.history_steps - 1) * data_config.dt,
+                             horizon_s=data_config.future_steps * data_config.dt)
+    return extract_samples([f for frames in splits.values() for f in frames], GroundTruthMap(), data_config)
 
 
 def _counts(samples: list[ForecastSample]) -> dict[str, int]:
@@ -241,21 +264,34 @@ def _forecast_lines(metrics: dict) -> list[str]:
              f"Schedule: {schedule['epochs']} epochs, batch {schedule['batch_size']}, lr {schedule['lr']}, "
              f"{schedule['num_threads']} thread(s). minADE / minFDE in metres (K = 6), MR % at 2 m; "
              "brackets: bootstrap 95% interval.", "",
-             "| model | minADE | minFDE | MR % |", "|---|---|---|---|"]
+             ] + _forecast_table(metrics["forecasting"])
+    lines += ["", f"{100 * data['test_stationary_fraction']:.0f}% of the test agents move less than "
+              f"{STATIONARY_M:g} m in the {data['horizon_s']:g} s horizon (parked cars, standing "
+              "pedestrians), which makes constant velocity hard to beat here; one short train log is far too "
+              "little data for the learned models, so read this table as a check that the real-data path runs "
+              "end to end, not as a measure of what a map is worth.", ""]
+    scenarios = metrics["forecasting"].get("scenarios")
+    if scenarios:
+        lines += ["#### The same models on motion-forecasting scenarios", "",
+                  f"{len(data['scenarios'])} scenario(s) under the root "
+                  f"({', '.join(f'`{s}`' for s in data['scenarios'])}), cut at the official forecast time "
+                  f"(step 49) in a window centred on the focal track, with the scenario's own map: "
+                  f"{scenarios['gt']['samples']} samples, none of them seen in training (the models above "
+                  "trained on the sensor logs only).", ""] + _forecast_table(scenarios) + [""]
+    return lines
+
+
+def _forecast_table(results: dict) -> list[str]:
+    lines = ["| model | minADE | minFDE | MR % |", "|---|---|---|---|"]
     names = {"cv": "constant velocity", "none": "trajectories only", "gt": "+ real ground-truth map"}
     for key in ("cv", "none", "gt"):
-        m = metrics["forecasting"][key]
+        m = results[key]
         cells = []
         for column in FORECAST_COLUMNS:
             scale, digits = (100.0, 1) if column == "MR" else (1.0, 3)
             lo, hi = m["ci95"][column]
             cells.append(f"{scale * m[column]:.{digits}f} [{scale * lo:.{digits}f}, {scale * hi:.{digits}f}]")
         lines.append(f"| {names[key]} | " + " | ".join(cells) + " |")
-    lines += ["", f"{100 * data['test_stationary_fraction']:.0f}% of the test agents move less than "
-              f"{STATIONARY_M:g} m in the {data['horizon_s']:g} s horizon (parked cars, standing "
-              "pedestrians), which makes constant velocity hard to beat here; one short train log is far too "
-              "little data for the learned models, so read this table as a check that the real-data path runs "
-              "end to end, not as a measure of what a map is worth.", ""]
     return lines
 
 

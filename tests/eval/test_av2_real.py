@@ -128,9 +128,19 @@ def test_real_data_report_writes_figures_markdown_and_finite_numbers(short_root,
                                                                      tiny_fusion_checkpoint):
     from eval.realdata import real_data_report
 
+    from vmn.datasets.av2 import find_scenarios
+
+    # The short logs plus the sample's motion-forecasting scenario, all linked into one root.
+    root = tmp_path / "root"
+    root.mkdir()
+    for item in short_root.iterdir():
+        (root / item.name).symlink_to(item)
+    (scenario,) = find_scenarios(SAMPLE)
+    (root / "scenarios").mkdir()
+    (root / "scenarios" / scenario.name).symlink_to(scenario)
     config = load_config(None, ["forecast_train.num_threads=1"])
     out = tmp_path / "real"
-    metrics = real_data_report(short_root, out, config, map_checkpoint=tiny_fusion_checkpoint, epochs=1)
+    metrics = real_data_report(root, out, config, map_checkpoint=tiny_fusion_checkpoint, epochs=1)
     figures = sorted((out / "figures" / "real").glob("*.png"))
     assert len(figures) == 3 + 1    # the sample's three sweeps, and predicted vs ground truth
     assert all(p.stat().st_size > 10_000 for p in figures)
@@ -138,9 +148,14 @@ def test_real_data_report_writes_figures_markdown_and_finite_numbers(short_root,
         m = metrics["forecasting"][name]
         assert all(math.isfinite(m[c]) for c in ("minADE", "minFDE", "MR")) and m["samples"] > 0
     assert metrics["data"]["split"]["test"] == [TEST_LOG]
+    assert metrics["data"]["scenarios"] == [scenario.name]
+    held_out = metrics["forecasting"]["scenarios"]
+    assert {held_out[name]["samples"] for name in ("cv", "none", "gt")} == {held_out["gt"]["samples"]} != {0}
+    assert all(math.isfinite(held_out[name]["minFDE"]) for name in ("cv", "none", "gt"))
     assert metrics["map"]["modality"] == "fusion" and 0.0 <= metrics["map"]["chamfer"]["mAP"] <= 1.0
     text = (out / "real_data.md").read_text()
     assert "## Real data: Argoverse 2" in text and "Domain gap" in text and "zero camera BEV features" in text
+    assert "on motion-forecasting scenarios" in text and scenario.name in text
     for figure in metrics["figures"]:
         assert f"({figure})" in text and (out / figure).is_file()
     assert json.loads((out / "real_data.json").read_text())["forecasting"]["gt"]["samples"] == m["samples"]

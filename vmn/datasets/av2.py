@@ -229,15 +229,13 @@ def log_frames(log_dir: str | Path, window: Window = DEFAULT_WINDOW, classes=MAP
 
 
 def find_logs(root: str | Path) -> list[Path]:
-    """Sensor-log folders at or below ``root`` (any depth), sorted by log id.
+    """Sensor-log folders at or below ``root`` (any depth, symlinks followed), sorted by log id.
 
     A log folder holds ``annotations.feather`` and ``city_SE3_egovehicle.feather``;
     ``root`` itself may be one.
     """
-    root = Path(root)
-    if not root.is_dir():
-        raise FileNotFoundError(f"{root}: no such folder")
-    logs = {p.parent for p in root.rglob("annotations.feather") if (p.parent / "city_SE3_egovehicle.feather").is_file()}
+    logs = {folder for folder, files in _folders(root)
+            if "annotations.feather" in files and "city_SE3_egovehicle.feather" in files}
     ids = [log.name for log in logs]
     repeated = sorted({i for i in ids if ids.count(i) > 1})
     if repeated:
@@ -390,23 +388,27 @@ def scenario_frames(scenario_dir: str | Path, keyframe_steps=(SCENARIO_OBSERVED_
     return frames
 
 
+def _folders(root: str | Path):
+    """``(folder, file names)`` of ``root`` and every folder below it, symbolic links followed."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: no such folder")
+    for folder, subfolders, files in os.walk(root, followlinks=True):
+        here = Path(folder).resolve()
+        # Datasets are often linked in; only a link to a folder above this one would loop forever.
+        subfolders[:] = [d for d in subfolders if not here.is_relative_to(Path(folder, d).resolve())]
+        yield Path(folder), set(files)
+
+
 def find_scenarios(root: str | Path) -> list[Path]:
     """Scenario folders at or below ``root`` (any depth, symlinks followed), sorted by scenario id.
 
     A scenario folder holds ``scenario_*.parquet`` and ``log_map_archive_*.json``; its
     name is the scenario id, which must be unique under ``root``.
     """
-    root = Path(root)
-    if not root.is_dir():
-        raise FileNotFoundError(f"{root}: no such folder")
-    found = []
-    for folder, subfolders, files in os.walk(root, followlinks=True):
-        here = Path(folder).resolve()
-        # Datasets are often linked in; only a link to a folder above this one would loop forever.
-        subfolders[:] = [d for d in subfolders if not here.is_relative_to(Path(folder, d).resolve())]
-        if (any(f.startswith("scenario_") and f.endswith(".parquet") for f in files)
-                and any(f.startswith("log_map_archive_") and f.endswith(".json") for f in files)):
-            found.append(Path(folder))
+    found = [folder for folder, files in _folders(root)
+             if any(f.startswith("scenario_") and f.endswith(".parquet") for f in files)
+             and any(f.startswith("log_map_archive_") and f.endswith(".json") for f in files)]
     if not found:
         raise ValueError(f"{root}: no Argoverse 2 forecasting scenarios (folders holding scenario_*.parquet "
                          f"and log_map_archive_*.json)")
