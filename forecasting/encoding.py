@@ -117,3 +117,26 @@ def collate(samples: Sequence[ForecastSample], max_neighbors: int, max_polylines
 
 def index_batch(batch: dict[str, torch.Tensor], index: torch.Tensor) -> dict[str, torch.Tensor]:
     return {key: value[index] for key, value in batch.items()}
+
+
+# The features that change sign when a sample is mirrored across its agent's heading (y -> -y):
+# y and sin(heading) of histories, y and the direction's dy of map vertices, y of the future.
+MIRRORED_COLUMNS = {"history": (1, 3), "neighbors": (1, 3), "map": (1, 3), "future": (1,)}
+
+
+def mirrored(batch: dict[str, torch.Tensor], flip: torch.Tensor) -> dict[str, torch.Tensor]:
+    """``batch`` with the samples where ``flip`` [B] is True mirrored left to right.
+
+    A mirrored sample is as plausible as the original for the model: the same motion on
+    the mirrored road, with traffic on the other side, so training on both teaches
+    the map's geometry rather than which side of the agent things tend to be.
+    """
+    out = dict(batch)
+    for key, columns in MIRRORED_COLUMNS.items():
+        if key not in batch:
+            continue
+        sign = torch.ones(batch[key].shape[-1], dtype=batch[key].dtype)
+        sign[list(columns)] = -1.0
+        where = flip.view(-1, *[1] * (batch[key].dim() - 1))
+        out[key] = torch.where(where, batch[key] * sign, batch[key])
+    return out

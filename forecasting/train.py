@@ -18,7 +18,7 @@ import torch
 from tqdm import tqdm
 
 from forecasting import checkpoint
-from forecasting.encoding import collate, index_batch
+from forecasting.encoding import collate, index_batch, mirrored
 from forecasting.metrics import forecast_metrics
 from forecasting.model import ForecastModelConfig, Forecaster, build
 from forecasting.rts import assign_regions, fit_region_centers, rts_loss, select_modes
@@ -36,12 +36,15 @@ class ForecastTrainConfig:
     weight_decay: float = 1e-4
     grad_clip: float = 1.0
     confidence_weight: float = 1.0
+    mirror_prob: float = 0.5           # chance that a training sample is mirrored left to right each time it is drawn
     # One thread: the preset is timed on a 2-core machine that also trains the map model.
     num_threads: int = 1
 
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.num_threads < 1:
             raise ValueError("forecast_train: epochs, batch_size, num_threads must be >= 1 and lr > 0")
+        if not 0.0 <= self.mirror_prob <= 1.0:
+            raise ValueError(f"forecast_train: mirror_prob must be in [0, 1], got {self.mirror_prob}")
 
 
 def collate_for(model: Forecaster, samples: Sequence[ForecastSample], data_config: ForecastDataConfig,
@@ -111,6 +114,8 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
         start_epoch, best, last = state["epoch"], dict(state["best"]), dict(state["last"])
     else:
         endpoints = np.stack([s.future[-1] for s in train_samples])
+        if train_config.mirror_prob > 0:  # the regions cover the mirrored endpoints too
+            endpoints = np.concatenate([endpoints, endpoints * [1.0, -1.0]])
         centers = fit_region_centers(endpoints, model_config.num_regions, seed)
         model.region_centers.copy_(torch.from_numpy(centers).float())
 
@@ -125,14 +130,18 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
 
     for epoch in range(start_epoch, train_config.epochs):
         model.train()
-        order = torch.randperm(len(train_samples), generator=torch.Generator().manual_seed(seed * 100_003 + epoch))
+        draws = torch.Generator().manual_seed(seed * 100_003 + epoch)
+        order = torch.randperm(len(train_samples), generator=draws)
         batches = order.split(train_config.batch_size)
         losses = []
         bar = tqdm(batches, desc=f"epoch {epoch + 1}/{train_config.epochs}", disable=not progress, leave=False)
         for index in bar:
-            batch = index_batch(train_batch, index)
+            batch, batch_regions = index_batch(train_batch, index), regions[index]
+            if train_config.mirror_prob > 0:
+                batch = mirrored(batch, torch.rand(len(index), generator=draws) < train_config.mirror_prob)
+                batch_regions = assign_regions(batch["future"][:, -1], model.region_centers)
             trajectories, logits = model(batch)
-            loss, parts = rts_loss(trajectories, logits, batch["future"], regions[index],
+            loss, parts = rts_loss(trajectories, logits, batch["future"], batch_regions,
                                    model_config.proposals_per_region, train_config.confidence_weight)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()

@@ -132,3 +132,45 @@ def test_bad_forecast_file(tmp_path):
                     ' "trajectories": [[[0, 0]]], "probabilities": [0.5]}\n')
     with pytest.raises(ValueError, match=r"f.jsonl:1: probabilities"):
         read_forecasts(path)
+
+
+def test_mirroring_a_batch_equals_cutting_samples_from_the_mirrored_world():
+    """``mirrored`` flips y in every agent frame; that must be exactly the batch of the same
+    scene reflected across the world's x axis (poses, tracks and map all y -> -y)."""
+    from forecasting.encoding import collate, mirrored
+    from forecast_helpers import frame_with, straight_track, times
+    from vmn.types import MapElement
+
+    elements = [MapElement("divider", [[-30.0, 1.75], [30.0, 2.5]]),
+                MapElement("boundary", [[-30.0, -5.0], [0.0, -5.0], [30.0, -8.0]]),
+                MapElement("ped_crossing", [[10.0, -3.0], [14.0, -3.0], [14.0, 3.0], [10.0, 3.0], [10.0, -3.0]])]
+
+    def scene(sign):
+        agents = [straight_track("a", 5.0, sign * 2.0, sign * 0.3, 8.0, times()),
+                  straight_track("b", -6.0, sign * -3.0, sign * -0.2, 5.0, times()),
+                  straight_track("c", 12.0, sign * 1.0, sign * 2.9, 3.0, times())]
+        mirrored_elements = [MapElement(e.label, e.points * [1.0, sign]) for e in elements]
+        return frame_with(agents, ego_xy=(1.0, sign * 0.5), ego_yaw=sign * 0.1, elements=mirrored_elements)
+
+    def batch(frame):
+        return collate(extract_samples([frame], GroundTruthMap(), DATA), DATA.max_neighbors, 6, 8)
+
+    original, reflected = batch(scene(1.0)), batch(scene(-1.0))
+    flipped = mirrored(original, torch.ones(len(original["history"]), dtype=torch.bool))
+    assert len(original["history"]) == 3
+    for key in original:
+        torch.testing.assert_close(flipped[key], reflected[key], atol=1e-5, rtol=0.0)
+    kept = mirrored(original, torch.zeros(len(original["history"]), dtype=torch.bool))
+    assert all(torch.equal(kept[key], original[key]) for key in original)
+    assert not torch.equal(flipped["future"], original["future"])
+
+
+def test_training_with_mirroring_runs_and_is_deterministic(synthetic_frames, tmp_path):
+    samples = extract_samples(synthetic_frames["train"][:6], GroundTruthMap(), DATA)
+    val = extract_samples(synthetic_frames["val"][:2], GroundTruthMap(), DATA)
+    config = ForecastTrainConfig(epochs=1, batch_size=32, num_threads=1, mirror_prob=0.5)
+    first = train(samples, val, TINY, config, DATA, tmp_path / "a", "gt", seed=0, progress=False)
+    second = train(samples, val, TINY, config, DATA, tmp_path / "b", "gt", seed=0, progress=False)
+    assert first["last"]["minFDE"] == second["last"]["minFDE"]
+    with pytest.raises(ValueError, match="mirror_prob"):
+        ForecastTrainConfig(mirror_prob=1.5)
