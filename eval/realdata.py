@@ -276,7 +276,7 @@ def _forecast_lines(metrics: dict) -> list[str]:
                   f"{len(data['scenarios'])} scenario(s) under the root "
                   f"({', '.join(f'`{s}`' for s in data['scenarios'])}), cut at the official forecast time "
                   f"(step 49) in a window centred on the focal track, with the scenario's own map: "
-                  f"{scenarios['gt']['samples']} samples, none of them seen in training (the models above "
+                  f"{scenarios['gt']['samples']} sample(s), none of them seen in training (the models above "
                   "trained on the sensor logs only).", ""] + _forecast_table(scenarios) + [""]
     return lines
 
