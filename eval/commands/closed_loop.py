@@ -23,6 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--forecaster", type=Path, default=None,
                         help="forecast checkpoint (forecast-*.pt); default: constant velocity")
     parser.add_argument("--plots", type=int, default=3, help="trace plots of the first N episodes (default: 3)")
+    parser.add_argument("--gif", action="store_true",
+                        help="also an animated GIF of the first episode (OUT/figures/episode-SOURCE-000.gif)")
     parser.add_argument("--out", required=True, type=Path, help="output directory")
     parser.add_argument("--resume", action="store_true",
                         help="keep the episodes an interrupted run with the same config, map source, models and "
@@ -37,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace, config: dict) -> int:
     from sim.closedloop.env import ClosedLoopConfig
     from sim.closedloop.planner import PlannerConfig
-    from sim.closedloop.plots import plot_trace
+    from sim.closedloop.plots import animate_trace, plot_trace
     from sim.closedloop.runner import drive_episodes, summarize
     from vmn.shards import parse_shard, shard_items, shard_suffix
 
@@ -79,13 +81,17 @@ def run(args: argparse.Namespace, config: dict) -> int:
     with open(progress_path, "a") as progress:
         for result, trace in drive_episodes(loop_config, [s for s in seeds if s not in done], forecaster, planner,
                                             map_model, sensor_config(config.get("sensors")), args.workers,
-                                            trace_seeds=range(args.seed, args.seed + args.plots)):
+                                            trace_seeds=range(args.seed, args.seed + max(args.plots,
+                                                                                         int(args.gif)))):
             done[result["seed"]] = result
             progress.write(json.dumps(result) + "\n")
             progress.flush()  # each episode on disk as soon as it ends: an interrupted run loses none
             if trace is not None:
                 k = result["seed"] - args.seed
-                plot_trace(trace, result, args.out / "figures" / f"trace-{loop_config.map_source}-{k:03d}.png")
+                if k < args.plots:
+                    plot_trace(trace, result, args.out / "figures" / f"trace-{loop_config.map_source}-{k:03d}.png")
+                if args.gif and k == 0:
+                    animate_trace(trace, result, args.out / "figures" / f"episode-{loop_config.map_source}-000.gif")
     results = [done[seed] for seed in seeds]
     with atomic_output(args.out / f"episodes{shard_suffix(shard)}.jsonl") as handle:
         handle.writelines(json.dumps(r) + "\n" for r in results)

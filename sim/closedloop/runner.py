@@ -11,6 +11,7 @@ from sim.closedloop.planner import AgentForecast, PlannerConfig, plan
 from vmn.geometry import world_to_ego_xy
 
 TRACE_MAP_EVERY = 20  # steps between the maps a trace plot keeps
+TRACE_FRAME_EVERY = 5  # steps between the snapshots an animation of the trace shows
 SUMMARY_KEYS = ("score", "at_fault_collisions", "drivable_area_compliance", "progress", "min_ttc",
                 "collisions_per_km", "off_road_time", "ttc", "comfort", "speed_limit",
                 "driving_direction_compliance", "making_progress")
@@ -43,13 +44,15 @@ def drive_episode(env: MapClosedLoopEnv, seed: int, planner: PlannerConfig = Pla
     from the lane remembered from an earlier one, and the ego's final speed).
 
     ``trace``, if given, is filled for plotting: the ego's world positions, the maps it
-    saw (world frame, every ``TRACE_MAP_EVERY`` steps) and the scene's true static map.
+    saw (world frame, every ``TRACE_MAP_EVERY`` steps), the scene's true static map, and
+    ``frames``: every ``TRACE_FRAME_EVERY`` steps a snapshot for an animation (the time,
+    the ego's and the other road users' boxes, the map the planner saw, world frame).
     """
     observation, info = env.reset(seed=seed, options=options)
     used_map, used_memory, planning = [], [], 0.0
     lane_memory = None  # [N, 2] world frame: the last lane path the planner drove on
     if trace is not None:
-        trace.update(ego=[], seen=[], static=env.static, scenario=info["scenario"], seed=seed)
+        trace.update(ego=[], seen=[], frames=[], static=env.static, scenario=info["scenario"], seed=seed)
     step = 1.0 / env.config.hz
     speed_limit = info["speed_limit"]
     while True:
@@ -66,8 +69,12 @@ def drive_episode(env: MapClosedLoopEnv, seed: int, planner: PlannerConfig = Pla
         used_memory.append(chosen.used_memory)
         if trace is not None:
             trace["ego"].append(pose[:2, 3].copy())
-            if len(trace["ego"]) % TRACE_MAP_EVERY == 1 and observation["map"] is not None:
-                trace["seen"] += [(e.label, e.points @ pose[:2, :2].T + pose[:2, 3]) for e in observation["map"].elements]
+            seen = [] if observation["map"] is None else \
+                [(e.label, e.points @ pose[:2, :2].T + pose[:2, 3]) for e in observation["map"].elements]
+            if len(trace["ego"]) % TRACE_MAP_EVERY == 1:
+                trace["seen"] += seen
+            if len(trace["ego"]) % TRACE_FRAME_EVERY == 1:
+                trace["frames"].append(_snapshot(observation, seen, step * (len(trace["ego"]) - 1), planner))
         observation, _, crashed, finished, info = env.step([chosen.acceleration, chosen.steering])
         if crashed or finished:
             seconds = {**env.timings, "planner": planning}
@@ -75,6 +82,20 @@ def drive_episode(env: MapClosedLoopEnv, seed: int, planner: PlannerConfig = Pla
                     "used_map": float(np.mean(used_map)), "used_memory": float(np.mean(used_memory)),
                     "final_speed": float(observation["ego"][0]),
                     "steps": len(used_map), "seconds": seconds}
+
+
+def _snapshot(observation: dict, seen: list, time_s: float, planner: PlannerConfig) -> dict:
+    """One animation frame: boxes ``(x, y, heading, length, width, kind)`` at this step."""
+    pose = observation["ego_pose"]
+    ego = (pose[0, 3], pose[1, 3], float(np.arctan2(pose[1, 0], pose[0, 0])), planner.ego_length, planner.ego_width,
+           "ego")
+    others = []
+    for track in observation["tracks"]:
+        last = np.flatnonzero(track.valid)
+        if len(last):
+            i = last[-1]
+            others.append((track.x[i], track.y[i], track.heading[i], track.length, track.width, track.agent_type))
+    return {"time": time_s, "boxes": [ego] + others, "seen": seen}
 
 
 def drive_episodes(config: ClosedLoopConfig, seeds, forecaster=None, planner: PlannerConfig = PlannerConfig(),

@@ -142,3 +142,32 @@ def test_procedural_ego_starts_on_a_lane_that_runs_to_the_roads_end():
         narrowing += through < first
         assert ego.lane_index[:2] == ("f0", "f1") and ego.lane_index[2] < through
     assert narrowing > 0  # some of these roads lose lanes, so the check means something
+
+
+def test_an_episode_animates_into_a_gif(tmp_path):
+    from PIL import Image
+
+    from sim.closedloop.plots import animate_trace
+    from sim.closedloop.runner import TRACE_FRAME_EVERY
+
+    env = MapClosedLoopEnv(ClosedLoopConfig(map_source="gt", **{**SHORT, "duration_s": 2.0}))
+    trace = {}
+    result = drive_episode(env, seed=3, trace=trace)
+    frames = trace["frames"]
+    assert len(frames) == -(-result["steps"] // TRACE_FRAME_EVERY)
+    assert all(f["boxes"][0][-1] == "ego" and f["seen"] for f in frames)
+    assert any(len(f["boxes"]) > 1 for f in frames)  # other road users are drawn too
+    path = tmp_path / "episode.gif"
+    animate_trace(trace, result, path)
+    with Image.open(path) as gif:
+        assert gif.format == "GIF" and gif.n_frames == len(frames)
+    with pytest.raises(ValueError, match="no frames"):
+        animate_trace({**trace, "frames": []}, result, tmp_path / "empty.gif")
+
+
+def test_closed_loop_command_writes_the_trace_plot_and_the_gif(tmp_path):
+    from eval.cli import main
+
+    assert main(["closed-loop", "--config", "configs/quick.toml", "--map-source", "gt", "--episodes", "2",
+                 "--plots", "1", "--gif", "--set", "closed_loop.duration_s=1.0", "--out", str(tmp_path)]) == 0
+    assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == ["episode-gt-000.gif", "trace-gt-000.png"]
