@@ -213,11 +213,12 @@ def real_map_quality(checkpoint: Path, logs: list[Path], figure_dir: Path) -> di
 
     model = load_model(checkpoint)
     config = model.config
-    if config.modality == "camera":
-        return {"checkpoint": str(checkpoint), "modality": "camera",
-                "skipped": "camera-only model and the sample has no camera images"}
     frames = [f for log in logs for f in log_frames(log, window=Window(*config.window), classes=config.classes)]
-    if config.modality == "fusion":
+    with_images = all(f.cameras for f in frames)
+    if config.modality == "camera" and not with_images:
+        return {"checkpoint": str(checkpoint), "modality": "camera",
+                "skipped": "camera-only model and some sweeps have no camera images"}
+    if config.modality == "fusion" and not with_images:
         frames = [dataclasses.replace(f, cameras=[_blank_camera()]) for f in frames]
         nx, ny = config.grid
         model.bev.camera = CamerasAbsent(config.camera.out_channels,
@@ -226,6 +227,7 @@ def real_map_quality(checkpoint: Path, logs: list[Path], figure_dir: Path) -> di
     gts = [f.gt_map for f in frames]
     bev_maps(frames, predictions, figure_dir)
     result = {"checkpoint": str(checkpoint), "modality": config.modality, "frames": len(frames),
+              "camera_images": with_images,
               "predicted_elements": sum(len(m.elements) for m in predictions),
               "gt_elements": {c: sum(len(m.of_class(c)) for m in gts) for c in config.classes}}
     for metric in ("chamfer", "frechet"):
@@ -319,7 +321,7 @@ def _map_lines(result: dict | None, lidar: dict) -> list[str]:
               f"{lidar['intensity_p50']:.2f}, 99th percentile {lidar['intensity_p99']:.2f}, where synthetic "
               "paint is ~0.85 and asphalt ~0.08), and the streets are real (buildings, vegetation, uneven "
               "ground) where the synthetic world is a flat plane with box-shaped clutter."]
-    if result["modality"] == "fusion":
+    if result["modality"] == "fusion" and not result.get("camera_images"):
         lines.append("The sample has no camera images: the fusion model ran with zero camera BEV features "
                      "(`CamerasAbsent`), an input it was never trained on.")
     lines += ["Whatever these APs are, they measure that gap, not VectorMapNet on Argoverse 2.", ""]

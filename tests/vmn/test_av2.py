@@ -117,3 +117,41 @@ def test_open_dataset_reads_a_log():
     (log,) = [p for p in sensor_logs() if p.name.startswith("7fab")]
     frames = open_dataset(log, kind="av2", sensors=False)
     assert len(frames) == 2 and len(frames[0].lidar) == 0 and frames[0].gt_map.elements
+
+
+def test_camera_images_join_their_sweep_with_the_logs_calibration(tmp_path):
+    """The sample has no images: link a log, add one ring camera image 20 ms after its first
+    sweep and one 0.4 s later, and read the sweeps back."""
+    from PIL import Image
+
+    from vmn.datasets.av2 import CAMERA_SYNC_NS, camera_rig
+
+    log = sensor_logs()[0]
+    copy = tmp_path / log.name
+    copy.mkdir()
+    for item in log.iterdir():
+        if item.name != "sensors":
+            (copy / item.name).symlink_to(item)
+    (copy / "sensors").mkdir()
+    (copy / "sensors" / "lidar").symlink_to(log / "sensors" / "lidar")
+    assert camera_rig(copy) == {}
+    first = int(sorted((log / "sensors" / "lidar").glob("*.feather"))[0].stem)
+    folder = copy / "sensors" / "cameras" / "ring_front_center"
+    folder.mkdir(parents=True)
+    pixels = np.zeros((20, 16, 3), np.uint8)
+    pixels[:, :, 0] = 200
+    Image.fromarray(pixels).save(folder / f"{first + 20_000_000}.jpg")
+    Image.fromarray(pixels).save(folder / f"{first + 8 * CAMERA_SYNC_NS}.jpg")
+    frames = log_frames(copy)
+    (camera,) = frames[0].cameras
+    assert camera.name == "ring_front_center" and camera.image.shape == (20, 16, 3)
+    assert abs(int(camera.image[..., 0].mean()) - 200) <= 3
+    np.testing.assert_allclose(camera.intrinsics[[0, 1], [0, 1]], 1776.0414843455)
+    # Camera z (optical axis) points forward, camera y down, as the suite's cameras do.
+    np.testing.assert_allclose(camera.extrinsics[:3, 2], [1.0, 0.0, 0.0], atol=0.01)
+    np.testing.assert_allclose(camera.extrinsics[:3, 1], [0.0, 0.0, -1.0], atol=0.01)
+    assert all(not f.cameras for f in frames[1:] if abs(int(f.frame_id.split("/")[1]) - first) > 2 * CAMERA_SYNC_NS)
+    (folder.parent / "unknown_camera").mkdir()
+    Image.fromarray(pixels).save(folder.parent / "unknown_camera" / f"{first}.jpg")
+    with pytest.raises(ValueError, match="unknown_camera.*no calibration"):
+        camera_rig(copy)

@@ -41,7 +41,7 @@ from shapely.geometry import Polygon
 
 from vmn.geometry import (clip_polyline, quaternion_matrices, quaternion_yaw, resample_polyline,
                           world_to_ego_xy)
-from vmn.types import DEFAULT_WINDOW, LABELS, MAP_CLASSES, AgentTrack, Frame, MapElement, VectorMap, Window
+from vmn.types import DEFAULT_WINDOW, LABELS, MAP_CLASSES, AgentTrack, Camera, Frame, MapElement, VectorMap, Window
 
 UNPAINTED = ("NONE", "UNKNOWN")
 ROAD_EDGE_TOLERANCE = 0.5  # m: a painted line this close to the drivable outline is a road edge
@@ -208,9 +208,61 @@ def read_lidar(path: str | Path) -> np.ndarray:
     return points
 
 
+# Argoverse 2's ring cameras run at 20 Hz and its LiDAR at 10 Hz: an image this close to a sweep
+# (half a LiDAR period) belongs to it.
+CAMERA_SYNC_NS = 50_000_000
+
+
+def camera_rig(log_dir: str | Path) -> dict[str, tuple[Path, np.ndarray, np.ndarray, np.ndarray]]:
+    """``{camera name: (image folder, image timestamps ns [M] sorted, intrinsics [3, 3], ego <- camera
+    [4, 4])}`` for every ``sensors/cameras/<name>/`` folder that holds ``<timestamp ns>.jpg`` images;
+    empty when the log has none (the sample's logs have none).
+
+    Calibration comes from ``calibration/intrinsics.feather`` (pinhole part: the radial
+    distortion terms k1-k3 are not applied) and ``calibration/egovehicle_SE3_sensor.feather``,
+    whose camera axes (x right, y down, z forward) are the suite's.
+    """
+    log_dir = Path(log_dir)
+    cameras_dir = log_dir / "sensors" / "cameras"
+    folders = sorted(d for d in cameras_dir.iterdir() if d.is_dir() and any(d.glob("*.jpg"))) \
+        if cameras_dir.is_dir() else []
+    if not folders:
+        return {}
+    intrinsics = _read_feather(log_dir / "calibration" / "intrinsics.feather").set_index("sensor_name")
+    extrinsics = _read_feather(log_dir / "calibration" / "egovehicle_SE3_sensor.feather").set_index("sensor_name")
+    rig = {}
+    for folder in folders:
+        if folder.name not in intrinsics.index or folder.name not in extrinsics.index:
+            raise ValueError(f"{log_dir}: camera {folder.name!r} has images but no calibration in calibration/")
+        k, e = intrinsics.loc[folder.name], extrinsics.loc[folder.name]
+        matrix = np.array([[k.fx_px, 0.0, k.cx_px], [0.0, k.fy_px, k.cy_px], [0.0, 0.0, 1.0]])
+        ego_from_camera = np.eye(4)
+        ego_from_camera[:3, :3] = quaternion_matrices(np.array([[e.qw, e.qx, e.qy, e.qz]], dtype=np.float64))[0]
+        ego_from_camera[:3, 3] = e.tx_m, e.ty_m, e.tz_m
+        stamps = np.array(sorted(int(p.stem) for p in folder.glob("*.jpg")), dtype=np.int64)
+        rig[folder.name] = (folder, stamps, matrix, ego_from_camera)
+    return rig
+
+
+def cameras_at(rig: dict, t_ns: int) -> list[Camera]:
+    """The image of each camera of ``rig`` (``camera_rig``) taken within ``CAMERA_SYNC_NS`` of ``t_ns``."""
+    from PIL import Image
+
+    cameras = []
+    for name, (folder, stamps, matrix, ego_from_camera) in rig.items():
+        nearest = int(stamps[np.argmin(np.abs(stamps - t_ns))])
+        if abs(nearest - t_ns) > CAMERA_SYNC_NS:
+            continue
+        with Image.open(folder / f"{nearest}.jpg") as image:
+            pixels = np.asarray(image.convert("RGB"))
+        cameras.append(Camera(name, pixels, matrix, ego_from_camera))
+    return cameras
+
+
 def log_frames(log_dir: str | Path, window: Window = DEFAULT_WINDOW, classes=MAP_CLASSES,
                reader: str = "plain") -> list[Frame]:
-    """One ``Frame`` per LiDAR sweep of a sensor log, frame id ``<log id>/<timestamp ns>``."""
+    """One ``Frame`` per LiDAR sweep of a sensor log, frame id ``<log id>/<timestamp ns>``, with the
+    camera images taken with the sweep when the log has them (``camera_rig``)."""
     log_dir = Path(log_dir)
     sweeps = sorted((log_dir / "sensors" / "lidar").glob("*.feather"))
     if not sweeps:
@@ -218,12 +270,13 @@ def log_frames(log_dir: str | Path, window: Window = DEFAULT_WINDOW, classes=MAP
     city_map = load_city_map(find_map_archive(log_dir), reader)
     timestamps, poses = read_poses(log_dir)
     tracks = annotation_tracks(log_dir) if (log_dir / "annotations.feather").exists() else []
+    rig = camera_rig(log_dir)
     frames = []
     for sweep in sweeps:
         t_ns = int(sweep.stem)
         pose = pose_at(timestamps, poses, t_ns)
         frame_id = f"{log_dir.name}/{t_ns}"
-        frames.append(Frame(frame_id, t_ns * 1e-9, [], read_lidar(sweep), pose,
+        frames.append(Frame(frame_id, t_ns * 1e-9, cameras_at(rig, t_ns), read_lidar(sweep), pose,
                             map_at_pose(city_map, pose, frame_id, window, classes), tracks))
     return frames
 
