@@ -171,3 +171,11 @@ def test_closed_loop_command_writes_the_trace_plot_and_the_gif(tmp_path):
     assert main(["closed-loop", "--config", "configs/quick.toml", "--map-source", "gt", "--episodes", "2",
                  "--plots", "1", "--gif", "--set", "closed_loop.duration_s=1.0", "--out", str(tmp_path)]) == 0
     assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == ["episode-gt-000.gif", "trace-gt-000.png"]
+
+
+def test_the_planner_brakes_no_harder_than_the_action_allows():
+    """A rollout that brakes harder than ``ContinuousAction`` can looks safe and is not."""
+    from sim.closedloop.planner import PlannerConfig
+
+    env = MapClosedLoopEnv(ClosedLoopConfig(map_source="gt", **SHORT))
+    assert PlannerConfig().max_decel <= -env.action_space.low[0]
