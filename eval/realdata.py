@@ -178,11 +178,11 @@ def scenario_samples(root: Path, data_config: ForecastDataConfig) -> list[Foreca
     with the GT map at each scenario's forecast time. All of them are held out, whatever folder
     they are in: the models here train on the sensor logs only."""
     try:
-        find_scenarios(root)
+        scenarios = find_scenarios(root)
     except ValueError:
         return []
     splits = scenario_splits(root, history_s=(data_config.history_steps - 1) * data_config.dt,
-                             horizon_s=data_config.future_steps * data_config.dt)
+                             horizon_s=data_config.future_steps * data_config.dt, scenarios=scenarios)
     return extract_samples([f for frames in splits.values() for f in frames], GroundTruthMap(), data_config)
 
 

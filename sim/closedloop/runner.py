@@ -69,12 +69,14 @@ def drive_episode(env: MapClosedLoopEnv, seed: int, planner: PlannerConfig = Pla
         used_memory.append(chosen.used_memory)
         if trace is not None:
             trace["ego"].append(pose[:2, 3].copy())
-            seen = [] if observation["map"] is None else \
-                [(e.label, e.points @ pose[:2, :2].T + pose[:2, 3]) for e in observation["map"].elements]
-            if len(trace["ego"]) % TRACE_MAP_EVERY == 1:
-                trace["seen"] += seen
-            if len(trace["ego"]) % TRACE_FRAME_EVERY == 1:
-                trace["frames"].append(_snapshot(observation, seen, step * (len(trace["ego"]) - 1), planner))
+            steps = len(trace["ego"])
+            if steps % TRACE_FRAME_EVERY == 1 or steps % TRACE_MAP_EVERY == 1:
+                seen = [] if observation["map"] is None else \
+                    [(e.label, e.points @ pose[:2, :2].T + pose[:2, 3]) for e in observation["map"].elements]
+                if steps % TRACE_MAP_EVERY == 1:
+                    trace["seen"] += seen
+                if steps % TRACE_FRAME_EVERY == 1:
+                    trace["frames"].append(_snapshot(observation, seen, step * (steps - 1), planner))
         observation, _, crashed, finished, info = env.step([chosen.acceleration, chosen.steering])
         if crashed or finished:
             seconds = {**env.timings, "planner": planning}

@@ -477,8 +477,9 @@ def find_scenarios(root: str | Path) -> list[Path]:
 
 def scenario_splits(root: str | Path, history_s: float = 1.0, horizon_s: float = 3.0,
                     window: Window = DEFAULT_WINDOW, classes=LABELS,
-                    viewpoint: str = "focal") -> dict[str, list[Frame]]:
-    """Train / val / test frames (``scenario_frames``) of the scenarios under ``root``.
+                    viewpoint: str = "focal", scenarios: list[Path] | None = None) -> dict[str, list[Frame]]:
+    """Train / val / test frames (``scenario_frames``) of the scenarios under ``root``
+    (``scenarios``: what ``find_scenarios(root)`` already returned, to skip a second walk).
 
     The split rule: a scenario's split is the name of the nearest folder called
     ``train``, ``val`` or ``test`` between ``root`` (excluded) and the scenario folder,
@@ -503,7 +504,7 @@ def scenario_splits(root: str | Path, history_s: float = 1.0, horizon_s: float =
                          f"future around their last observed step; asked for {history_s:.1f} s and "
                          f"{horizon_s:.1f} s")
     splits = {name: [] for name in SCENARIO_SPLITS}
-    for scenario in find_scenarios(root):
+    for scenario in find_scenarios(root) if scenarios is None else scenarios:
         between = scenario.relative_to(root).parent.parts
         split = next((name for name in reversed(between) if name in SCENARIO_SPLITS), "test")
         splits[split] += scenario_frames(scenario, window=window, classes=classes, viewpoint=viewpoint)
