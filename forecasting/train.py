@@ -1,9 +1,10 @@
 """Training: a plain loop over pre-collated samples (AdamW, cosine schedule, RTS loss).
 
 ``train(...)`` writes into ``out_dir``: ``checkpoint.pt`` after every epoch (for
-``resume``), ``model.pt`` whenever validation minFDE improves, and one JSON line
-per epoch in ``log.jsonl``. The batch order of epoch e depends on (seed, e) only,
-so a resumed run visits the same batches as an uninterrupted one.
+``resume``), ``model.pt`` (the model to use: the last epoch's, or with ``keep = "best_val"``
+the one of the best validation minFDE), and one JSON line per epoch in ``log.jsonl``.
+The batch order of epoch e depends on (seed, e) only, so a resumed run visits the same
+batches as an uninterrupted one.
 """
 from __future__ import annotations
 
@@ -25,6 +26,9 @@ from forecasting.rts import assign_regions, fit_region_centers, rts_loss, select
 from forecasting.samples import ForecastDataConfig, ForecastSample
 
 
+KEEP_CHOICES = ("last", "best_val")
+
+
 @dataclass
 class ForecastTrainConfig:
     """The ``[forecast_train]`` table. Defaults are the CPU preset."""
@@ -37,6 +41,10 @@ class ForecastTrainConfig:
     grad_clip: float = 1.0
     confidence_weight: float = 1.0
     mirror_prob: float = 0.5           # chance that a training sample is mirrored left to right each time it is drawn
+    # Which epoch becomes model.pt: "last" (the end of the cosine schedule) or "best_val". The
+    # default dataset's 4 validation scenes move minFDE by more between the last epochs than the
+    # epochs differ, so picking by validation picked noise (BENCHMARKS.md, fifth session).
+    keep: str = "last"
     # One thread: the preset is timed on a 2-core machine that also trains the map model.
     num_threads: int = 1
 
@@ -45,6 +53,8 @@ class ForecastTrainConfig:
             raise ValueError("forecast_train: epochs, batch_size, num_threads must be >= 1 and lr > 0")
         if not 0.0 <= self.mirror_prob <= 1.0:
             raise ValueError(f"forecast_train: mirror_prob must be in [0, 1], got {self.mirror_prob}")
+        if self.keep not in KEEP_CHOICES:
+            raise ValueError(f"forecast_train: keep must be one of {', '.join(KEEP_CHOICES)}, got {self.keep!r}")
 
 
 def collate_for(model: Forecaster, samples: Sequence[ForecastSample], data_config: ForecastDataConfig,
@@ -154,9 +164,11 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
         if progress:
             tqdm.write(f"epoch {epoch + 1}: loss {last['train_loss']:.3f}  val minADE {last['minADE']:.3f} "
                        f"minFDE {last['minFDE']:.3f} MR {last['MR']:.3f}")
-        if last["minFDE"] < best["minFDE"]:
+        improved = last["minFDE"] < best["minFDE"]
+        if improved:
             best = dict(last)
-            checkpoint.save(out_dir / "model.pt", {"meta": meta, "model": model.state_dict(), "metrics": best})
+        if improved or train_config.keep == "last":
+            checkpoint.save(out_dir / "model.pt", {"meta": meta, "model": model.state_dict(), "metrics": dict(last)})
         checkpoint.save(resume_path, {
             "meta": meta, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
             "scheduler": scheduler.state_dict(), "epoch": epoch + 1, "best": best, "last": last,

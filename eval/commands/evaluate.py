@@ -17,7 +17,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pred", required=True, type=Path, nargs="+",
                         help="predicted maps, JSON Lines (one VectorMap a line); several files (e.g. the shards "
                              "of `predict-map --shard`) are read as one")
-    parser.add_argument("--gt", required=True, type=Path, help="ground-truth maps, JSON Lines, same frame ids")
+    parser.add_argument("--gt", required=True, type=Path,
+                        help="ground-truth maps: JSON Lines with the same frame ids, or a dataset folder "
+                             "(what `vmnbench generate` wrote), whose --split is read")
+    parser.add_argument("--split", default="test", help="with a dataset folder as --gt: the split (default: test)")
+    parser.add_argument("--kind", default="synthetic", help="with a dataset folder as --gt: its kind "
+                                                            "(default: synthetic)")
     parser.add_argument("--out", required=True, type=Path, help="output directory; metrics.json is written there")
     parser.add_argument("--metric", choices=METRICS + ("both",), default="both", help="distance (default: both)")
     parser.add_argument("--thresholds", type=_thresholds, default=DEFAULT_THRESHOLDS,
@@ -27,7 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace, config: dict) -> int:
-    preds, gts = read_maps(*args.pred), read_maps(args.gt)
+    preds, gts = read_maps(*args.pred), _ground_truth(args.gt, args.split, args.kind)
     for path, maps in ((" ".join(map(str, args.pred)), preds), (args.gt, gts)):
         if not maps:
             raise ValueError(f"{path}: no maps in file")
@@ -37,6 +42,14 @@ def run(args: argparse.Namespace, config: dict) -> int:
     print(format_map_table(results))
     print(f"wrote {args.out / 'metrics.json'} ({len(gts)} frames)")
     return 0
+
+
+def _ground_truth(path: Path, split: str, kind: str) -> list:
+    if not path.is_dir():
+        return read_maps(path)
+    from vmn.datasets import open_dataset
+
+    return [frame.gt_map for frame in open_dataset(path, split, kind=kind, sensors=False)]
 
 
 def format_map_table(results: dict) -> str:

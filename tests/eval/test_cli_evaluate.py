@@ -84,3 +84,25 @@ def test_unknown_config_key_is_reported(tmp_path, capsys):
     bad.write_text("[x\n")
     assert main(["evaluate", "--config", str(bad), "--pred", "p", "--gt", "g", "--out", str(tmp_path)]) == 2
     assert "invalid TOML" in capsys.readouterr().err
+
+
+def test_gt_may_be_a_dataset_folder_and_its_split(tmp_path, capsys):
+    from sim.dataset import generate_dataset, quick_config
+    from vmn.datasets import open_dataset
+
+    root = tmp_path / "data"
+    generate_dataset(quick_config(), root, seed=0)
+    truth = [frame.gt_map for frame in open_dataset(root, "train", sensors=False)]
+    # Predictions: the train split's true maps without their dividers, so divider AP is 0.
+    pred = write(tmp_path / "pred.jsonl", [VectorMap(m.frame_id, [e for e in m.elements if e.label != "divider"],
+                                                     m.window) for m in truth])
+    assert main(["evaluate", "--pred", pred, "--gt", str(root), "--split", "train",
+                 "--out", str(tmp_path / "out")]) == 0
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    expected = map_ap(read_maps(pred), truth, "chamfer")
+    assert metrics["map"]["chamfer"]["mAP"] == pytest.approx(expected["mAP"])
+    assert metrics["map"]["chamfer"]["per_class"]["divider"]["AP"] == 0.0
+    assert metrics["map"]["chamfer"]["per_class"]["boundary"]["AP"] == pytest.approx(1.0)
+    # The test split (the default) has other frame ids: the same predictions match nothing there.
+    assert main(["evaluate", "--pred", pred, "--gt", str(root), "--out", str(tmp_path / "out2")]) == 2
+    assert "error" in capsys.readouterr().err

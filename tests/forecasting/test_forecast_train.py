@@ -19,10 +19,10 @@ TINY = ForecastModelConfig(d_model=32, feedforward=64, motion_layers=1, map_laye
 DATA = ForecastDataConfig(max_neighbors=4)
 
 
-def fit(frames, out, source=GroundTruthMap(), name="gt", epochs=2, resume=False, seed=0):
+def fit(frames, out, source=GroundTruthMap(), name="gt", epochs=2, resume=False, seed=0, keep="last"):
     train_samples = extract_samples(frames["train"][:10], source, DATA)
     val_samples = extract_samples(frames["val"][:4], source, DATA)
-    config = ForecastTrainConfig(epochs=epochs, batch_size=32, num_threads=1)
+    config = ForecastTrainConfig(epochs=epochs, batch_size=32, num_threads=1, keep=keep)
     return train(train_samples, val_samples, TINY, config, DATA, out, name, seed=seed, resume=resume,
                  progress=False)
 
@@ -174,3 +174,18 @@ def test_training_with_mirroring_runs_and_is_deterministic(synthetic_frames, tmp
     assert first["last"]["minFDE"] == second["last"]["minFDE"]
     with pytest.raises(ValueError, match="mirror_prob"):
         ForecastTrainConfig(mirror_prob=1.5)
+
+
+@pytest.mark.parametrize("keep", ["last", "best_val"])
+def test_model_pt_is_the_epoch_that_keep_names(synthetic_frames, tmp_path, keep):
+    fit(synthetic_frames, tmp_path, epochs=3, keep=keep)
+    val = [json.loads(line)["minFDE"] for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    kept = torch.load(tmp_path / "model.pt", weights_only=True)
+    expected_epoch = 3 if keep == "last" else int(np.argmin(val)) + 1
+    assert kept["metrics"]["epoch"] == expected_epoch
+    assert kept["metrics"]["minFDE"] == val[expected_epoch - 1]
+    if keep == "last":
+        last = torch.load(tmp_path / "checkpoint.pt", weights_only=True)["model"]
+        assert all(torch.equal(kept["model"][k], last[k]) for k in last)
+    with pytest.raises(ValueError, match="keep must be one of"):
+        ForecastTrainConfig(keep="best")

@@ -1,0 +1,60 @@
+"""Score forecaster checkpoints on a dataset's test split, each with the map source it was trained on.
+
+    .venv/bin/python scripts/score_forecasters.py --data data/default \
+        runs/exp-seed1-gt/model.pt runs/exp-seed1-gt/checkpoint.pt [--pred-maps maps/pred-test.jsonl]
+
+``--map-source`` scores map models with another source than they were trained on.
+A training run keeps two models: ``model.pt`` (the one ``[forecast_train] keep`` names) and
+``checkpoint.pt`` (the last epoch, for ``--resume``). This scores any of them on the same
+samples, so the choice between them can be checked without retraining. Prints one line a
+checkpoint: minADE, minFDE, MR and the minFDE's 95% bootstrap interval.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from eval.commands.train_forecast import _split_frames
+from forecasting.evaluate import score
+from forecasting.inference import load_model
+from forecasting.map_sources import build_map_source
+from forecasting.samples import extract_samples
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoints", nargs="+", type=Path, help="model.pt or checkpoint.pt files")
+    parser.add_argument("--data", type=Path, required=True, help="dataset root (what `vmnbench generate` wrote)")
+    parser.add_argument("--kind", default="synthetic", help="dataset kind (default: synthetic)")
+    parser.add_argument("--pred-maps", type=Path, help="predicted maps of the test split, for `pred` models")
+    parser.add_argument("--map-source", choices=("gt", "pred"),
+                        help="score map models with this source instead of the one each was trained on "
+                             "(e.g. a GT-map model on predicted maps)")
+    parser.add_argument("--seed", type=int, default=0, help="bootstrap seed (default: 0)")
+    args = parser.parse_args(argv)
+
+    models = [(path, load_model(path)) for path in args.checkpoints]
+    test = _split_frames(args.data, args.kind, models[0][1].data_config)["test"]
+    samples_by_source = {}
+    for path, model in models:
+        source = model.map_source
+        if args.map_source and source != "none":
+            source = args.map_source
+        if source == "pred" and args.pred_maps is None:
+            parser.error(f"{path}: a model trained on predicted maps needs --pred-maps")
+        if source not in samples_by_source:
+            map_source = build_map_source(source, pred_maps=args.pred_maps if source == "pred" else None)
+            samples_by_source[source] = extract_samples(test, map_source, model.data_config)
+        samples = samples_by_source[source]
+        trajs, probs = model.predict_samples(samples)
+        metrics = score(trajs, probs, np.stack([s.future for s in samples]), args.seed)
+        low, high = metrics["ci95"]["minFDE"]
+        print(f"{path}  map {source:5s}  minADE {metrics['minADE']:.3f}  minFDE {metrics['minFDE']:.3f} "
+              f"[{low:.3f}, {high:.3f}]  MR {100 * metrics['MR']:.1f}%  ({len(samples)} agents)", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
