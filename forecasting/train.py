@@ -167,7 +167,7 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
         improved = last["minFDE"] < best["minFDE"]
         if improved:
             best = dict(last)
-        if improved or train_config.keep == "last":
+        if improved if train_config.keep == "best_val" else epoch + 1 == train_config.epochs:
             checkpoint.save(out_dir / "model.pt", {"meta": meta, "model": model.state_dict(), "metrics": dict(last)})
         checkpoint.save(resume_path, {
             "meta": meta, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
