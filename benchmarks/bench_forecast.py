@@ -1,10 +1,12 @@
 """Forecaster batch-inference throughput (agents/s) on CPU, beside the CV baseline in the same run.
 
-    .venv/bin/python benchmarks/bench_forecast.py [--checkpoint RUN/model.pt] [--threads 2]
+    .venv/bin/python benchmarks/bench_forecast.py [--checkpoint RUN/model.pt] [--threads 2] [--data data/default]
 
 Without a checkpoint it times an untrained model of the default preset (speed
-does not depend on the weights). Timed: collating the samples (map encoding
-included) and the forward pass with mode selection; not timed: sample extraction.
+does not depend on the weights). The samples are those of ``--data``'s test split
+(ground-truth maps for a map model), or of small synthetic scenes without it. Timed:
+collating the samples (map encoding included) and the forward pass with mode
+selection; not timed: sample extraction.
 """
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ import time
 import torch
 
 from forecasting.baselines import constant_velocity
+from forecasting.frames_io import load_split
 from forecasting.inference import ForecastModel, load_model
 from forecasting.map_sources import GroundTruthMap, NoMap
 from forecasting.model import ForecastModelConfig, build
@@ -25,7 +28,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", help="model.pt of a training run (default: untrained default preset)")
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--scenes", type=int, default=30)
+    parser.add_argument("--data", help="dataset root (what `vmnbench generate` wrote); its test split is timed")
+    parser.add_argument("--scenes", type=int, default=30, help="synthetic scenes, without --data")
     parser.add_argument("--batch-size", type=int, default=1024)
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
@@ -39,7 +43,8 @@ def main() -> None:
         model = ForecastModel(build(ForecastModelConfig(), data_config.history_steps, data_config.future_steps,
                                     use_map=True), data_config, "gt")
     source = GroundTruthMap() if model.uses_map else NoMap()
-    samples = extract_samples(make_frames(args.scenes, 0), source, model.data_config)
+    frames = load_split(args.data, "test") if args.data else make_frames(args.scenes, 0)
+    samples = extract_samples(frames, source, model.data_config)
     model.predict_samples(samples[:64])  # warm-up
 
     def best_time(fn) -> tuple[float, float]:

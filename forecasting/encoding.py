@@ -40,48 +40,98 @@ def encode_history(states: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return np.where(valid[..., None], out, 0.0)
 
 
-def resample_with_scores(points: np.ndarray, scores: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """n vertices evenly spaced by arc length, and the per-vertex scores interpolated there."""
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-    if arc[-1] <= 0:
-        return np.repeat(points[:1], n, axis=0), np.full(n, scores[0])
-    targets = np.linspace(0.0, arc[-1], n)
-    xy = np.stack([np.interp(targets, arc, points[:, 0]), np.interp(targets, arc, points[:, 1])], axis=1)
-    return xy, np.interp(targets, arc, scores)
+def _flatten(maps: Sequence[VectorMap]) -> dict[str, np.ndarray]:
+    """Every element of every map in flat arrays: points [N, 2] with per-point element ids and
+    scores, and per element its map index, start offset, instance score and label index."""
+    elements = [element for vector_map in maps for element in vector_map.elements]
+    owner = np.repeat(np.arange(len(maps)), [len(vector_map.elements) for vector_map in maps])
+    counts = np.array([len(element.points) for element in elements], dtype=np.int64)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    point_scores = np.ones(int(counts.sum()))
+    for element, first in zip(elements, start):
+        if element.point_scores is not None:
+            point_scores[first:first + len(element.points)] = element.point_scores
+    label_index = {label: i for i, label in enumerate(LABELS)}
+    return {"points": np.concatenate([e.points for e in elements]) if elements else np.zeros((0, 2)),
+            "point_scores": point_scores, "element_of_point": np.repeat(np.arange(len(counts)), counts),
+            "start": start, "count": counts, "owner": owner,
+            "score": np.array([e.score for e in elements], dtype=np.float64),
+            "label": np.array([label_index[e.label] for e in elements], dtype=np.int64)}
 
 
-def distance_to_origin(points: np.ndarray) -> float:
-    """Distance from (0, 0) to the polyline ``points`` [N, 2] (its segments; one point is a point)."""
-    if len(points) == 1:
-        return float(np.hypot(*points[0]))
-    start, step = points[:-1], np.diff(points, axis=0)
-    length2 = np.maximum((step ** 2).sum(axis=1), 1e-12)
-    along = np.clip(-(start * step).sum(axis=1) / length2, 0.0, 1.0)
-    closest = start + along[:, None] * step
-    return float(np.min(np.hypot(closest[:, 0], closest[:, 1])))
+def distances_to_origin(points: np.ndarray, element_of_point: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """Per element, the distance from (0, 0) to its polyline (its segments; one point is a point).
+
+    points [N, 2] of all elements one after another, element_of_point [N], start [E] -> [E].
+    """
+    distance = np.hypot(points[:, 0], points[:, 1])
+    same = element_of_point[1:] == element_of_point[:-1]          # segment i -> i + 1 inside one element
+    begin, step = points[:-1][same], np.diff(points, axis=0)[same]
+    along = np.clip(-(begin * step).sum(axis=1) / np.maximum((step ** 2).sum(axis=1), 1e-12), 0.0, 1.0)
+    closest = begin + along[:, None] * step
+    segment_first = np.flatnonzero(same)
+    distance[segment_first] = np.minimum(distance[segment_first], np.hypot(closest[:, 0], closest[:, 1]))
+    return np.minimum.reduceat(distance, start) if len(start) else np.zeros(0)
+
+
+def _resample(flat: dict[str, np.ndarray], chosen: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``chosen`` elements resampled to n vertices evenly spaced by arc length -> ([C, n, 2], scores [C, n]).
+
+    All polylines are laid end to end on one arc-length axis, one metre apart, so that a
+    single ``np.interp`` per coordinate resamples them all. A polyline of zero length
+    becomes n copies of its first point.
+    """
+    points, element_of_point, start = flat["points"], flat["element_of_point"], flat["start"]
+    segment = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    segment[element_of_point[1:] != element_of_point[:-1]] = 0.0
+    arc = np.concatenate([[0.0], np.cumsum(segment)])
+    length = arc[start + flat["count"] - 1] - arc[start]                                     # [E]
+    element_offset = np.cumsum(np.concatenate([[0.0], length[:-1] + 1.0]))                  # [E]
+    axis = arc - arc[start][element_of_point] + element_offset[element_of_point]            # increasing
+    targets = element_offset[chosen, None] + np.linspace(0.0, 1.0, n) * length[chosen, None]  # [C, n]
+    xy = np.stack([np.interp(targets, axis, points[:, 0]), np.interp(targets, axis, points[:, 1])], axis=-1)
+    scores = np.interp(targets, axis, flat["point_scores"])
+    degenerate = length[chosen] <= 0
+    first = start[chosen[degenerate]]
+    xy[degenerate] = points[first][:, None]
+    scores[degenerate] = flat["point_scores"][first][:, None]
+    return xy, scores
+
+
+def encode_maps(maps: Sequence[VectorMap], max_polylines: int,
+                points_per_polyline: int) -> tuple[np.ndarray, np.ndarray]:
+    """Maps (each already in its agent's frame) -> ([B, P, V, MAP_FEATURES], valid [B, P]).
+
+    Each map keeps its P elements nearest to the origin (ties in element order), nearest first.
+    """
+    b, p, v = len(maps), max_polylines, points_per_polyline
+    features = np.zeros((b, p, v, MAP_FEATURES), dtype=np.float32)
+    valid = np.zeros((b, p), dtype=bool)
+    flat = _flatten(maps)
+    if len(flat["count"]) == 0:
+        return features, valid
+    distance = distances_to_origin(flat["points"], flat["element_of_point"], flat["start"])
+    order = np.lexsort((distance, flat["owner"]))                   # by map, then nearest; stable
+    owner = flat["owner"][order]
+    rank = np.arange(len(order)) - np.searchsorted(owner, owner)    # position within its map
+    keep = rank < p
+    chosen, owner, rank = order[keep], owner[keep], rank[keep]
+    xy, vertex_scores = _resample(flat, chosen, v)
+    step = np.concatenate([np.diff(xy, axis=1), xy[:, -1:] - xy[:, -2:-1]], axis=1)
+    direction = step / np.maximum(np.linalg.norm(step, axis=-1, keepdims=True), 1e-9)
+    features[owner, rank, :, 0:2] = xy
+    features[owner, rank, :, 2:4] = direction
+    features[owner, rank, :, 4] = vertex_scores
+    features[owner, rank, :, 5] = flat["score"][chosen, None]
+    features[owner, rank, :, 6 + flat["label"][chosen]] = 1.0
+    valid[owner, rank] = True
+    return features, valid
 
 
 def encode_map(vector_map: VectorMap, max_polylines: int, points_per_polyline: int) -> tuple[np.ndarray, np.ndarray]:
-    """A map (already in the agent frame) -> ([P, V, MAP_FEATURES], valid [P])."""
-    features = np.zeros((max_polylines, points_per_polyline, MAP_FEATURES), dtype=np.float32)
-    valid = np.zeros(max_polylines, dtype=bool)
-    elements = vector_map.elements
-    if not elements:
-        return features, valid
-    distance = [distance_to_origin(e.points) for e in elements]
-    for slot, index in enumerate(np.argsort(distance, kind="stable")[:max_polylines]):
-        element = elements[index]
-        scores = element.point_scores if element.point_scores is not None else np.ones(len(element.points))
-        xy, vertex_scores = resample_with_scores(element.points, scores, points_per_polyline)
-        step = np.diff(xy, axis=0, append=xy[-1:] + (xy[-1:] - xy[-2:-1]))
-        direction = step / np.maximum(np.linalg.norm(step, axis=1, keepdims=True), 1e-9)
-        features[slot, :, 0:2] = xy
-        features[slot, :, 2:4] = direction
-        features[slot, :, 4] = vertex_scores
-        features[slot, :, 5] = element.score
-        features[slot, :, 6 + LABELS.index(element.label)] = 1.0
-        valid[slot] = True
-    return features, valid
+    """One map (already in the agent frame) -> ([P, V, MAP_FEATURES], valid [P]); see ``encode_maps``."""
+    features, valid = encode_maps([vector_map], max_polylines, points_per_polyline)
+    return features[0], valid[0]
 
 
 def collate(samples: Sequence[ForecastSample], max_neighbors: int, max_polylines: int,
@@ -107,9 +157,8 @@ def collate(samples: Sequence[ForecastSample], max_neighbors: int, max_polylines
         "neighbors_valid": torch.from_numpy(neighbors_valid),
     }
     if has_map == {True}:
-        encoded = [encode_map(s.map, max_polylines, points_per_polyline) for s in samples]
-        batch["map"] = torch.from_numpy(np.stack([e[0] for e in encoded]))
-        batch["map_valid"] = torch.from_numpy(np.stack([e[1] for e in encoded]))
+        features, valid = encode_maps([s.map for s in samples], max_polylines, points_per_polyline)
+        batch["map"], batch["map_valid"] = torch.from_numpy(features), torch.from_numpy(valid)
     if with_future:
         batch["future"] = torch.from_numpy(np.stack([s.future for s in samples]).astype(np.float32))
     return batch

@@ -114,12 +114,13 @@ class Forecaster(nn.Module):
         b = history.shape[0]
 
         memory = self.history_encoder(history, valid)
-        queries = self.proposals.weight[None].expand(b, -1, -1)
-        proposals = self.motion_decoder(queries, memory, memory_key_padding_mask=~valid)
+        proposals = self._first_motion_layer(b, memory, ~valid)
+        for layer in self.motion_decoder.layers[1:]:
+            proposals = layer(proposals, memory, memory_key_padding_mask=~valid)
 
         if self.use_map:
             polylines, polylines_valid = _drop_padding(batch["map"], batch["map_valid"])
-            map_tokens = self.subgraph(self._scaled(polylines))
+            map_tokens = _tokens_of_valid(self.subgraph, self._scaled(polylines), polylines_valid)
             empty = self.empty_map_token.expand(b, -1, -1)
             keys = torch.cat([empty, map_tokens], dim=1)
             key_valid = torch.cat([torch.ones(b, 1, dtype=torch.bool), polylines_valid], dim=1)
@@ -130,8 +131,8 @@ class Forecaster(nn.Module):
         agents_history = torch.cat([history[:, None], self._scaled(neighbors)], dim=1)       # [B, 1+N, H, 4]
         steps_valid = torch.cat([valid[:, None], neighbors_valid], dim=1)                    # [B, 1+N, H]
         features = torch.cat([agents_history, steps_valid[..., None].float()], dim=-1)
-        agents = self.agent_subgraph(features, steps_valid)                                   # [B, 1+N, d]
         agents_valid = steps_valid.any(dim=-1)
+        agents = _tokens_of_valid(self.agent_subgraph, features, agents_valid, steps_valid)   # [B, 1+N, d]
         social = self.social_encoder(agents, src_key_padding_mask=~agents_valid)
         proposals = self.social_decoder(proposals, social, memory_key_padding_mask=~agents_valid)
 
@@ -141,6 +142,20 @@ class Forecaster(nn.Module):
             trajectories = trajectories + constant_velocity_rollout(batch["history"], valid, self.future_steps)[:, None]
         logits = self.confidence(proposals).squeeze(-1)
         return trajectories, logits
+
+    def _first_motion_layer(self, b: int, memory: torch.Tensor, memory_padding: torch.Tensor) -> torch.Tensor:
+        """The motion decoder's first layer on the learned proposals -> [B, R*S, d].
+
+        Its self-attention sees the same proposals for every agent, so it runs once and is
+        broadcast over the batch; the rest is torch's post-norm ``TransformerDecoderLayer``.
+        """
+        layer = self.motion_decoder.layers[0]
+        queries = self.proposals.weight[None]
+        attended = layer.self_attn(queries, queries, queries, need_weights=False)[0]
+        x = layer.norm1(queries + layer.dropout1(attended)).expand(b, -1, -1)
+        attended = layer.multihead_attn(x, memory, memory, key_padding_mask=memory_padding, need_weights=False)[0]
+        x = layer.norm2(x + layer.dropout2(attended))
+        return layer.norm3(x + layer.dropout3(layer.linear2(layer.dropout(layer.activation(layer.linear1(x))))))
 
     def _scaled(self, features: torch.Tensor) -> torch.Tensor:
         """Features [..., C] whose first two are x, y in metres -> x, y in model units."""
@@ -161,6 +176,19 @@ def constant_velocity_rollout(history: torch.Tensor, valid: torch.Tensor, steps:
     displacement = history[:, -1, :2] - history[torch.arange(history.shape[0]), previous, :2]
     per_step = displacement / (h - 1 - previous).clamp(min=1)[:, None].float()
     return per_step[:, None] * torch.arange(1, steps + 1, dtype=history.dtype)[None, :, None]
+
+
+def _tokens_of_valid(subgraph: PolylineSubgraph, polylines: torch.Tensor, valid: torch.Tensor,
+                     vertex_valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Subgraph tokens of the valid slots only; zeros in the others, which every later layer masks out.
+
+    polylines [B, S, V, C], valid [B, S], vertex_valid [B, S, V] or None -> [B, S, d]. Encoding
+    only the valid polylines saves the time of the padding (about half of the neighbour slots).
+    """
+    tokens = polylines.new_zeros(*valid.shape, subgraph.out.out_features)
+    mask = None if vertex_valid is None else vertex_valid[valid][None]
+    tokens[valid] = subgraph(polylines[valid][None], mask)[0]
+    return tokens
 
 
 def _drop_padding(items: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

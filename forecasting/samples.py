@@ -101,12 +101,15 @@ def states_at(track: AgentTrack, times: np.ndarray, tolerance: float) -> tuple[n
     valid = np.zeros(len(times), dtype=bool)
     if len(track.timestamps) == 0:
         return states, valid
-    index = np.clip(np.searchsorted(track.timestamps, times), 0, len(track.timestamps) - 1)
-    previous = np.clip(index - 1, 0, len(track.timestamps) - 1)
+    # np.minimum / np.maximum rather than np.clip: this runs for every agent pair, and clip's
+    # checks cost more than the search itself.
+    index = np.minimum(np.searchsorted(track.timestamps, times), len(track.timestamps) - 1)
+    previous = np.maximum(index - 1, 0)
     closer = np.abs(track.timestamps[previous] - times) < np.abs(track.timestamps[index] - times)
     index = np.where(closer, previous, index)
     valid = (np.abs(track.timestamps[index] - times) <= tolerance) & track.valid[index]
-    states[valid] = np.stack([track.x, track.y, track.heading], axis=1)[index[valid]]
+    observed = index[valid]
+    states[valid, 0], states[valid, 1], states[valid, 2] = track.x[observed], track.y[observed], track.heading[observed]
     return states, valid
 
 

@@ -6,23 +6,39 @@ is a polyline too).
 Each layer encodes every vertex with a shared MLP, max-pools over the polyline's
 vertices, and concatenates the pooled vector back onto each vertex, so a vertex
 learns about its whole polyline. The last layer's pooled vector is the token.
+
+The concatenation is never built: the pooled half of a vertex's input is the same
+for every vertex of its polyline, so the next layer multiplies it by its weights
+once per polyline and broadcasts the product over the vertices. For the same
+reason the max over the last layer's [vertex, pooled] outputs is [pooled, pooled].
 """
 from __future__ import annotations
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 
 class SubgraphLayer(nn.Module):
-    def __init__(self, in_dim: int, hidden: int):
+    def __init__(self, vertex_dim: int, pooled_dim: int, hidden: int):
         super().__init__()
-        self.mlp = nn.Sequential(nn.Linear(in_dim, hidden), nn.LayerNorm(hidden), nn.ReLU())
+        self.vertex_dim = vertex_dim
+        # A Sequential, so that its parameters keep the names checkpoints store them under.
+        self.mlp = nn.Sequential(nn.Linear(vertex_dim + pooled_dim, hidden), nn.LayerNorm(hidden), nn.ReLU())
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-        """x: [batch, polylines, vertices, in_dim] -> [batch, polylines, vertices, 2 * hidden]."""
-        encoded = self.mlp(x)
-        pooled = masked_max(encoded, mask).unsqueeze(2).expand_as(encoded)
-        return torch.cat([encoded, pooled], dim=-1)
+    def forward(self, vertices: torch.Tensor, pooled: torch.Tensor | None,
+                mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The MLP of [vertices, pooled] and its max over each polyline.
+
+        vertices [B, P, V, vertex_dim], pooled [B, P, pooled_dim] (None for the first layer),
+        mask [B, P, V] -> (encoded [B, P, V, hidden], pooled [B, P, hidden]).
+        """
+        linear, norm, relu = self.mlp
+        x = F.linear(vertices, linear.weight[:, :self.vertex_dim], linear.bias)
+        if pooled is not None:
+            x = x + F.linear(pooled, linear.weight[:, self.vertex_dim:]).unsqueeze(2)
+        encoded = relu(norm(x))
+        return encoded, masked_max(encoded, mask)
 
 
 def masked_max(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
@@ -40,13 +56,13 @@ class PolylineSubgraph(nn.Module):
     def __init__(self, in_dim: int, d_model: int, num_layers: int):
         super().__init__()
         hidden = d_model // 2
-        dims = [in_dim] + [2 * hidden] * (num_layers - 1)
-        self.layers = nn.ModuleList([SubgraphLayer(d, hidden) for d in dims])
+        self.layers = nn.ModuleList([SubgraphLayer(in_dim, 0, hidden)] +
+                                    [SubgraphLayer(hidden, hidden, hidden) for _ in range(num_layers - 1)])
         self.out = nn.Linear(2 * hidden, d_model)
 
     def forward(self, polylines: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """polylines: [batch, P, V, in_dim], mask [batch, P, V] of valid vertices -> tokens [batch, P, d_model]."""
-        x = polylines
+        vertices, pooled = polylines, None
         for layer in self.layers:
-            x = layer(x, mask)
-        return self.out(masked_max(x, mask))
+            vertices, pooled = layer(vertices, pooled, mask)
+        return self.out(torch.cat([pooled, pooled], dim=-1))

@@ -69,14 +69,14 @@ def collate_for(model: Forecaster, samples: Sequence[ForecastSample], data_confi
     return batch
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def predict_batch(model: Forecaster, batch: dict[str, torch.Tensor], batch_size: int = 512):
     """-> (trajectories [M, K, F, 2], probabilities [M, K]) as numpy, agent frame."""
     model.eval()
     trajs, probs = [], []
     count = batch["history"].shape[0]
     for start in range(0, count, batch_size):
-        part = index_batch(batch, torch.arange(start, min(start + batch_size, count)))
+        part = {key: value[start:start + batch_size] for key, value in batch.items()}
         t, p = select_modes(*model(part), model.config.num_modes)
         trajs.append(t.numpy())
         probs.append(p.numpy())

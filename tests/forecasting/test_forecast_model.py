@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from forecasting.encoding import MAP_FEATURES, collate, distance_to_origin, encode_map
+from forecasting.encoding import MAP_FEATURES, collate, encode_map
 from forecasting.map_sources import GroundTruthMap, NoMap
 from forecasting.model import ForecastModelConfig, build
 from forecasting.rts import assign_regions, fit_region_centers, rts_loss, select_modes
@@ -51,8 +51,6 @@ def test_nearest_elements_by_distance_to_their_segments():
     ])
     features, valid = encode_map(vector_map, max_polylines=1, points_per_polyline=5)
     assert valid.tolist() == [True] and features[0, 0, 6 + LABELS.index("centerline")] == 1
-    assert distance_to_origin(np.array([[3.0, 4.0]])) == 5.0
-    assert distance_to_origin(np.array([[3.0, 4.0], [6.0, 8.0]])) == 5.0    # the nearest end of a segment
 
 
 def test_shapes_and_cumulative_offsets(samples):
@@ -158,13 +156,18 @@ def test_overfits_a_small_batch(samples):
     centers = fit_region_centers(batch["future"][:, -1].numpy(), TINY.num_regions, 0)
     model.region_centers.copy_(torch.from_numpy(centers).float())
     regions = assign_regions(batch["future"][:, -1], model.region_centers)
+    # A constant rate leaves the last step wherever the loss happens to oscillate; decaying it
+    # to zero ends on a settled model (over seeds 0-2, top-1 ADE 0.18-0.24 m).
+    steps = 500
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
-    for step in range(300):
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1 - step / steps)
+    for _ in range(steps):
         trajectories, logits = model(batch)
         loss, _ = rts_loss(trajectories, logits, batch["future"], regions, TINY.proposals_per_region, 1.0)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
+        schedule.step()
     with torch.no_grad():
         trajectories, logits = model.eval()(batch)
         best = trajectories[torch.arange(8), logits.argmax(1)]

@@ -1,0 +1,128 @@
+"""The forecaster's fast paths against plain reference implementations.
+
+Map encoding is vectorised over a whole batch of maps, the polyline subgraph never
+builds VectorNet's concatenation, only valid polylines are encoded, and the first
+motion-decoder self-attention runs once per batch. Each must equal the obvious
+way of computing the same thing.
+"""
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from forecasting.encoding import MAP_FEATURES, collate, distances_to_origin, encode_maps
+from forecasting.map_sources import GroundTruthMap
+from forecasting.model import ForecastModelConfig, build
+from forecasting.samples import extract_samples
+from forecasting.subgraph import PolylineSubgraph
+from vmn.types import LABELS, MapElement, VectorMap
+
+
+def reference_encode(vector_map: VectorMap, max_polylines: int, n: int):
+    """One element at a time, as the module docstring of encoding.py describes it."""
+    def distance(points):
+        if len(points) == 1:
+            return float(np.hypot(*points[0]))
+        best = np.inf
+        for a, b in zip(points[:-1], points[1:]):
+            step = b - a
+            t = np.clip(-(a @ step) / max(step @ step, 1e-12), 0.0, 1.0)
+            best = min(best, float(np.hypot(*(a + t * step))))
+        return best
+
+    features = np.zeros((max_polylines, n, MAP_FEATURES), dtype=np.float32)
+    valid = np.zeros(max_polylines, dtype=bool)
+    elements = vector_map.elements
+    order = sorted(range(len(elements)), key=lambda i: (distance(elements[i].points), i))[:max_polylines]
+    for slot, index in enumerate(order):
+        element = elements[index]
+        scores = element.point_scores if element.point_scores is not None else np.ones(len(element.points))
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(element.points, axis=0), axis=1))])
+        if arc[-1] <= 0:
+            xy, vertex_scores = np.repeat(element.points[:1], n, axis=0), np.full(n, scores[0])
+        else:
+            targets = np.linspace(0.0, arc[-1], n)
+            xy = np.stack([np.interp(targets, arc, element.points[:, k]) for k in (0, 1)], axis=1)
+            vertex_scores = np.interp(targets, arc, scores)
+        step = np.vstack([np.diff(xy, axis=0), xy[-1] - xy[-2]])
+        features[slot, :, 0:2] = xy
+        features[slot, :, 2:4] = step / np.maximum(np.linalg.norm(step, axis=1, keepdims=True), 1e-9)
+        features[slot, :, 4] = vertex_scores
+        features[slot, :, 5] = element.score
+        features[slot, :, 6 + LABELS.index(element.label)] = 1.0
+        valid[slot] = True
+    return features, valid
+
+
+# Coordinates on a 0.25 m grid keep distances between elements apart or exactly equal, so
+# that the order of the nearest elements is well defined for both implementations.
+coordinate = st.integers(-120, 120).map(lambda v: v / 4)
+element = st.builds(
+    lambda label, points, score, with_scores, seed: MapElement(
+        label, points, score,
+        np.random.default_rng(seed).uniform(0, 1, len(points)) if with_scores else None),
+    st.sampled_from(LABELS), st.lists(st.tuples(coordinate, coordinate), min_size=2, max_size=6),
+    st.floats(0, 1), st.booleans(), st.integers(0, 1000))
+maps = st.lists(st.lists(element, max_size=7).map(lambda e: VectorMap("s/1", e)), min_size=1, max_size=5)
+
+
+@settings(max_examples=60, deadline=None)
+@given(maps, st.integers(1, 5), st.integers(2, 6))
+def test_batched_map_encoding_equals_one_element_at_a_time(batch, max_polylines, n):
+    features, valid = encode_maps(batch, max_polylines, n)
+    assert features.shape == (len(batch), max_polylines, n, MAP_FEATURES)
+    for i, vector_map in enumerate(batch):
+        expected_features, expected_valid = reference_encode(vector_map, max_polylines, n)
+        np.testing.assert_array_equal(valid[i], expected_valid)
+        np.testing.assert_allclose(features[i], expected_features, atol=1e-5)
+
+
+def test_distance_to_a_polyline_is_to_its_segments():
+    points = np.array([[3.0, 4.0], [3.0, 4.0], [6.0, 8.0], [-40.0, 1.0], [40.0, 1.0]])
+    element_of_point = np.array([0, 1, 1, 2, 2])
+    # One point; the nearest end of a segment; a long segment passing 1 m from the origin.
+    np.testing.assert_allclose(distances_to_origin(points, element_of_point, np.array([0, 1, 3])), [5, 5, 1])
+
+
+def concatenating_subgraph(subgraph: PolylineSubgraph, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """VectorNet's subgraph written out: per layer MLP, masked max-pool, concatenate; pool again."""
+    def masked_max(values):
+        pooled = values.masked_fill(~mask[..., None], float("-inf")).max(dim=2).values
+        return torch.where(mask.any(dim=2, keepdim=True), pooled, torch.zeros_like(pooled))
+
+    for layer in subgraph.layers:
+        encoded = layer.mlp(x)
+        x = torch.cat([encoded, masked_max(encoded)[:, :, None].expand_as(encoded)], dim=-1)
+    return subgraph.out(masked_max(x))
+
+
+def test_subgraph_equals_the_concatenating_one():
+    torch.manual_seed(0)
+    subgraph = PolylineSubgraph(5, 32, 3)
+    x = torch.randn(4, 6, 9, 5)
+    mask = torch.rand(4, 6, 9) > 0.4
+    mask[0, 0] = False                       # a polyline without a valid vertex pools to zeros
+    torch.testing.assert_close(subgraph(x, mask), concatenating_subgraph(subgraph, x, mask), atol=1e-5, rtol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def samples_with_map(synthetic_frames):
+    return extract_samples(synthetic_frames["train"][:6], GroundTruthMap())
+
+
+def test_first_motion_layer_equals_torchs_decoder(samples_with_map):
+    torch.manual_seed(0)
+    config = ForecastModelConfig(d_model=32, feedforward=64, num_regions=3, proposals_per_region=2, num_modes=3,
+                                 max_polylines=6, polyline_points=8)
+    model = build(config, 11, 30, use_map=True).eval()
+    batch = collate(samples_with_map[:10], 4, config.max_polylines, config.polyline_points)
+    with torch.no_grad():
+        scaled = model._scaled(batch["history"])
+        memory = model.history_encoder(scaled, batch["history_valid"])
+        queries = model.proposals.weight[None].expand(len(scaled), -1, -1)
+        plain = model.motion_decoder(queries, memory, memory_key_padding_mask=~batch["history_valid"])
+        fast = model._first_motion_layer(len(scaled), memory, ~batch["history_valid"])
+        for layer in model.motion_decoder.layers[1:]:
+            fast = layer(fast, memory, memory_key_padding_mask=~batch["history_valid"])
+    torch.testing.assert_close(fast, plain, atol=1e-5, rtol=1e-5)
