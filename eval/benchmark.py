@@ -64,13 +64,14 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
     stages = Stages(out_dir, force=retrain, log=log)
     write_run_info(out_dir, config, seed, f"vmnbench run --config {config_path}")
 
-    data_dir = _generate(config, bench, seed, stages)
+    splits = _needed_splits(config, bench, stages, pred_maps)
+    data_dir = _generate(config, bench, seed, stages, splits)
     data_hash = file_hash(data_dir / "manifest.json")
     pred_paths, map_pt = _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, pred_maps, log)
 
     from forecasting.frames_io import load_split
 
-    frames = {split: load_split(data_dir, split) for split in SPLITS}
+    frames = {split: load_split(data_dir, split) for split in splits}
     gt_test = [f.gt_map for f in frames["test"]]
     pred_test = _maps_for(read_maps(pred_paths["test"]), frames["test"], pred_paths["test"])
     import json
@@ -135,13 +136,32 @@ def _real_data(config, bench, seed, map_pt, out_dir, stages) -> dict:
     return json.loads((out_dir / "real_data.json").read_text())
 
 
-def _generate(config: dict, bench: BenchmarkConfig, seed: int, stages: Stages) -> Path:
+def _needed_splits(config: dict, bench: BenchmarkConfig, stages: Stages, pred_maps) -> tuple[str, ...]:
+    """("test",) when every model comes shipped (nothing to train), else all splits.
+
+    The shipped map checkpoint stands in for the one this run would use, so that the
+    shipped predicted-map forecaster is checked against it as ``_shipped_forecaster`` does.
+    """
+    map_pt = None
+    if pred_maps is None:
+        shipped = Path(bench.checkpoints) / "map.pt"
+        if stages.force or not shipped.is_file() or not _card_matches(shipped, config, "map"):
+            return SPLITS
+        map_pt = shipped
+    if all(_shipped_forecaster(source, config, bench, stages, map_pt) for source in ("none", "gt", "pred")):
+        return ("test",)
+    return SPLITS
+
+
+def _generate(config: dict, bench: BenchmarkConfig, seed: int, stages: Stages, splits: tuple[str, ...]) -> Path:
+    """The dataset's directory, cached by config and seed; only ``splits`` are generated (more are
+    added to the same directory when a later run needs them)."""
     from sim.dataset import generate_dataset
 
     key = {"data": config.get("data", {}), "sensors": config.get("sensors", {}), "seed": seed}
     data_dir = Path(bench.data_root) / f"synthetic-{key_hash(key)}"
-    stages.run("generate", key, [data_dir / "manifest.json"],
-               lambda: generate_dataset(config, data_dir, seed=seed, workers=bench.workers))
+    stages.run("generate", {**key, "splits": list(splits)}, [data_dir / "manifest.json"],
+               lambda: generate_dataset(config, data_dir, seed=seed, workers=bench.workers, splits=splits))
     return data_dir
 
 

@@ -24,6 +24,7 @@ import warnings
 import zipfile
 from dataclasses import asdict
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -218,7 +219,8 @@ def _job(args) -> tuple[str, dict]:
 
 
 def generate_dataset(config: dict | None, out_dir: str | Path, seed: int = 0, workers: int = 1,
-                     progress=None, shard: tuple[int, int] | None = None) -> dict | None:
+                     progress=None, shard: tuple[int, int] | None = None,
+                     splits: Sequence[str] = SPLITS) -> dict | None:
     """Generate (or finish generating) a dataset; returns the manifest.
 
     ``config`` holds the ``data`` and ``sensors`` tables (other tables are ignored).
@@ -226,6 +228,12 @@ def generate_dataset(config: dict | None, out_dir: str | Path, seed: int = 0, wo
     directory generated with another config or seed is refused. With ``shard = (i, N)``
     only every N-th scene of the plan, from the i-th, is generated (``vmn/shards.py``);
     the manifest is written once every scene is on disk, else None is returned.
+
+    ``splits`` generates only those splits' scenes (the benchmark with shipped checkpoints
+    needs the test split alone). Scene indices do not change, so a test split made alone
+    is the test split of the whole dataset. The manifest lists every split whose scenes are
+    all on disk; one missing a split names the splits it has in ``generated_splits``, and
+    running again with more splits completes it.
     """
 
     out_dir = Path(out_dir)
@@ -241,9 +249,13 @@ def generate_dataset(config: dict | None, out_dir: str | Path, seed: int = 0, wo
                              "use a fresh --out directory")
     else:
         _atomic_write(request_path, json.dumps(request, indent=2, sort_keys=True) + "\n")
+    unknown = sorted(set(splits) - set(SPLITS))
+    if unknown or not splits:
+        raise ValueError(f"splits: expected some of {', '.join(SPLITS)}, got {list(splits)}")
     plan = scene_plan(cfg)
+    requested = [item for item in plan if item[0] in splits]
     pending = [(split, scene_id, index, seed, resolved, str(out_dir)) for split, scene_id, index
-               in shard_items(plan, shard) if not (out_dir / split / f"{scene_id}.npz").exists()]
+               in shard_items(requested, shard) if not (out_dir / split / f"{scene_id}.npz").exists()]
     totals: dict = {}
     if workers > 1 and len(pending) > 1:
         import multiprocessing
@@ -255,9 +267,14 @@ def generate_dataset(config: dict | None, out_dir: str | Path, seed: int = 0, wo
         for job in pending:
             scene_id, timings = _job(job)
             _accumulate(totals, timings, progress, scene_id)
-    if not all((out_dir / split / f"{scene_id}.npz").exists() for split, scene_id, _ in plan):
+    on_disk = {split: all((out_dir / s / f"{scene_id}.npz").exists() for s, scene_id, _ in plan if s == split)
+               for split in SPLITS}
+    if not all(on_disk[split] for split in splits):
         return None  # other shards' scenes are still missing: their run (or a plain one) merges
-    manifest = _manifest(out_dir, plan, seed, resolved, cfg)
+    complete = [split for split in SPLITS if on_disk[split]]
+    manifest = _manifest(out_dir, [item for item in plan if item[0] in complete], seed, resolved, cfg)
+    if len(complete) < len(SPLITS):
+        manifest["generated_splits"] = complete
     _atomic_write(out_dir / "manifest.json", json.dumps(manifest, indent=2, sort_keys=True) + "\n")
     manifest["timings"] = totals
     return manifest

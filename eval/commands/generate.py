@@ -6,6 +6,8 @@ import sys
 import time
 from pathlib import Path
 
+from vmn.datasets.synthetic import SPLITS
+
 NAME = "generate"
 HELP = "simulate scenes and write a sharded, resumable dataset of camera, LiDAR, ego pose, maps and tracks"
 
@@ -13,6 +15,8 @@ HELP = "simulate scenes and write a sharded, resumable dataset of camera, LiDAR,
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, help="output directory (re-run to resume)")
     parser.add_argument("--workers", type=int, default=1, help="parallel processes, one scene each (default: 1)")
+    parser.add_argument("--splits", nargs="+", choices=SPLITS, default=list(SPLITS),
+                        help="generate only these splits (default: all); run again with more to complete")
     parser.add_argument("--shard", metavar="i/N", help="generate only shard i of N of the scenes (see vmn/shards.py); "
                         "the manifest is written when every shard's scenes are on disk")
 
@@ -25,7 +29,8 @@ def run(args: argparse.Namespace, config: dict) -> int:
     if args.workers < 1:
         raise ValueError(f"--workers: need at least 1, got {args.workers}")
     shard = parse_shard(args.shard)
-    total = len(shard_items(scene_plan(data_config(config)), shard))
+    plan = [item for item in scene_plan(data_config(config)) if item[0] in args.splits]
+    total = len(shard_items(plan, shard))
     start = time.perf_counter()
     done = []
 
@@ -36,7 +41,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
               f"{rate:.1f} frames/s", end="", file=sys.stderr, flush=True)
 
     manifest = generate_dataset(config, args.out, seed=args.seed, workers=args.workers, progress=progress,
-                                shard=shard)
+                                shard=shard, splits=args.splits)
     if done:
         print(file=sys.stderr)
     if manifest is None:

@@ -122,11 +122,15 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     assert card["data_manifest"] == metrics["run"]["data_manifest"] and card["training"]
     assert card["test_metrics"]["chamfer"] == metrics["map"]["chamfer"]["mAP"]
     logs = []
-    with_shipped = {**config, "benchmark": {**config["benchmark"], "checkpoints": str(shipped)}}
+    # A fresh data root: with every model shipped, only the test split is generated.
+    with_shipped = {**config, "benchmark": {**config["benchmark"], "checkpoints": str(shipped),
+                                            "data_root": str(tmp_path / "data")}}
     again = run_benchmark(with_shipped, tmp_path / "run", seed=0, config_path=str(QUICK), log=logs.append)
     assert any("using the shipped checkpoint" in line for line in logs)
     assert not any(line.startswith("[train-") and "running" in line for line in logs)
     assert again["forecasting"] == metrics["forecasting"] and again["map"] == metrics["map"]
+    manifest = json.loads((Path(again["run"]["data"]) / "manifest.json").read_text())
+    assert manifest["generated_splits"] == ["test"] and not (Path(again["run"]["data"]) / "train").exists()
     other = {**with_shipped, "forecast_train": {**config["forecast_train"], "lr": 0.001}}
     from eval.benchmark import BenchmarkConfig, _card_matches, _shipped_forecaster
     from eval.stages import Stages

@@ -19,6 +19,19 @@ def test_generate_and_viz_commands(tmp_path, capsys):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_generate_only_some_splits(tmp_path, capsys):
+    out = tmp_path / "data"
+    sizes = ["--set", "data.train_scenes=1", "--set", "data.val_scenes=0", "--set", "data.test_scenes=1"]
+    assert main(["generate", "--config", QUICK, "--out", str(out), "--splits", "test", *sizes]) == 0
+    printed = capsys.readouterr().out
+    assert "test: 1 scenes" in printed and "train: 0 scenes" in printed
+    # val has no scenes in this config, so it is complete too
+    assert json.loads((out / "manifest.json").read_text())["generated_splits"] == ["val", "test"]
+    assert main(["generate", "--config", QUICK, "--out", str(out), *sizes]) == 0
+    assert "train: 1 scenes" in capsys.readouterr().out
+    assert "generated_splits" not in json.loads((out / "manifest.json").read_text())
+
+
 def test_bad_input_is_one_line_and_status_2(tmp_path, capsys):
     assert main(["generate", "--config", QUICK, "--out", str(tmp_path), "--workers", "0"]) == 2
     assert "--workers" in capsys.readouterr().err

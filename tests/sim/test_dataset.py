@@ -11,6 +11,7 @@ from sim.dataset import generate_dataset, scene_plan, write_shard
 from sim.config import data_config
 from vmn.config import ConfigError
 from vmn.datasets import open_dataset
+from vmn.datasets.synthetic import SyntheticDataset
 
 
 def _hashes(root):
@@ -65,6 +66,21 @@ def test_resume_after_a_killed_run_gives_the_same_dataset(quick_dataset, quick, 
     generate_dataset(quick, partial, seed=0)
     assert _hashes(partial) == _hashes(root)
     assert (partial / "manifest.json").read_bytes() == (root / "manifest.json").read_bytes()
+
+
+def test_a_test_split_alone_is_the_whole_datasets_and_completes_to_it(quick_dataset, quick, tmp_path):
+    root, _ = quick_dataset
+    alone = tmp_path / "test-only"
+    manifest = generate_dataset(quick, alone, seed=0, splits=("test",))
+    assert manifest["generated_splits"] == ["test"] and manifest["splits"]["train"] == []
+    assert _hashes(alone) == {name: h for name, h in _hashes(root).items() if name.startswith("test/")}
+    assert len(SyntheticDataset(alone, "test")) == len(SyntheticDataset(root, "test"))
+    with pytest.raises(ValueError, match="train split was not generated"):
+        SyntheticDataset(alone, "train")
+    generate_dataset(quick, alone, seed=0)                     # the other splits added later
+    assert (alone / "manifest.json").read_bytes() == (root / "manifest.json").read_bytes()
+    with pytest.raises(ValueError, match="splits: expected some of"):
+        generate_dataset(quick, alone, seed=0, splits=("tset",))
 
 
 def test_killed_subprocess_then_resume(quick_dataset, quick, tmp_path):

@@ -3,6 +3,7 @@
 On-disk format (``FORMAT_VERSION`` 1)::
 
     DIR/manifest.json            resolved config, seed, package version, splits, counts, sha256 per shard
+                                 (and ``generated_splits`` when some split was not generated)
     DIR/<split>/scene-0007.npz   one shard per scene (train / val / test; a scene is in one split only)
 
 A shard is a zip of ``.npy`` members (written with fixed timestamps, so equal
@@ -65,6 +66,11 @@ class SyntheticDataset(Sequence):
         if self.manifest.get("format_version") != FORMAT_VERSION:
             raise ValueError(f"{manifest_path}: format_version {self.manifest.get('format_version')!r}, "
                              f"expected {FORMAT_VERSION}")
+        generated = self.manifest.get("generated_splits", SPLITS)
+        if split not in generated:
+            raise ValueError(f"{self.root}: the {split} split was not generated (this dataset has "
+                             f"{', '.join(generated)}); complete it with `vmnbench generate --out {self.root}` "
+                             f"and the config it was made with")
         self.split = split
         self.sensors = sensors
         self.scenes = self.manifest["splits"][split]
