@@ -95,8 +95,8 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
                               for m in GAP_METRICS}
     metrics["paired"] = {name: {m: paired_comparison(errors[a][m], errors[b][m], seed=seed)
                                 for m in ("minADE", "minFDE", "MR")} for name, a, b in PAIRED}
-    metrics["sensitivity"] = _sensitivity(forecasters["gt"], frames["test"], gt_test, bench, data_config, seed,
-                                          metrics, log)
+    metrics["sensitivity"] = _sensitivity(forecasters["gt"], frames["test"], test_samples["none"], gt_test, bench,
+                                          seed, log)
     evaluate_seconds = time.perf_counter() - started
     if bench.closed_loop_episodes > 0:
         started = time.perf_counter()
@@ -268,21 +268,19 @@ def _evaluate_forecasters(forecasters, test_frames, pred_test_path, data_config,
     from forecasting.evaluate import score
     from forecasting.map_sources import build_map_source
     from forecasting.metrics import forecast_errors
-    from forecasting.samples import extract_samples
+    from forecasting.samples import extract_samples, with_maps
 
     results, errors, samples_by_source = {}, {}, {}
+    without_map = extract_samples(test_frames, build_map_source("none"), data_config)
     for source, model in forecasters.items():
         map_source = build_map_source(source, pred_maps=pred_test_path if source == "pred" else None)
-        samples = extract_samples(test_frames, map_source, data_config)
+        samples = with_maps(without_map, test_frames, map_source)
         samples_by_source[source] = samples
         trajs, probs = model.predict_samples(samples)
         gt = np.stack([s.future for s in samples])
         results[source] = score(trajs, probs, gt, seed)
         errors[source] = forecast_errors(trajs, probs, gt)
-    ids = {source: [(s.frame_id, s.track_id) for s in samples] for source, samples in samples_by_source.items()}
-    if len({tuple(v) for v in ids.values()}) != 1:
-        raise RuntimeError("the map settings produced different test samples; comparisons would be unpaired")
-    samples = samples_by_source["none"]
+    samples = without_map
     gt = np.stack([s.future for s in samples])
     from forecasting.model import ForecastModelConfig
 
@@ -295,11 +293,12 @@ def _evaluate_forecasters(forecasters, test_frames, pred_test_path, data_config,
     return ordered, errors, samples_by_source
 
 
-def _sensitivity(gt_model, test_frames, gt_test, bench, data_config, seed, metrics, log) -> dict:
-    """Map quality against downstream error: the GT-map forecaster fed perturbed maps."""
+def _sensitivity(gt_model, test_frames, test_samples, gt_test, bench, seed, log) -> dict:
+    """Map quality against downstream error: the GT-map forecaster fed perturbed maps
+    (on ``test_samples``, the test split's samples, each setting's maps swapped in)."""
     from forecasting.evaluate import score
     from forecasting.map_sources import build_map_source
-    from forecasting.samples import extract_samples
+    from forecasting.samples import with_maps
 
     curves, map_quality, downstream = {}, [], []
     for family in bench.perturbations:
@@ -309,7 +308,7 @@ def _sensitivity(gt_model, test_frames, gt_test, bench, data_config, seed, metri
                 continue
             source = build_map_source("perturbed", perturbation=family, strength=strength, seed=seed)
             quality = _perturbed_quality(source, test_frames, gt_test)
-            samples = extract_samples(test_frames, source, data_config)
+            samples = with_maps(test_samples, test_frames, source)
             trajs, probs = gt_model.predict_samples(samples)
             result = score(trajs, probs, np.stack([s.future for s in samples]), seed)
             points.append({"strength": strength, "mAP": quality, "minADE": result["minADE"],

@@ -24,7 +24,7 @@ numbers do not depend on this option.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Iterable, Sequence
 
 import numpy as np
@@ -204,3 +204,26 @@ def extract_training_samples(frames: Iterable[Frame], map_source: Callable[[Fram
                              config: ForecastDataConfig = ForecastDataConfig()) -> list[ForecastSample]:
     """The training split's samples: ``extract_samples`` at every ``config.train_offsets_steps``."""
     return extract_samples(frames, map_source, config, config.train_offsets_steps)
+
+
+def with_maps(samples: Sequence[ForecastSample], frames: Iterable[Frame],
+              map_source: Callable[[Frame], VectorMap | None]) -> list[ForecastSample]:
+    """``samples`` (cut from ``frames``) with their frame's map from ``map_source`` instead.
+
+    Equal to ``extract_samples`` of the same frames with ``map_source``, without cutting the
+    tracks again: only the map depends on the source, so the benchmark cuts the test split
+    once and swaps maps for each of its twenty map settings.
+    """
+    by_id = {frame.frame_id: frame for frame in frames}
+    ego_maps: dict[str, VectorMap | None] = {}
+    out = []
+    for sample in samples:
+        frame = by_id[sample.frame_id]
+        if frame.frame_id not in ego_maps:
+            ego_maps[frame.frame_id] = map_source(frame)
+        ego_map = ego_maps[frame.frame_id]
+        agent_map = None
+        if ego_map is not None:
+            agent_map = transform_map(ego_map, invert(sample.world_from_agent) @ se2_from_pose(frame.ego_pose))
+        out.append(replace(sample, map=agent_map))
+    return out

@@ -142,3 +142,23 @@ def test_training_offsets_cut_earlier_samples_with_the_frame_map():
 def test_bad_training_offsets_are_refused(offsets):
     with pytest.raises(ValueError, match="train_offsets_steps"):
         ForecastDataConfig(train_offsets_steps=offsets)
+
+
+@pytest.mark.parametrize("source", ["none", "gt", "perturbed"])
+def test_swapping_maps_equals_cutting_the_samples_again(synthetic_frames, source):
+    from forecasting.map_sources import build_map_source
+    from forecasting.samples import with_maps
+
+    frames = synthetic_frames["train"][:10]
+    map_source = build_map_source(source, perturbation="vertex_jitter", strength=1.0, seed=3)
+    expected = extract_samples(frames, map_source)
+    swapped = with_maps(extract_samples(frames, NoMap()), frames, map_source)
+    assert [(s.frame_id, s.track_id) for s in swapped] == [(s.frame_id, s.track_id) for s in expected]
+    for a, b in zip(swapped, expected):
+        np.testing.assert_array_equal(a.history, b.history)
+        np.testing.assert_array_equal(a.neighbors, b.neighbors)
+        assert (a.map is None) == (b.map is None) == (source == "none")
+        if a.map is not None:
+            assert [e.label for e in a.map.elements] == [e.label for e in b.map.elements]
+            for ea, eb in zip(a.map.elements, b.map.elements):
+                np.testing.assert_array_equal(ea.points, eb.points)
