@@ -22,6 +22,7 @@ from forecasting.map_sources import GroundTruthMap, NoMap
 from forecasting.model import ForecastModelConfig, build
 from forecasting.samples import ForecastDataConfig, extract_samples
 from forecasting.synthetic import make_frames
+from forecasting.train import INFERENCE_BATCH
 
 
 def main() -> None:
@@ -30,7 +31,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--data", help="dataset root (what `vmnbench generate` wrote); its test split is timed")
     parser.add_argument("--scenes", type=int, default=30, help="synthetic scenes, without --data")
-    parser.add_argument("--batch-size", type=int, default=1024)
+    parser.add_argument("--batch-size", type=int, default=INFERENCE_BATCH)
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

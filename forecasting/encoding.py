@@ -143,17 +143,18 @@ def collate(samples: Sequence[ForecastSample], max_neighbors: int, max_polylines
     if len(has_map) > 1:
         raise ValueError("collate: some samples have a map and some do not; use one map source per batch")
     b, h = len(samples), samples[0].history.shape[0]
-    neighbors = np.zeros((b, max_neighbors, h, 4), dtype=np.float32)
+    neighbors = np.zeros((b, max_neighbors, h, 3))
     neighbors_valid = np.zeros((b, max_neighbors, h), dtype=bool)
     for i, s in enumerate(samples):
         n = min(len(s.neighbors), max_neighbors)
-        neighbors[i, :n] = encode_history(s.neighbors[:n], s.neighbors_valid[:n])
+        neighbors[i, :n] = s.neighbors[:n]
         neighbors_valid[i, :n] = s.neighbors_valid[:n]
+    history_valid = np.stack([s.history_valid for s in samples])
     batch = {
-        "history": torch.from_numpy(np.stack([encode_history(s.history, s.history_valid) for s in samples])
+        "history": torch.from_numpy(encode_history(np.stack([s.history for s in samples]), history_valid)
                                     .astype(np.float32)),
-        "history_valid": torch.from_numpy(np.stack([s.history_valid for s in samples])),
-        "neighbors": torch.from_numpy(neighbors),
+        "history_valid": torch.from_numpy(history_valid),
+        "neighbors": torch.from_numpy(encode_history(neighbors, neighbors_valid).astype(np.float32)),
         "neighbors_valid": torch.from_numpy(neighbors_valid),
     }
     if has_map == {True}:

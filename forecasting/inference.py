@@ -27,7 +27,7 @@ import numpy as np
 from forecasting import checkpoint
 from forecasting.model import ForecastModelConfig, Forecaster, build
 from forecasting.samples import ForecastDataConfig, ForecastSample, build_sample
-from forecasting.train import collate_for, predict_batch
+from forecasting.train import INFERENCE_BATCH, collate_for, predict_batch
 from forecasting.transforms import apply, se2_from_pose
 from vmn.config import from_dict
 from vmn.io import atomic_output, read_json_lines
@@ -48,13 +48,13 @@ class ForecastModel:
     def uses_map(self) -> bool:
         return self.model.use_map
 
-    def predict_samples(self, samples: Sequence[ForecastSample], batch_size: int = 512):
+    def predict_samples(self, samples: Sequence[ForecastSample], batch_size: int = INFERENCE_BATCH):
         """Agent-frame forecasts of prepared samples: ([M, K, F, 2], probabilities [M, K])."""
         batch = collate_for(self.model, samples, self.data_config, with_future=False)
         return predict_batch(self.model, batch, batch_size)
 
     def predict(self, histories: Sequence[AgentTrack], vector_map: VectorMap | None = None,
-                ego_pose: np.ndarray | None = None, batch_size: int = 512) -> list[Forecast]:
+                ego_pose: np.ndarray | None = None, batch_size: int = INFERENCE_BATCH) -> list[Forecast]:
         if not histories:
             return []
         if self.uses_map and vector_map is None:

@@ -27,6 +27,9 @@ from forecasting.samples import ForecastDataConfig, ForecastSample
 
 
 KEEP_CHOICES = ("last", "best_val")
+# Samples per forward pass at inference: a few hundred keep the [batch x 36 proposals] tensors
+# in cache and still give two threads enough work (benchmarks/bench_forecast.py, BENCHMARKS.md).
+INFERENCE_BATCH = 256
 
 
 @dataclass
@@ -70,7 +73,7 @@ def collate_for(model: Forecaster, samples: Sequence[ForecastSample], data_confi
 
 
 @torch.inference_mode()
-def predict_batch(model: Forecaster, batch: dict[str, torch.Tensor], batch_size: int = 512):
+def predict_batch(model: Forecaster, batch: dict[str, torch.Tensor], batch_size: int = INFERENCE_BATCH):
     """-> (trajectories [M, K, F, 2], probabilities [M, K]) as numpy, agent frame."""
     model.eval()
     trajs, probs = [], []
