@@ -144,10 +144,9 @@ def _needed_splits(config: dict, bench: BenchmarkConfig, stages: Stages, pred_ma
     """
     map_pt = None
     if pred_maps is None:
-        shipped = Path(bench.checkpoints) / "map.pt"
-        if stages.force or not shipped.is_file() or not _card_matches(shipped, config, "map"):
+        map_pt = _shipped_map(config, bench, stages)
+        if map_pt is None:
             return SPLITS
-        map_pt = shipped
     if all(_shipped_forecaster(source, config, bench, stages, map_pt) for source in ("none", "gt", "pred")):
         return ("test",)
     return SPLITS
@@ -199,10 +198,18 @@ def _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, p
     return paths, map_pt
 
 
-def _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, log) -> Path:
+def _shipped_map(config, bench, stages) -> Path | None:
+    """The shipped ``map.pt`` if its card records this run's map tables (and no ``--retrain``), else None."""
     shipped = Path(bench.checkpoints) / "map.pt"
-    tables = {"map_model": config.get("map_model", {}), "map_train": config.get("map_train", {})}
     if shipped.is_file() and not stages.force and _card_matches(shipped, config, "map"):
+        return shipped
+    return None
+
+
+def _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, log) -> Path:
+    tables = {"map_model": config.get("map_model", {}), "map_train": config.get("map_train", {})}
+    shipped = _shipped_map(config, bench, stages)
+    if shipped is not None:
         log(f"[train-map] using the shipped checkpoint {shipped}")
         return shipped
     from vmn.datasets import open_dataset
@@ -271,25 +278,24 @@ def _evaluate_forecasters(forecasters, test_frames, pred_test_path, data_config,
     from forecasting.samples import extract_samples, with_maps
 
     results, errors, samples_by_source = {}, {}, {}
+    # Cut once: every setting scores the same agents, only their maps differ.
     without_map = extract_samples(test_frames, build_map_source("none"), data_config)
+    gt = np.stack([s.future for s in without_map])
     for source, model in forecasters.items():
         map_source = build_map_source(source, pred_maps=pred_test_path if source == "pred" else None)
         samples = with_maps(without_map, test_frames, map_source)
         samples_by_source[source] = samples
         trajs, probs = model.predict_samples(samples)
-        gt = np.stack([s.future for s in samples])
         results[source] = score(trajs, probs, gt, seed)
         errors[source] = forecast_errors(trajs, probs, gt)
-    samples = without_map
-    gt = np.stack([s.future for s in samples])
     from forecasting.model import ForecastModelConfig
 
     num_modes = from_dict(ForecastModelConfig, config.get("forecast_model"), "forecast_model").num_modes
-    baselines = {name: score(*baseline(samples, num_modes, data_config.dt), gt, seed)
+    baselines = {name: score(*baseline(without_map, num_modes, data_config.dt), gt, seed)
                  for name, baseline in BASELINES.items()}
     ordered = {**baselines, **results}
     for value in ordered.values():
-        value["num_samples"] = len(samples)
+        value["num_samples"] = len(without_map)
     return ordered, errors, samples_by_source
 
 
@@ -300,6 +306,7 @@ def _sensitivity(gt_model, test_frames, test_samples, gt_test, bench, seed, log)
     from forecasting.map_sources import build_map_source
     from forecasting.samples import with_maps
 
+    futures = np.stack([s.future for s in test_samples])
     curves, map_quality, downstream = {}, [], []
     for family in bench.perturbations:
         points = []
@@ -308,9 +315,8 @@ def _sensitivity(gt_model, test_frames, test_samples, gt_test, bench, seed, log)
                 continue
             source = build_map_source("perturbed", perturbation=family, strength=strength, seed=seed)
             quality = _perturbed_quality(source, test_frames, gt_test)
-            samples = with_maps(test_samples, test_frames, source)
-            trajs, probs = gt_model.predict_samples(samples)
-            result = score(trajs, probs, np.stack([s.future for s in samples]), seed)
+            trajs, probs = gt_model.predict_samples(with_maps(test_samples, test_frames, source))
+            result = score(trajs, probs, futures, seed)
             points.append({"strength": strength, "mAP": quality, "minADE": result["minADE"],
                            "minFDE": result["minFDE"], "MR": result["MR"]})
             map_quality.append(quality)

@@ -128,12 +128,6 @@ def encode_maps(maps: Sequence[VectorMap], max_polylines: int,
     return features, valid
 
 
-def encode_map(vector_map: VectorMap, max_polylines: int, points_per_polyline: int) -> tuple[np.ndarray, np.ndarray]:
-    """One map (already in the agent frame) -> ([P, V, MAP_FEATURES], valid [P]); see ``encode_maps``."""
-    features, valid = encode_maps([vector_map], max_polylines, points_per_polyline)
-    return features[0], valid[0]
-
-
 def collate(samples: Sequence[ForecastSample], max_neighbors: int, max_polylines: int,
             points_per_polyline: int, with_future: bool = True) -> dict[str, torch.Tensor]:
     """Stack samples into one batch (see the module docstring)."""

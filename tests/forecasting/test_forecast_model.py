@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from forecasting.encoding import MAP_FEATURES, collate, encode_map
+from forecasting.encoding import MAP_FEATURES, collate, encode_maps
 from forecasting.map_sources import GroundTruthMap, NoMap
 from forecasting.model import ForecastModelConfig, build
 from forecasting.rts import assign_regions, fit_region_centers, rts_loss, select_modes
@@ -21,6 +21,11 @@ def samples(synthetic_frames):
 
 def batch_of(samples, config=TINY, neighbors=4):
     return collate(samples, neighbors, config.max_polylines, config.polyline_points)
+
+
+def encode_map(vector_map, max_polylines, points_per_polyline):
+    features, valid = encode_maps([vector_map], max_polylines, points_per_polyline)
+    return features[0], valid[0]
 
 
 def test_map_encoding_features():
