@@ -80,7 +80,8 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
     run_info = json.loads((out_dir / "run.json").read_text())
     metrics: dict = {"schema_version": METRICS_SCHEMA_VERSION,
                      "run": {"config_path": config_path, "seed": seed, "data": str(data_dir),
-                             "data_manifest": data_hash, "pred_maps": _paths_text(pred_maps),
+                             "data_manifest": data_hash, "test_data": split_fingerprint(data_dir, "test"),
+                             "pred_maps": _paths_text(pred_maps),
                              "map_checkpoint": file_hash(map_pt) if map_pt is not None else None,
                              "git_commit": run_info["git_commit"], "vmnbench_version": run_info["vmnbench_version"]}}
     started = time.perf_counter()
@@ -196,6 +197,15 @@ def _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, p
     stages.run("predict-map", {"checkpoint": file_hash(map_pt), "data": data_hash, "splits": list(needed)},
                list(paths.values()), predict)
     return paths, map_pt
+
+
+def split_fingerprint(data_dir: Path, split: str) -> str:
+    """A short hash of one split's shards (their sha256s in the manifest): equal on two machines
+    exactly when they generated the same scenes, whatever other splits each has."""
+    import json
+
+    shards = json.loads((data_dir / "manifest.json").read_text())["splits"].get(split, [])
+    return key_hash(sorted(shard["sha256"] for shard in shards))
 
 
 def _shipped_map(config, bench, stages) -> Path | None:

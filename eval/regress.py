@@ -2,16 +2,19 @@
 
 A baseline file lists the tracked metrics by dotted path into ``metrics.json``,
 each with its baseline value, the direction that counts as better, and a
-tolerance::
+tolerance, and (optionally) the fingerprint of the test split the values came from::
 
-    {"schema_version": 1,
+    {"schema_version": 1, "test_data": "0f3c...",
      "metrics": {"forecasting.pred.minFDE": {"value": 1.52, "better": "lower",
                                              "abs_tol": 0.05, "rel_tol": 0.03}}}
 
 A metric regresses when it moves the wrong way by more than
 ``max(abs_tol, rel_tol * |value|)``; a tracked metric missing from the run is a
 regression too. Moves the right way beyond the tolerance are reported as
-improvements (update the baseline to lock them in).
+improvements (update the baseline to lock them in). A run whose test split has
+another fingerprint (``metrics.json`` ``run.test_data``) scored other scenes, e.g.
+generated with other package versions: ``data_note`` says so, since metrics then
+move for a reason that is not the models.
 """
 from __future__ import annotations
 
@@ -76,8 +79,7 @@ def flatten(metrics: dict, prefix: str = "") -> dict[str, float]:
 
 def read_run_metrics(path: str | Path) -> dict[str, float]:
     """Flattened metrics of a run directory (its ``metrics.json``) or of a metrics file."""
-    path = Path(path)
-    file = path / "metrics.json" if path.is_dir() else path
+    file = _run_file(path)
     if not file.is_file():
         raise BaselineError(f"{file}: no such metrics file")
     try:
@@ -112,6 +114,23 @@ def read_baseline(path: str | Path) -> dict[str, dict]:
     return metrics
 
 
+def _run_file(path: str | Path) -> Path:
+    path = Path(path)
+    return path / "metrics.json" if path.is_dir() else path
+
+
+def data_note(baseline_path: str | Path, run_path: str | Path) -> str | None:
+    """A warning when the run's test split differs from the baseline's, else None (also when
+    either file predates the fingerprint)."""
+    recorded = json.loads(Path(baseline_path).read_text()).get("test_data")
+    current = json.loads(_run_file(run_path).read_text()).get("run", {}).get("test_data")
+    if recorded is None or current is None or recorded == current:
+        return None
+    return (f"note: the run's test split (fingerprint {current}) is not the baseline's ({recorded}): it "
+            "scored other scenes, so metrics can move for that reason alone. Generating with the "
+            "versions in scripts/constraints.txt (scripts/setup.sh) reproduces the baseline's data.")
+
+
 def compare(baseline: dict[str, dict], current: dict[str, float],
             tolerance_scale: float = 1.0) -> list[Comparison]:
     """One ``Comparison`` per tracked metric; ``tolerance_scale`` widens or narrows every tolerance."""
@@ -134,9 +153,11 @@ def format_table(rows: list[Comparison]) -> str:
     return "\n".join(lines)
 
 
-def new_baseline(current: dict[str, float], previous: dict[str, dict] | None = None) -> dict:
+def new_baseline(current: dict[str, float], previous: dict[str, dict] | None = None,
+                 test_data: str | None = None) -> dict:
     """A baseline holding the current values: the previous file's metrics and tolerances
-    where there is one, else the ``DEFAULT_TRACKED`` metrics found in the run."""
+    where there is one, else the ``DEFAULT_TRACKED`` metrics found in the run; ``test_data``
+    is the run's test-split fingerprint."""
     metrics = {}
     if previous:
         for name, entry in previous.items():
@@ -150,7 +171,15 @@ def new_baseline(current: dict[str, float], previous: dict[str, dict] | None = N
                     break
     if not metrics:
         raise BaselineError("the run has none of the tracked metrics; nothing to write")
-    return {"schema_version": BASELINE_SCHEMA_VERSION, "metrics": metrics}
+    baseline = {"schema_version": BASELINE_SCHEMA_VERSION, "metrics": metrics}
+    if test_data is not None:
+        baseline["test_data"] = test_data
+    return baseline
+
+
+def read_run_test_data(path: str | Path) -> str | None:
+    """The test-split fingerprint a run's ``metrics.json`` records (None before it did)."""
+    return json.loads(_run_file(path).read_text()).get("run", {}).get("test_data")
 
 
 def write_baseline(path: str | Path, baseline: dict) -> None:

@@ -28,6 +28,10 @@ class DataConfig:
     #: layouts drawn per scene with ``layout_weights`` (procedural ones dominate)
     layouts: list[str] = field(default_factory=lambda: list(LAYOUTS))
     layout_weights: list[float] = field(default_factory=lambda: [1, 1, 1, 1, 1, 1, 4, 4, 2])
+    #: splits whose scenes take their layouts in proportion to ``layout_weights`` (systematic
+    #: sampling, ``sim.dataset.stratified_layouts``) instead of drawing them: a 16-scene test
+    #: split then holds every layout, where a random draw of 12 can miss some and repeat others
+    stratify_layouts: list[str] = field(default_factory=list)
     warmup_s: float = 3.0           # simulated before recording starts, so IDM traffic settles
     duration_s: float = 20.0        # recorded at track_hz
     track_hz: float = 10.0
@@ -78,6 +82,9 @@ def data_config(config: dict | None) -> DataConfig:
         raise ValueError(f"[data] layouts: unknown layout {unknown[0]!r}; known: {', '.join(LAYOUTS)}")
     if len(cfg.layout_weights) != len(cfg.layouts):
         raise ValueError(f"[data] layout_weights: expected {len(cfg.layouts)} weights, got {len(cfg.layout_weights)}")
+    unknown = sorted(set(cfg.stratify_layouts) - {"train", "val", "test"})
+    if unknown:
+        raise ValueError(f"[data] stratify_layouts: unknown split {unknown[0]!r}; expected train, val or test")
     if min(cfg.train_scenes, cfg.val_scenes, cfg.test_scenes) < 0:
         raise ValueError("[data] scene counts must be >= 0")
     if cfg.duration_s < cfg.track_past_s + cfg.track_future_s:

@@ -64,6 +64,25 @@ def scene_plan(cfg: DataConfig) -> list[tuple[str, str, int]]:
     return plan
 
 
+def stratified_layouts(layouts: Sequence[str], weights: Sequence[float], count: int) -> list[str]:
+    """``count`` layouts in proportion to ``weights``: scene j takes the layout whose share of the
+    cumulative weights holds the quantile (j + 1/2) / count (systematic sampling)."""
+    edges = np.cumsum(np.asarray(weights, dtype=np.float64))
+    quantiles = (np.arange(count) + 0.5) / count * edges[-1]
+    return [layouts[int(i)] for i in np.searchsorted(edges, quantiles, side="right")]
+
+
+def assigned_layouts(cfg: DataConfig) -> dict[int, str]:
+    """Scene index -> layout for the scenes of ``cfg.stratify_layouts``' splits (others draw theirs)."""
+    assigned, start = {}, 0
+    for split, count in zip(SPLITS, (cfg.train_scenes, cfg.val_scenes, cfg.test_scenes)):
+        if split in cfg.stratify_layouts:
+            for offset, layout in enumerate(stratified_layouts(cfg.layouts, cfg.layout_weights, count)):
+                assigned[start + offset] = layout
+        start += count
+    return assigned
+
+
 def generate_scene(index: int, seed: int, cfg: DataConfig, sensors: SensorConfig,
                    timings: dict | None = None) -> dict[str, np.ndarray]:
     """All arrays of one scene's shard. ``timings`` (if given) accumulates seconds per stage."""
@@ -72,7 +91,9 @@ def generate_scene(index: int, seed: int, cfg: DataConfig, sensors: SensorConfig
     streams = np.random.SeedSequence([seed, index]).spawn(3)
     world_rng, traffic_rng, sensor_rng = (np.random.default_rng(s) for s in streams)
     weights = np.asarray(cfg.layout_weights, dtype=np.float64)
-    layout = cfg.layouts[int(world_rng.choice(len(cfg.layouts), p=weights / weights.sum()))]
+    drawn = cfg.layouts[int(world_rng.choice(len(cfg.layouts), p=weights / weights.sum()))]
+    # The draw is made either way, so a scene keeps its random stream whichever layout it takes.
+    layout = assigned_layouts(cfg).get(index, drawn)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         road = build_road(layout, world_rng)

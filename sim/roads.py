@@ -16,6 +16,7 @@ Procedural layouts:
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -59,13 +60,39 @@ def build_road(layout: str, rng: np.random.Generator) -> RoadScene:
     raise ValueError(f"layout: unknown {layout!r}")
 
 
+@contextmanager
+def _vehicle_constants_kept():
+    """Restore highway-env's vehicle class constants on exit.
+
+    A stock env sets some when it resets (intersection-v0: ``IDMVehicle.DISTANCE_WANTED``,
+    ``COMFORT_ACC_MAX``, ``COMFORT_ACC_MIN``), which changes the traffic of every later scene
+    made in the same process: a dataset would depend on which worker made which scene.
+    """
+    from highway_env.vehicle.kinematics import Vehicle
+
+    classes, pending = [], [Vehicle]
+    while pending:
+        cls = pending.pop()
+        classes.append(cls)
+        pending.extend(cls.__subclasses__())
+    saved = [(cls, {name: value for name, value in vars(cls).items() if name.isupper()}) for cls in classes]
+    try:
+        yield
+    finally:
+        for cls, constants in saved:
+            for name in [name for name in vars(cls) if name.isupper() and name not in constants]:
+                delattr(cls, name)
+            for name, value in constants.items():
+                setattr(cls, name, value)
+
+
 def _stock(layout: str, seed: int) -> RoadScene:
     import warnings
 
     import gymnasium
     import highway_env  # noqa: F401  (registers the environments)
 
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), _vehicle_constants_kept():
         warnings.simplefilter("ignore")  # the stock v0 ids are "out of date"; their roads are what we want
         env = gymnasium.make(STOCK_ENV_IDS[layout])
         env.reset(seed=seed)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -66,7 +67,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
         map_model = load_model(args.map_model)
     from sim.config import sensor_config
 
-    write_run_info(args.out, config, args.seed, "closed-loop")
+    write_run_info(args.out, config, args.seed, " ".join(["vmnbench"] + sys.argv[1:]))
     (args.out / "figures").mkdir(parents=True, exist_ok=True)
     shard = parse_shard(args.shard)
     seeds = [args.seed + k for k in shard_items(range(episodes), shard)]

@@ -4,8 +4,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from eval.regress import (compare, format_table, new_baseline, read_baseline, read_run_metrics,
-                          write_baseline)
+from eval.regress import (compare, data_note, format_table, new_baseline, read_baseline, read_run_metrics,
+                          read_run_test_data, write_baseline)
 
 NAME = "regress"
 HELP = "compare a run's metrics.json with a baseline file; exit 1 on a regression"
@@ -26,12 +26,15 @@ def run(args: argparse.Namespace, config: dict) -> int:
     current = read_run_metrics(args.run)
     if args.update:
         previous = read_baseline(args.baseline) if args.baseline.exists() else None
-        baseline = new_baseline(current, previous)
+        baseline = new_baseline(current, previous, read_run_test_data(args.run))
         write_baseline(args.baseline, baseline)
         print(f"wrote {args.baseline} ({len(baseline['metrics'])} tracked metrics)")
         return 0
     rows = compare(read_baseline(args.baseline), current, args.tolerance)
     print(format_table(rows))
+    note = data_note(args.baseline, args.run)
+    if note:
+        print(note)
     failed = [r for r in rows if r.status in ("REGRESSED", "MISSING")]
     improved = [r for r in rows if r.status == "improved"]
     if improved:

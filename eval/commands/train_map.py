@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import sys
 from pathlib import Path
 
 import torch
@@ -38,7 +39,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
     val_frames = open_dataset(args.data, split="val", kind=args.kind)
     if len(train_frames) == 0:
         raise ValueError(f"{args.data}: the train split has no frames")
-    write_run_info(args.out, config, args.seed, "train-map")
+    write_run_info(args.out, config, args.seed, " ".join(["vmnbench"] + sys.argv[1:]))
     manifest = args.data / "manifest.json"
     card = {"data": str(args.data), "data_kind": args.kind,
             "data_manifest_sha256": hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else None,

@@ -143,3 +143,46 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     other_map.write_bytes((shipped / "map.pt").read_bytes() + b"\0")
     assert _shipped_forecaster("pred", with_shipped, bench, stages, other_map) is None
     assert _shipped_forecaster("gt", with_shipped, bench, stages, other_map) == shipped / "forecast-gt.pt"
+
+
+def test_the_test_split_fingerprint_ignores_other_splits_and_order(tmp_path, quick_run):
+    from eval.benchmark import split_fingerprint
+
+    def manifest(name, splits):
+        folder = tmp_path / name
+        folder.mkdir()
+        (folder / "manifest.json").write_text(json.dumps({"splits": splits}))
+        return folder
+
+    test = [{"sha256": "a1"}, {"sha256": "b2"}]
+    full = manifest("full", {"train": [{"sha256": "c3"}], "test": test})
+    test_only = manifest("test-only", {"test": test[::-1]})
+    other = manifest("other", {"test": [{"sha256": "a1"}, {"sha256": "b3"}]})
+    assert split_fingerprint(full, "test") == split_fingerprint(test_only, "test")
+    assert split_fingerprint(full, "test") != split_fingerprint(other, "test")
+    _, _, out, metrics, _ = quick_run
+    assert metrics["run"]["test_data"] == split_fingerprint(Path(metrics["run"]["data"]), "test")
+
+
+def test_the_map_ablation_script_trains_each_variant_and_resumes(quick_run, tmp_path):
+    import subprocess
+    import sys
+
+    data = Path(quick_run[3]["run"]["data"])
+    out = tmp_path / "ablation"
+    command = [sys.executable, str(ROOT / "scripts" / "map_ablation.py"), "--study", "sampling",
+               "--config", str(QUICK), "--data", str(data), "--out", str(out), "--set", "map_train.epochs=1",
+               "--set", "map_train.decay_epochs=[]", "--threads", "1"]
+    first = subprocess.run(command, capture_output=True, text=True)
+    assert first.returncode == 0, first.stderr
+    for variant in ("curvature", "fixed"):
+        recorded = json.loads((out / variant / "run.json").read_text())["config"]
+        assert recorded["map_model"]["generator"]["sampling"] == variant
+        assert recorded["map_train"]["epochs"] == 1
+    rows = [line for line in (out / "table.md").read_text().splitlines() if line.startswith("| ")]
+    assert [row.split(" | ")[0] for row in rows[1:]] == ["| curvature", "| fixed"]
+    stamp, text = (out / "fixed" / "map.pt").stat().st_mtime_ns, (out / "table.md").read_text()
+    again = subprocess.run(command, capture_output=True, text=True)
+    assert again.returncode == 0, again.stderr
+    assert (out / "fixed" / "map.pt").stat().st_mtime_ns == stamp  # nothing retrained
+    assert (out / "table.md").read_text() == text and text in again.stdout

@@ -81,6 +81,21 @@ def test_update_keeps_tolerances_of_an_existing_baseline(tmp_path, baseline):
     assert entry["value"] == 1.7 and entry["abs_tol"] == 0.5
 
 
+def test_a_run_on_other_test_scenes_is_flagged_but_not_failed(tmp_path, capsys):
+    baseline = tmp_path / "baseline.json"
+    recorded = {**RUN, "run": {"test_data": "aaaa"}}
+    assert main(["regress", "--baseline", str(baseline), "--run", str(write_run(tmp_path, recorded, "a")),
+                 "--update"]) == 0
+    assert json.loads(baseline.read_text())["test_data"] == "aaaa"
+    capsys.readouterr()
+    assert main(["regress", "--baseline", str(baseline), "--run", str(write_run(tmp_path, recorded, "b"))]) == 0
+    assert "not the baseline's" not in capsys.readouterr().out
+    other = {**RUN, "run": {"test_data": "bbbb"}}
+    assert main(["regress", "--baseline", str(baseline), "--run", str(write_run(tmp_path, other, "c"))]) == 0
+    out = capsys.readouterr().out
+    assert "(fingerprint bbbb) is not the baseline's (aaaa)" in out and out.rstrip().endswith("within tolerance")
+
+
 def test_bad_baselines_are_refused(tmp_path, capsys):
     path = tmp_path / "bad.json"
     path.write_text(json.dumps({"schema_version": 1, "metrics": {"x": {"value": 1, "better": "up"}}}))

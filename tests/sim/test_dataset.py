@@ -6,8 +6,10 @@ import sys
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from sim.dataset import generate_dataset, scene_plan, write_shard
+from sim.dataset import assigned_layouts, generate_dataset, scene_plan, stratified_layouts, write_shard
 from sim.config import data_config
 from vmn.config import ConfigError
 from vmn.datasets import open_dataset
@@ -145,3 +147,52 @@ def test_scene_plan_is_contiguous_per_split():
     plan = scene_plan(data_config({"data": {"train_scenes": 3, "val_scenes": 1, "test_scenes": 2}}))
     assert [p[0] for p in plan] == ["train"] * 3 + ["val"] + ["test"] * 2
     assert [p[1] for p in plan] == [f"scene-{i:04d}" for i in range(6)]
+
+
+@settings(max_examples=60)
+@given(st.lists(st.floats(0.1, 10.0), min_size=1, max_size=9), st.integers(0, 40))
+def test_stratified_layouts_follow_the_weights_within_one_scene(weights, count):
+    layouts = [f"layout-{i}" for i in range(len(weights))]
+    chosen = stratified_layouts(layouts, weights, count)
+    assert len(chosen) == count
+    share = np.asarray(weights) / sum(weights)
+    for layout, expected in zip(layouts, share * count):
+        assert abs(chosen.count(layout) - expected) <= 1.0 + 1e-9
+    assert stratified_layouts(["a", "b", "c"], [1, 1, 2], 4) == ["a", "b", "c", "c"]
+
+
+def test_stratified_splits_take_their_layouts_and_train_scenes_do_not_change():
+    base = {"train_scenes": 3, "val_scenes": 2, "test_scenes": 4, "layouts": ["highway", "proc_road"],
+            "layout_weights": [1.0, 1.0]}
+    assert assigned_layouts(data_config({"data": base})) == {}
+    stratified = data_config({"data": {**base, "stratify_layouts": ["val", "test"]}})
+    assert assigned_layouts(stratified) == {3: "highway", 4: "proc_road", 5: "highway", 6: "highway",
+                                            7: "proc_road", 8: "proc_road"}
+    with pytest.raises(ValueError, match="stratify_layouts"):
+        data_config({"data": {**base, "stratify_layouts": ["dev"]}})
+
+
+def test_a_stratified_test_split_leaves_the_train_scenes_byte_identical(tmp_path, quick):
+    config = {**quick, "data": {**quick["data"], "train_scenes": 1, "val_scenes": 0, "test_scenes": 2},
+              "sensors": {**quick["sensors"], "lidar": False, "cameras": False}}
+    plain = generate_dataset(config, tmp_path / "plain", seed=0)
+    stratified = {**config, "data": {**config["data"], "stratify_layouts": ["test"]}}
+    strat = generate_dataset(stratified, tmp_path / "stratified", seed=0)
+    assert plain["splits"]["train"] == strat["splits"]["train"]
+    wanted = stratified_layouts(quick["data"]["layouts"], quick["data"]["layout_weights"], 2)
+    assert [shard["layout"] for shard in strat["splits"]["test"]] == wanted
+
+
+def test_a_scene_does_not_depend_on_the_scenes_its_process_made_before(make_scene):
+    """highway-env's intersection-v0 sets IDMVehicle class attributes (jam distance, comfort
+    accelerations) on reset, which changed the traffic of every later scene in the process: a
+    dataset then depended on which worker made which scene."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    before = {name: getattr(IDMVehicle, name) for name in ("DISTANCE_WANTED", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN")}
+    first = make_scene("proc_road", index=3, sensors={"lidar": False, "cameras": False})
+    make_scene("intersection", index=4, sensors={"lidar": False, "cameras": False})
+    assert {name: getattr(IDMVehicle, name) for name in before} == before
+    again = make_scene("proc_road", index=3, sensors={"lidar": False, "cameras": False})
+    for key in first:
+        np.testing.assert_array_equal(first[key], again[key], err_msg=key)
