@@ -123,7 +123,7 @@ def data_note(baseline_path: str | Path, run_path: str | Path) -> str | None:
     """A warning when the run's test split differs from the baseline's, else None (also when
     either file predates the fingerprint)."""
     recorded = json.loads(Path(baseline_path).read_text()).get("test_data")
-    current = json.loads(_run_file(run_path).read_text()).get("run", {}).get("test_data")
+    current = read_run_test_data(run_path)
     if recorded is None or current is None or recorded == current:
         return None
     return (f"note: the run's test split (fingerprint {current}) is not the baseline's ({recorded}): it "

@@ -26,12 +26,12 @@ sys.path.insert(0, str(ROOT))
 
 from eval.cli import main as vmnbench  # noqa: E402
 from vmn.io import atomic_output  # noqa: E402
+from vmn.types import MAP_CLASSES  # noqa: E402
 
 STUDIES = {
     "keypoint": ("map_model.detector.keypoint", ("bbox", "sme", "extreme")),
     "sampling": ("map_model.generator.sampling", ("curvature", "fixed")),
 }
-CLASSES = ("ped_crossing", "divider", "boundary")
 
 
 def run_variant(key: str, value: str, args: argparse.Namespace) -> dict:
@@ -61,13 +61,13 @@ def _check(status: int, step: str) -> None:
 
 def table(study: str, results: dict[str, dict]) -> str:
     """Markdown: one row per variant, AP in % per class and the mean, Chamfer then Fréchet."""
-    header = "| " + study + " | " + " | ".join(f"Chamfer {c}" for c in CLASSES) + " | Chamfer mAP | " + \
-             " | ".join(f"Fréchet {c}" for c in CLASSES) + " | Fréchet mAP |"
-    lines = [header, "|" + "---|" * (2 * len(CLASSES) + 3)]
+    header = "| " + study + " | " + " | ".join(f"Chamfer {c}" for c in MAP_CLASSES) + " | Chamfer mAP | " + \
+             " | ".join(f"Fréchet {c}" for c in MAP_CLASSES) + " | Fréchet mAP |"
+    lines = [header, "|" + "---|" * (2 * len(MAP_CLASSES) + 3)]
     for value, metrics in results.items():
         cells = []
         for metric in ("chamfer", "frechet"):
-            cells += [f"{100 * metrics[metric]['per_class'][c]['AP']:.1f}" for c in CLASSES]
+            cells += [f"{100 * metrics[metric]['per_class'][c]['AP']:.1f}" for c in MAP_CLASSES]
             cells.append(f"**{100 * metrics[metric]['mAP']:.1f}**")
         lines.append(f"| {value} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
