@@ -36,7 +36,7 @@ INFERENCE_BATCH = 256
 class ForecastTrainConfig:
     """The ``[forecast_train]`` table. Defaults are the CPU preset."""
 
-    epochs: int = 4                    # of 5x the keyframe samples (train_offsets_steps); 144 scenes
+    epochs: int = 6                    # of 5x the keyframe samples (train_offsets_steps); 144 scenes
     batch_size: int = 64
     lr: float = 1e-3
     min_lr_fraction: float = 0.05    # the cosine schedule ends at lr * this

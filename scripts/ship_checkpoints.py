@@ -12,7 +12,8 @@ in a card is typed by hand:
   ``forecast_model``/``forecast_train``/``forecast_data``), from the training run's
   ``run.json``, with every default filled in (``eval.benchmark.model_tables``);
 - ``data_manifest``: the hash of the benchmark dataset's ``manifest.json`` (the map card adds
-  ``training_data_manifest_sha256``, the sha256 of the manifest it trained on, from its run);
+  ``training_data_manifest_sha256``, the sha256 of the manifest it trained on, from its run,
+  and ``extra_training_data``, the datasets ``train-map --extra-data`` added);
 - ``command``, ``seed``, ``git_commit``: how it was trained (from the run's ``run.json``);
 - ``training``: the training history (map) or log (forecasters);
 - ``init_from``, ``schedule_changes`` (map): the model a warm start began from (its own
@@ -65,6 +66,7 @@ def ship_map(bench_run: Path, map_run: Path | None, metrics: dict, out: Path) ->
     card = {"model": "VectorMapNet", "config": tables, "seed": summary["seed"],
             "data_manifest": metrics["run"]["data_manifest"],
             "training_data_manifest_sha256": summary.get("data_manifest_sha256"),
+            "extra_training_data": summary.get("extra_data", []),
             "command": info.get("command"), "git_commit": info.get("git_commit"), "training": summary["history"],
             "schedule_changes": summary.get("schedule_changes", []), "init_from": summary.get("init_from"),
             "test_metrics": {m: metrics["map"][m]["mAP"] for m in ("chamfer", "frechet")}

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import torch
+from torch.utils.data import ConcatDataset
 
 NAME = "train-map"
 HELP = "train VectorMapNet ([map_model], [map_train]) on DATA's train split, validating on its val split"
@@ -14,6 +15,9 @@ HELP = "train VectorMapNet ([map_model], [map_train]) on DATA's train split, val
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, type=Path, help="dataset root (what `vmnbench generate` wrote)")
+    parser.add_argument("--extra-data", action="append", type=Path, default=[], metavar="DIR",
+                        help="another dataset root whose train split joins DATA's (repeatable; e.g. scenes "
+                             "generated with another --seed); validation stays on DATA's val split")
     parser.add_argument("--out", required=True, type=Path, help="run directory: last.pt, map.pt, cards, run.json")
     parser.add_argument("--kind", default="synthetic", help="dataset kind (default: synthetic)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt if it exists")
@@ -35,15 +39,19 @@ def run(args: argparse.Namespace, config: dict) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     model_cfg, train_cfg = model_config(config.get("map_model")), train_config(config.get("map_train"))
-    train_frames = open_dataset(args.data, split="train", kind=args.kind)
+    roots = [args.data, *args.extra_data]
+    splits = [open_dataset(root, split="train", kind=args.kind) for root in roots]
+    for root, frames in zip(roots, splits):
+        if len(frames) == 0:
+            raise ValueError(f"{root}: the train split has no frames")
+    train_frames = splits[0] if len(splits) == 1 else ConcatDataset(splits)
     val_frames = open_dataset(args.data, split="val", kind=args.kind)
-    if len(train_frames) == 0:
-        raise ValueError(f"{args.data}: the train split has no frames")
     write_run_info(args.out, config, args.seed, " ".join(["vmnbench"] + sys.argv[1:]))
-    manifest = args.data / "manifest.json"
-    card = {"data": str(args.data), "data_kind": args.kind,
-            "data_manifest_sha256": hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else None,
+    card = {"data": str(args.data), "data_kind": args.kind, "data_manifest_sha256": _manifest_hash(args.data),
             "git_commit": git_commit()}
+    if args.extra_data:
+        card["extra_data"] = [{"data": str(root), "data_manifest_sha256": _manifest_hash(root),
+                               "train_frames": len(frames)} for root, frames in zip(args.extra_data, splits[1:])]
     summary = train(model_cfg, train_cfg, train_frames, val_frames, args.out, seed=args.seed, resume=args.resume,
                     progress=not args.no_progress, stop_after_epochs=args.stop_after, card=card,
                     init_from=args.init_from)
@@ -52,3 +60,8 @@ def run(args: argparse.Namespace, config: dict) -> int:
     else:
         print(f"stopped after epoch {summary['history'][-1]['epoch']}; continue with --resume")
     return 0
+
+
+def _manifest_hash(root: Path) -> str | None:
+    manifest = root / "manifest.json"
+    return hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else None

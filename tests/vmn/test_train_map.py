@@ -152,6 +152,12 @@ def test_learning_rate_schedule():
     assert learning_rate(config, 80, 10) == pytest.approx(0.01)
 
 
+def test_a_decay_may_fall_inside_an_epoch():
+    config = tiny_train_config(1, lr=1.0, warmup_steps=1, decay_epochs=(0.6,), decay_factor=0.1)
+    assert learning_rate(config, 5, 10) == pytest.approx(1.0)
+    assert learning_rate(config, 6, 10) == pytest.approx(0.1)
+
+
 def test_ranks_get_disjoint_equal_shards():
     config = tiny_train_config(1, batch_size=2)
     shards = [epoch_batches(11, config, 0, 0, rank, 2) for rank in range(2)]   # 6 batches, 3 a rank
@@ -215,6 +221,26 @@ def test_cli_train_and_predict(frames, tmp_path, monkeypatch):
     assert [m.frame_id for m in maps] == [f.frame_id for f in frames]
     assert cli.main(["predict-map", "--checkpoint", str(tmp_path / "nope.pt"), "--data", str(tmp_path / "data"),
                      "--out", str(maps_path)]) == 2
+
+
+def test_cli_train_map_adds_the_train_splits_of_extra_datasets(tmp_path, monkeypatch):
+    from eval import cli
+
+    frames = toy_frames(5, seed=1, n_ground=2000)
+    splits = {"main": {"train": frames[:2], "val": frames[:1]}, "extra": {"train": frames[2:5], "val": []}}
+    monkeypatch.setattr("vmn.datasets.open_dataset",
+                        lambda root, split="test", kind="synthetic": splits[Path(root).name][split], raising=False)
+    run = tmp_path / "run"
+    config = Path(__file__).resolve().parents[2] / "configs" / "quick.toml"
+    assert cli.main(["train-map", "--config", str(config), "--data", str(tmp_path / "main"),
+                     "--extra-data", str(tmp_path / "extra"), "--out", str(run), "--set", "map_model.modality=\"lidar\"",
+                     "--set", "map_train.epochs=1", "--set", "map_train.batch_size=1", "--no-progress"]) == 0
+    card = json.loads((run / "map.json").read_text())
+    assert card["history"][-1]["step"] == 5                     # 2 + 3 frames, batch 1
+    assert card["extra_data"] == [{"data": str(tmp_path / "extra"), "data_manifest_sha256": None, "train_frames": 3}]
+    splits["extra"]["train"] = []
+    assert cli.main(["train-map", "--config", str(config), "--data", str(tmp_path / "main"),
+                     "--extra-data", str(tmp_path / "extra"), "--out", str(tmp_path / "run2"), "--no-progress"]) == 2
 
 
 DDP_SCRIPT = """

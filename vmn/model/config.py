@@ -115,7 +115,7 @@ class MapTrainConfig:
     lr: float = 5e-4
     weight_decay: float = 1e-2
     warmup_steps: int = 200
-    decay_epochs: tuple[int, ...] = (50,)              # lr x decay_factor at each of these epochs
+    decay_epochs: tuple[float, ...] = (50,)            # lr x decay_factor at each of these epochs (0.5: mid-epoch 1)
     decay_factor: float = 0.1
     grad_clip: float = 5.0
     val_every: int = 5                                 # epochs between validations (0: never)

@@ -30,7 +30,8 @@ from vmn.types import Frame
 
 
 def learning_rate(config: MapTrainConfig, step: int, steps_per_epoch: int) -> float:
-    """Linear warm-up over ``warmup_steps``, then x ``decay_factor`` at each decay epoch."""
+    """Linear warm-up over ``warmup_steps``, then x ``decay_factor`` at each decay epoch (fractions of
+    an epoch allowed, so that a one-epoch warm restart can still end at the lower rate)."""
     warm = min(1.0, (step + 1) / max(config.warmup_steps, 1))
     decays = sum(step >= epoch * steps_per_epoch for epoch in config.decay_epochs)
     return config.lr * warm * config.decay_factor ** decays
