@@ -215,6 +215,19 @@ def test_vertex_noise_touches_only_vertices():
     assert (noisy[:, :6] >= 1).all()
 
 
+def test_padding_past_the_longest_line_changes_no_logit():
+    """The model trims a batch's tokens to its longest line; the steps kept must be unchanged."""
+    torch.manual_seed(0)
+    generator = PolylineGenerator(tiny_model_config(max_vertices=10)).eval()
+    tokens = torch.zeros(2, generator.max_tokens, dtype=torch.int64)
+    tokens[0, :6] = torch.tensor([10, 20, 30, 40, 50, 60])
+    tokens[1, :4] = torch.tensor([15, 25, 35, 45])
+    args = (torch.randn(1, 32, 25, 50), torch.tensor([0, 0]), torch.tensor([0, 2]), torch.rand(2, 2, 2))
+    full = generator(*args, tokens)
+    trimmed = generator(*args, tokens[:, :7])
+    assert torch.allclose(full[:, :7], trimmed, atol=1e-5, equal_nan=True)
+
+
 @pytest.mark.parametrize("memory", ["box", "full"])
 def test_cached_decoding_gives_the_same_greedy_tokens(memory):
     torch.manual_seed(0)

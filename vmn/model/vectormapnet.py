@@ -54,6 +54,9 @@ class VectorMapNet(nn.Module):
             lengths.append(target.lengths[order])
         batch_index, labels = torch.cat(batch_index), torch.cat(labels)
         keypoints, tokens, lengths = torch.cat(keypoints), torch.cat(tokens), torch.cat(lengths)
+        # Most lines end long before max_vertices: every step past the batch's longest is padding
+        # that causal attention never lets an earlier step see, so dropping it changes no logit.
+        tokens = tokens[:, : int(lengths.max())] if len(lengths) else tokens
         gen = self.config.generator
         inputs = augment_vertices(tokens, lengths, gen.noise_prob, gen.noise_std, self.config.grid) \
             if self.training and gen.noise_prob > 0 else tokens
