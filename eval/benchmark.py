@@ -83,6 +83,7 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
                              "data_manifest": data_hash, "test_data": split_fingerprint(data_dir, "test"),
                              "pred_maps": _paths_text(pred_maps),
                              "map_checkpoint": file_hash(map_pt) if map_pt is not None else None,
+                             "map_inference": _map_inference(config) if map_pt is not None else None,
                              "git_commit": run_info["git_commit"], "vmnbench_version": run_info["vmnbench_version"]}}
     started = time.perf_counter()
     metrics["map"] = {m: map_ap(pred_test, gt_test, m) for m in ("chamfer", "frechet")}
@@ -179,22 +180,25 @@ def _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, p
         write_maps(merged, read_maps(*given))
         return {split: merged for split in SPLITS}, None
     from vmn.datasets import open_dataset
+    from vmn.model.config import inference_settings, model_config
 
     map_pt = _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, log)
     # Train and val maps only feed the training of the predicted-map forecaster: with a shipped
     # one, the test split is all there is to predict.
     needed = ("test",) if _shipped_forecaster("pred", config, bench, stages, map_pt) else SPLITS
     paths = {split: out_dir / "maps" / f"pred-{split}.jsonl" for split in needed}
+    inference = model_config(config.get("map_model"))   # the run's score threshold and decoding
 
     def predict():
         from vmn.model.checkpoint import load_model
         from vmn.model.predict import predict_frames
 
-        model = load_model(map_pt)
+        model = load_model(map_pt, inference=inference)
         for split in needed:
             write_maps(paths[split], predict_frames(model, open_dataset(data_dir, split), progress=True))
 
-    stages.run("predict-map", {"checkpoint": file_hash(map_pt), "data": data_hash, "splits": list(needed)},
+    stages.run("predict-map", {"checkpoint": file_hash(map_pt), "data": data_hash, "splits": list(needed),
+                               "inference": inference_settings(inference)},
                list(paths.values()), predict)
     return paths, map_pt
 
@@ -245,9 +249,19 @@ def _shipped_forecaster(source, config, bench, stages, map_pt) -> Path | None:
         return None
     if source == "pred" and map_pt is not None:
         card = json.loads(shipped.with_suffix(".json").read_text())
-        if card.get("map_checkpoint") != file_hash(map_pt):
+        if card.get("map_checkpoint") != file_hash(map_pt) or card.get("map_inference") != _map_inference(config):
             return None
     return shipped
+
+
+def _map_inference(config: dict) -> dict:
+    """The run's map inference settings (score threshold, decoding), in JSON's types: with the
+    map checkpoint they decide the predicted maps a ``pred`` forecaster learnt on."""
+    import json
+
+    from vmn.model.config import inference_settings, model_config
+
+    return json.loads(json.dumps(inference_settings(model_config(config.get("map_model")))))
 
 
 def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, seed, stages, data_config, map_pt):
@@ -385,8 +399,9 @@ def _closed_loop(config, bench, seed, forecasters, map_pt) -> dict:
     map_model = None
     if map_pt is not None:
         from vmn.model.checkpoint import load_model
+        from vmn.model.config import model_config
 
-        map_model = load_model(map_pt)
+        map_model = load_model(map_pt, inference=model_config(config.get("map_model")))
     for name, overrides in settings.items():
         loop = replace(base, **overrides)
         forecaster = forecasters["none"] if loop.map_source == "none" else forecasters.get(loop.map_source,
@@ -443,4 +458,10 @@ def _card_matches(checkpoint: Path, config: dict, model: str) -> bool:
     if not card.is_file():
         return False
     recorded = json.loads(card.read_text()).get("config", {})
-    return all(recorded.get(name) == value for name, value in model_tables(config, model).items())
+    tables = model_tables(config, model)
+    if model == "map":   # inference settings are the run's to choose: load_model applies them
+        from vmn.model.config import without_inference
+
+        recorded = {**recorded, "map_model": without_inference(recorded.get("map_model", {}))}
+        tables["map_model"] = without_inference(tables["map_model"])
+    return all(recorded.get(name) == value for name, value in tables.items())

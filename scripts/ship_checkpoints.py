@@ -19,7 +19,8 @@ in a card is typed by hand:
 - ``init_from``, ``schedule_changes`` (map): the model a warm start began from (its own
   card's command, history and metrics), and schedule edits made on ``--resume``;
 - ``test_metrics``: the benchmark run's test-split numbers for that model;
-- ``map_checkpoint`` (forecast-pred): the hash of the map model whose predictions it trained on.
+- ``map_checkpoint``, ``map_inference`` (forecast-pred): the hash of the map model whose
+  predictions it trained on, and the inference settings (score threshold, decoding) they had.
 
 By default the map model comes from ``RUN/map`` and the forecasters from
 ``RUN/forecast-<source>``; ``--map-run`` and ``--forecast-run`` name runs of
@@ -87,6 +88,7 @@ def ship_forecaster(source: str, bench_run: Path, forecast_run: Path | None, met
             "test_metrics": metrics["forecasting"][source]}
     if source == "pred":  # the map model whose predictions it trained on (eval.benchmark checks it)
         card["map_checkpoint"] = metrics["run"].get("map_checkpoint")
+        card["map_inference"] = metrics["run"].get("map_inference")
     _copy(run_dir / "model.pt", out / f"forecast-{source}.pt")
     write_json(out / f"forecast-{source}.json", card)
 

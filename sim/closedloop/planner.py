@@ -37,6 +37,9 @@ class PlannerConfig:
     min_lane_width: float = 2.5                # m between two lines that bound one lane
     max_lane_width: float = 6.0                # highway-env racetrack lanes are 5 m wide
     max_lane_distance: float = 3.0             # m: a lane centre further from the ego is not its lane
+    # A predicted map ranks its elements by score (down to the map model's own threshold, set for
+    # map AP); the planner steers by the confident ones alone. Ground truth scores 1.
+    min_element_score: float = 0.3
     successor_gap: float = 1.0                 # m between a lane segment's end and the next one's start
     max_join_turn: float = 0.6                 # rad: lines meeting end to end at a sharper angle stay apart
     memory_tail: float = 10.0                  # m of a remembered lane kept behind the ego (its drivable area)
@@ -101,9 +104,10 @@ def lane_corridors(vector_map: VectorMap | None, cfg: PlannerConfig) -> list[tup
     what a map's own ``centerline`` elements get), so a 3 m lane is not taken for a 4 m one."""
     if vector_map is None:
         return []
-    corridors = [(e.points, cfg.drivable_half_width) for e in vector_map.elements if e.label == "centerline"]
+    elements = [e for e in vector_map.elements if e.score >= cfg.min_element_score]
+    corridors = [(e.points, cfg.drivable_half_width) for e in elements if e.label == "centerline"]
     if not corridors:
-        corridors = _centres_between_lines([e.points for e in vector_map.elements
+        corridors = _centres_between_lines([e.points for e in elements
                                             if e.label in ("divider", "boundary")], vector_map, cfg)
     return [(_pointing_forward(line), min(half, cfg.drivable_half_width)) for line, half in corridors
             if len(line) >= 2 and _length(line) > 1.0]

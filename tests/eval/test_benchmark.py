@@ -136,6 +136,11 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     from eval.stages import Stages
     assert not _card_matches(shipped / "forecast-gt.pt", other, "forecast")
     assert _card_matches(shipped / "forecast-gt.pt", with_shipped, "forecast")
+    # A map model's inference settings are the run's to choose; what it learnt is not.
+    detector = config["map_model"].get("detector", {})
+    lower = {**with_shipped, "map_model": {**config["map_model"], "detector": {**detector, "score_threshold": 0.02}}}
+    wider = {**with_shipped, "map_model": {**config["map_model"], "detector": {**detector, "num_queries": 7}}}
+    assert _card_matches(shipped / "map.pt", lower, "map") and not _card_matches(shipped / "map.pt", wider, "map")
     # The predicted-map forecaster is only reused with the map model whose predictions it learnt on.
     bench, stages = BenchmarkConfig(checkpoints=str(shipped)), Stages(tmp_path / "stages")
     assert _shipped_forecaster("pred", with_shipped, bench, stages, shipped / "map.pt") == shipped / "forecast-pred.pt"

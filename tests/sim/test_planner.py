@@ -33,6 +33,18 @@ def test_centres_are_derived_from_dividers_and_boundaries():
     assert all(c[-1, 0] > c[0, 0] for c in centres)
 
 
+def test_elements_below_the_planners_score_are_not_lanes():
+    """A predicted map's low-score lines (kept for map AP) do not bound lanes; GT scores 1."""
+    road = straight_road()
+    cfg = PlannerConfig()
+    unsure = [MapElement(e.label, e.points, score=cfg.min_element_score / 2) for e in road.elements]
+    assert lane_centerlines(VectorMap(road.frame_id, unsure), cfg) == []
+    unsure[0] = MapElement(unsure[0].label, unsure[0].points, score=cfg.min_element_score)
+    unsure[1] = MapElement(unsure[1].label, unsure[1].points, score=0.9)
+    centres = lane_centerlines(VectorMap(road.frame_id, unsure), cfg)
+    assert len(centres) == 1 and abs(centres[0][:, 1].mean() + LANE) < 1e-9
+
+
 def test_free_road_accelerates_along_the_lane():
     result = plan(straight_road(), [], speed=8.0, speed_limit=LIMIT)
     assert result.used_map and result.acceleration > 0 and result.target_speed == LIMIT

@@ -1,4 +1,5 @@
 """VectorMapNet training: overfitting, determinism, resume, two stages, checkpoints, CLI, DDP."""
+import dataclasses
 import json
 import os
 import subprocess
@@ -119,6 +120,9 @@ def test_init_from_is_a_recorded_warm_restart(frames, tmp_path):
     assert card["init_from"]["sha256"] == summary["init_from"]["sha256"]
     fresh, warm = _state(tmp_path / "fresh" / "map.pt"), _state(tmp_path / "warm" / "map.pt")
     assert not all(torch.equal(fresh[k], warm[k]) for k in fresh)
+    lower = dataclasses.replace(config, detector=dataclasses.replace(config.detector, score_threshold=0.01))
+    train(lower, tiny_train_config(1), frames, [], tmp_path / "lower", init_from=tmp_path / "first" / "map.pt",
+          **QUIET)   # inference settings are not what a model learnt: a warm restart may change them
     with pytest.raises(ValueError, match="same \\[map_model\\]"):
         train(tiny_model_config("camera"), tiny_train_config(1), frames, [], tmp_path / "other",
               init_from=tmp_path / "first" / "map.pt", **QUIET)
@@ -198,6 +202,19 @@ def test_saved_and_loaded_models_predict_identically(frames, overfit_run):
     pa, pb = a.predict(frames[0]), b.predict(frames[0])
     assert pa.elements and pa.elements == pb.elements
     assert (out / "map.json").is_file() and (out / "last.json").is_file()
+
+
+def test_a_run_may_set_a_trained_models_inference_settings(frames, overfit_run):
+    """load_model(inference=...) replaces the score threshold and element cap the model was
+    trained with (and nothing it learnt): a threshold of 1 keeps no element, a cap of 1 one."""
+    out, _ = overfit_run
+    trained = load_model(out / "map.pt")
+    assert len(trained.predict(frames[0]).elements) > 1
+    config = dataclasses.replace(trained.config, detector=dataclasses.replace(trained.config.detector,
+                                                                               score_threshold=1.0))
+    assert load_model(out / "map.pt", inference=config).predict(frames[0]).elements == []
+    config.detector.score_threshold, config.detector.max_elements = 0.0, 1
+    assert len(load_model(out / "map.pt", inference=config).predict(frames[0]).elements) == 1
 
 
 def test_cli_train_and_predict(frames, tmp_path, monkeypatch):

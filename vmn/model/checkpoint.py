@@ -12,7 +12,7 @@ import os
 from pathlib import Path
 
 from vmn.io import atomic_output, load_torch, save_torch
-from vmn.model.config import model_config
+from vmn.model.config import MapModelConfig, apply_inference, model_config
 from vmn.model.vectormapnet import VectorMapNet
 
 FORMAT = "vectormapnet"
@@ -47,7 +47,12 @@ def model_from_state(state: dict, where: str = "checkpoint") -> VectorMapNet:
     return model
 
 
-def load_model(path: str | os.PathLike) -> VectorMapNet:
-    """A trained VectorMapNet in eval mode; ``model.predict(frame) -> VectorMap``."""
+def load_model(path: str | os.PathLike, inference: MapModelConfig | None = None) -> VectorMapNet:
+    """A trained VectorMapNet in eval mode; ``model.predict(frame) -> VectorMap``.
+
+    ``inference``: a config whose inference settings (``config.INFERENCE_FIELDS``: score
+    threshold, element cap, decoding) replace those the checkpoint was trained with."""
     model = model_from_state(load_checkpoint(path), str(path))
+    if inference is not None:
+        apply_inference(model.config, inference)
     return model.eval()

@@ -53,7 +53,10 @@ class DetectorConfig:
     cls_weight: float = 2.0                            # the paper's loss / matching-cost weights
     reg_weight: float = 0.1
     iou_weight: float = 1.0
-    score_threshold: float = 0.3                       # inference: keep detections above this score
+    # Inference: keep detections above this score. Map AP ranks every detection by its score, so a
+    # high threshold only cuts the ranking's tail (0.3 scored 2 Chamfer mAP lower than 0.1);
+    # consumers that want only confident elements filter by score themselves (the planner does).
+    score_threshold: float = 0.1
     max_elements: int = 35                             # inference: at most this many per frame
 
 
@@ -123,6 +126,33 @@ class MapTrainConfig:
     num_workers: int = 0
 
 
+# Settings that change how a trained model decodes, not what it learnt: a run's config applies
+# them to a checkpoint trained with other values, and two [map_model] tables that differ only
+# here describe the same trained model.
+INFERENCE_FIELDS = {"detector": ("score_threshold", "max_elements"), "generator": ("decoding", "top_p")}
+
+
+def without_inference(table: dict) -> dict:
+    """A resolved [map_model] table (``to_dict`` of a ``MapModelConfig``) less its inference settings."""
+    out = dict(table)
+    for section, names in INFERENCE_FIELDS.items():
+        out[section] = {k: v for k, v in table.get(section, {}).items() if k not in names}
+    return out
+
+
+def inference_settings(config: MapModelConfig) -> dict:
+    """{"detector": {...}, "generator": {...}}: the inference settings alone (e.g. for a stage key)."""
+    return {section: {name: getattr(getattr(config, section), name) for name in names}
+            for section, names in INFERENCE_FIELDS.items()}
+
+
+def apply_inference(config: MapModelConfig, source: MapModelConfig) -> None:
+    """Set ``config``'s inference settings to ``source``'s, in place (a loaded model's config)."""
+    for section, names in INFERENCE_FIELDS.items():
+        for name in names:
+            setattr(getattr(config, section), name, getattr(getattr(source, section), name))
+
+
 def model_config(data: dict | None) -> MapModelConfig:
     return from_dict(MapModelConfig, data, "map_model")
 
@@ -131,5 +161,6 @@ def train_config(data: dict | None) -> MapTrainConfig:
     return from_dict(MapTrainConfig, data, "map_train")
 
 
-__all__ = ["CameraConfig", "DetectorConfig", "GeneratorConfig", "LidarConfig", "MapModelConfig",
-           "MapTrainConfig", "MODALITIES", "model_config", "to_dict", "train_config"]
+__all__ = ["CameraConfig", "DetectorConfig", "GeneratorConfig", "INFERENCE_FIELDS", "LidarConfig",
+           "MapModelConfig", "MapTrainConfig", "MODALITIES", "apply_inference", "inference_settings", "model_config",
+           "to_dict", "train_config", "without_inference"]

@@ -23,7 +23,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from vmn.model.checkpoint import load_checkpoint, model_from_state, save_checkpoint
-from vmn.model.config import MapModelConfig, MapTrainConfig, to_dict
+from vmn.model.config import MapModelConfig, MapTrainConfig, to_dict, without_inference
 from vmn.model.predict import evaluate_model
 from vmn.model.vectormapnet import VectorMapNet
 from vmn.types import Frame
@@ -172,7 +172,7 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
 def _load_init(model: VectorMapNet, path: str | os.PathLike, model_table: dict) -> dict:
     """Load a finished model's weights into ``model``; return its provenance for the cards."""
     state = load_checkpoint(path)
-    if state["config"].get("map_model") != model_table:
+    if without_inference(state["config"].get("map_model", {})) != without_inference(model_table):
         raise ValueError(f"{path}: --init-from needs a model trained with the same [map_model] as this run")
     model.load_state_dict(model_from_state(state, str(path)).state_dict())
     card_path = Path(path).with_suffix(".json")
