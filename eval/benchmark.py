@@ -180,7 +180,7 @@ def _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, p
         write_maps(merged, read_maps(*given))
         return {split: merged for split in SPLITS}, None
     from vmn.datasets import open_dataset
-    from vmn.model.config import inference_settings, model_config
+    from vmn.model.config import model_config
 
     map_pt = _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, log)
     # Train and val maps only feed the training of the predicted-map forecaster: with a shipped
@@ -198,7 +198,7 @@ def _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, p
             write_maps(paths[split], predict_frames(model, open_dataset(data_dir, split), progress=True))
 
     stages.run("predict-map", {"checkpoint": file_hash(map_pt), "data": data_hash, "splits": list(needed),
-                               "inference": inference_settings(inference)},
+                               "inference": _map_inference(config)},
                list(paths.values()), predict)
     return paths, map_pt
 
@@ -255,13 +255,11 @@ def _shipped_forecaster(source, config, bench, stages, map_pt) -> Path | None:
 
 
 def _map_inference(config: dict) -> dict:
-    """The run's map inference settings (score threshold, decoding), in JSON's types: with the
+    """The run's map inference settings (score threshold, decoding; plain JSON values): with the
     map checkpoint they decide the predicted maps a ``pred`` forecaster learnt on."""
-    import json
-
     from vmn.model.config import inference_settings, model_config
 
-    return json.loads(json.dumps(inference_settings(model_config(config.get("map_model")))))
+    return inference_settings(model_config(config.get("map_model")))
 
 
 def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, seed, stages, data_config, map_pt):

@@ -63,12 +63,9 @@ def run(args: argparse.Namespace, config: dict) -> int:
         if args.map_model is None:
             raise ValueError("--map-source pred needs --map-model map.pt")
         from vmn.model.checkpoint import load_model
-        from vmn.model.config import model_config
+        from vmn.model.config import inference_source
 
-        # The config's inference settings (score threshold, decoding) apply only when it has a
-        # [map_model] table; otherwise the checkpoint's own are kept.
-        map_model = load_model(args.map_model, inference=model_config(config["map_model"])
-                               if "map_model" in config else None)
+        map_model = load_model(args.map_model, inference=inference_source(config))
     from sim.config import sensor_config
 
     write_run_info(args.out, config, args.seed, " ".join(["vmnbench"] + sys.argv[1:]))

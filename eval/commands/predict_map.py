@@ -29,7 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace, config: dict) -> int:
     from vmn.datasets import open_dataset
     from vmn.io import write_maps
-    from vmn.model import load_model, model_config, predict_frames
+    from vmn.model import load_model, predict_frames
+    from vmn.model.config import inference_source
     from vmn.shards import ShardView, parse_shard
 
     if args.threads:
@@ -37,7 +38,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
     torch.manual_seed(args.seed)   # only top-p decoding draws random numbers; greedy is deterministic
     # --config's [map_model] inference settings (score threshold, element cap, decoding), when it
     # has that table, replace the checkpoint's own.
-    model = load_model(args.checkpoint, inference=model_config(config["map_model"]) if "map_model" in config else None)
+    model = load_model(args.checkpoint, inference=inference_source(config))
     shard = parse_shard(args.shard)
     frames = open_dataset(args.data, split=args.split, kind=args.kind)
     if len(frames) == 0:

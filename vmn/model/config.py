@@ -146,6 +146,12 @@ def inference_settings(config: MapModelConfig) -> dict:
             for section, names in INFERENCE_FIELDS.items()}
 
 
+def inference_source(config: dict) -> MapModelConfig | None:
+    """A command's config as the source of inference settings: its [map_model] table, or None
+    (keep the checkpoint's own) when it has none."""
+    return model_config(config["map_model"]) if "map_model" in config else None
+
+
 def apply_inference(config: MapModelConfig, source: MapModelConfig) -> None:
     """Set ``config``'s inference settings to ``source``'s, in place (a loaded model's config)."""
     for section, names in INFERENCE_FIELDS.items():
@@ -162,5 +168,5 @@ def train_config(data: dict | None) -> MapTrainConfig:
 
 
 __all__ = ["CameraConfig", "DetectorConfig", "GeneratorConfig", "INFERENCE_FIELDS", "LidarConfig",
-           "MapModelConfig", "MapTrainConfig", "MODALITIES", "apply_inference", "inference_settings", "model_config",
-           "to_dict", "train_config", "without_inference"]
+           "MapModelConfig", "MapTrainConfig", "MODALITIES", "apply_inference", "inference_settings", "inference_source",
+           "model_config", "to_dict", "train_config", "without_inference"]
