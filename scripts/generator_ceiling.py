@@ -42,10 +42,10 @@ def maps_from_true_keypoints(model, frames) -> list[VectorMap]:
         owner = torch.cat([torch.full((len(t.labels),), b) for b, t in enumerate(batch.targets)])
         labels = torch.cat([t.labels for t in batch.targets])
         keypoints = torch.cat([t.keypoints for t in batch.targets])
-        tokens, probs = model.generator.generate(bev, owner, labels, keypoints)
+        tokens, probs, coordinates = model.generator.generate(bev, owner, labels, keypoints)
         elements = [[] for _ in chunk]
         for i in range(len(labels)):
-            pairs, vertex_scores = polyline_from_tokens(tokens[i], probs[i])
+            pairs, vertex_scores = polyline_from_tokens(tokens[i], probs[i], coordinates[i])
             if len(pairs) >= 2:
                 elements[int(owner[i])].append(MapElement(model.config.classes[int(labels[i])],
                                                           model.encoder.grid.dequantize(pairs.numpy()),

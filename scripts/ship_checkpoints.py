@@ -18,7 +18,9 @@ in a card is typed by hand:
 - ``training``: the training history (map) or log (forecasters);
 - ``init_from``, ``schedule_changes`` (map): the model a warm start began from (its own
   card's command, history and metrics), and schedule edits made on ``--resume``;
-- ``test_metrics``: the benchmark run's test-split numbers for that model;
+- ``test_metrics``: the benchmark run's test-split numbers for that model (the map card adds
+  ``test_inference``, the inference settings they were measured with: ``config`` holds the
+  training run's);
 - ``map_checkpoint``, ``map_inference`` (forecast-pred): the hash of the map model whose
   predictions it trained on, and the inference settings (score threshold, decoding) they had.
 
@@ -62,7 +64,7 @@ def ship_map(bench_run: Path, map_run: Path | None, metrics: dict, out: Path) ->
     summary = _json(run_dir / "map.json")
     info = _json((map_run or bench_run) / "run.json")
     tables = model_tables(info["config"], "map")
-    if json.loads(json.dumps(summary["config"])) != tables:
+    if model_tables(summary["config"], "map") != tables:   # defaults filled in on both sides
         raise SystemExit(f"error: {run_dir}/map.json: the model was trained with other tables than run.json records")
     card = {"model": "VectorMapNet", "config": tables, "seed": summary["seed"],
             "data_manifest": metrics["run"]["data_manifest"],
@@ -72,7 +74,8 @@ def ship_map(bench_run: Path, map_run: Path | None, metrics: dict, out: Path) ->
             "schedule_changes": summary.get("schedule_changes", []), "init_from": summary.get("init_from"),
             "test_metrics": {m: metrics["map"][m]["mAP"] for m in ("chamfer", "frechet")}
             | {f"{m}_per_class": {c: v["AP"] for c, v in metrics["map"][m]["per_class"].items()}
-               for m in ("chamfer", "frechet")}}
+               for m in ("chamfer", "frechet")},
+            "test_inference": metrics["run"].get("map_inference")}
     _copy(run_dir / "map.pt", out / "map.pt")
     write_json(out / "map.json", card)
 

@@ -121,6 +121,8 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     card = json.loads((shipped / "map.json").read_text())
     assert card["data_manifest"] == metrics["run"]["data_manifest"] and card["training"]
     assert card["test_metrics"]["chamfer"] == metrics["map"]["chamfer"]["mAP"]
+    assert card["test_inference"] == metrics["run"]["map_inference"]
+    assert "vertex_window" in card["test_inference"]["generator"]
     logs = []
     # A fresh data root: with every model shipped, only the test split is generated.
     with_shipped = {**config, "benchmark": {**config["benchmark"], "checkpoints": str(shipped),

@@ -16,7 +16,8 @@ from vmn.model.backbone import ImageEncoder
 from vmn.model.config import CameraConfig, DetectorConfig, model_config
 from vmn.model.deformable import MultiScaleDeformableAttention, deformable_sample
 from vmn.model.detector import MapElementDetector
-from vmn.model.generator import PolylineGenerator, augment_vertices, keypoint_tokens, polyline_from_tokens
+from vmn.model.generator import (PolylineGenerator, augment_vertices, keypoint_tokens, local_mean,
+                                 polyline_from_tokens)
 from vmn.model.ipm import project_to_cameras
 from vmn.model.matcher import HungarianMatcher, keypoint_boxes, pairwise_giou
 from vmn.model.pillars import PillarEncoder
@@ -232,6 +233,7 @@ def test_padding_past_the_longest_line_changes_no_logit():
 def test_cached_decoding_gives_the_same_greedy_tokens(memory):
     torch.manual_seed(0)
     config = tiny_model_config(memory=memory, max_vertices=10)
+    config.generator.vertex_window = 4
     generator = PolylineGenerator(config).eval()
     bev = torch.randn(2, 32, 25, 50)
     batch_index = torch.tensor([0, 0, 1, 1, 1])
@@ -241,9 +243,25 @@ def test_cached_decoding_gives_the_same_greedy_tokens(memory):
     plain = generator.generate(bev, batch_index, labels, keypoints, use_cache=False)
     assert torch.equal(cached[0], plain[0])
     assert torch.allclose(cached[1], plain[1], atol=1e-5)
-    for tokens, probs in zip(*cached):
+    assert torch.allclose(cached[2], plain[2], atol=1e-6)
+    for tokens, probs, coordinates in zip(*cached):
         pairs, scores = polyline_from_tokens(tokens, probs)
         assert len(pairs) >= 2 and scores.shape == (len(pairs),) and ((scores > 0) & (scores <= 1)).all()
+        refined, _ = polyline_from_tokens(tokens, probs, coordinates)
+        assert refined.shape == pairs.shape and (refined - pairs).abs().max() <= 4 and not torch.equal(refined, pairs.double())
+
+
+def test_local_mean_by_hand():
+    # vocab 0 (EOS) .. 6; the choice 3 with window 1 averages tokens 2..4: (2*.1 + 3*.5 + 4*.3) / .9
+    p = torch.tensor([[0.05, 0.0, 0.1, 0.5, 0.3, 0.0, 0.05],
+                      [0.6, 0.1, 0.1, 0.1, 0.05, 0.05, 0.0]])
+    mean = local_mean(p, torch.tensor([3, 0]), window=1)
+    assert mean.dtype == torch.float64
+    assert mean[0].item() == pytest.approx((2 * 0.1 + 3 * 0.5 + 4 * 0.3) / 0.9)
+    assert mean[1].item() == 0.0                                   # EOS stays EOS
+    assert torch.equal(local_mean(p, torch.tensor([3, 5]), window=0), torch.tensor([3.0, 5.0], dtype=torch.float64))
+    # a window reaching EOS ignores its mass: choice 1, window 2 averages tokens 1..3 only
+    assert local_mean(p, torch.tensor([1, 1]), window=2)[1].item() == pytest.approx((0.1 + 0.2 + 0.3) / 0.3)
 
 
 def test_top_p_sampling_is_seeded_and_tiny_p_is_greedy():
@@ -280,6 +298,8 @@ def test_unknown_or_bad_config_values_are_refused():
         model_config({"modality": "radar"})
     with pytest.raises(ConfigError, match="keypoint"):
         model_config({"detector": {"keypoint": "corners"}})
+    with pytest.raises(ConfigError, match="vertex_window"):
+        model_config({"generator": {"vertex_window": -1}})
 
 
 @pytest.mark.parametrize("name", ["default", pytest.param("paper", marks=pytest.mark.slow)])

@@ -205,8 +205,9 @@ def test_saved_and_loaded_models_predict_identically(frames, overfit_run):
 
 
 def test_a_run_may_set_a_trained_models_inference_settings(frames, overfit_run):
-    """load_model(inference=...) replaces the score threshold and element cap the model was
-    trained with (and nothing it learnt): a threshold of 1 keeps no element, a cap of 1 one."""
+    """load_model(inference=...) replaces the score threshold, element cap and vertex window the
+    model was trained with (and nothing it learnt): a threshold of 1 keeps no element, a cap of 1
+    one, a window of 0 puts every vertex on its token's cell centre."""
     out, _ = overfit_run
     trained = load_model(out / "map.pt")
     assert len(trained.predict(frames[0]).elements) > 1
@@ -215,6 +216,20 @@ def test_a_run_may_set_a_trained_models_inference_settings(frames, overfit_run):
     assert load_model(out / "map.pt", inference=config).predict(frames[0]).elements == []
     config.detector.score_threshold, config.detector.max_elements = 0.0, 1
     assert len(load_model(out / "map.pt", inference=config).predict(frames[0]).elements) == 1
+    # vertex_window 0: every vertex at its token's cell centre; 16 moves them off it, by at most 16 cells
+    config.detector.max_elements, config.generator.vertex_window = 35, 0
+    centred = load_model(out / "map.pt", inference=config)
+    config.generator.vertex_window = 16
+    refined = load_model(out / "map.pt", inference=config)
+    grid = centred.encoder.grid
+    cells = {}
+    for name, model in (("centred", centred), ("refined", refined)):
+        points = np.concatenate([e.points for e in model.predict(frames[0]).elements])
+        cells[name] = (points - [grid.window.xmin, grid.window.ymin]) / grid.cell - 0.5
+    assert np.allclose(cells["centred"], cells["centred"].round(), atol=1e-6)
+    assert not np.allclose(cells["refined"], cells["refined"].round(), atol=1e-6)
+    assert cells["refined"].shape == cells["centred"].shape
+    assert np.abs(cells["refined"] - cells["centred"]).max() <= 16
 
 
 def test_cli_train_and_predict(frames, tmp_path, monkeypatch):

@@ -75,6 +75,11 @@ class GeneratorConfig:
     sampling: str = "curvature"                        # GT vertex sampling: curvature | fixed | none
     decoding: str = "greedy"                           # greedy | top_p
     top_p: float = 0.9
+    # Inference: a vertex coordinate is the p-weighted mean of the cells within this many of the
+    # decoded token (0: the token's cell centre, as the paper). 16 cells (4.8 m) score 2.8 Chamfer
+    # mAP more on the test split, but the shipped model's maps then drive worse in the closed
+    # loop (BENCHMARKS.md, tenth session), so the default stays the paper's.
+    vertex_window: int = 0
 
 
 @dataclass
@@ -105,6 +110,9 @@ class MapModelConfig:
         if self.generator.decoding not in ("greedy", "top_p"):
             raise ConfigError(f"[map_model.generator] decoding: expected greedy or top_p, "
                               f"got {self.generator.decoding!r}")
+        if self.generator.vertex_window < 0:
+            raise ConfigError(f"[map_model.generator] vertex_window: expected a cell count >= 0, "
+                              f"got {self.generator.vertex_window}")
         nx, ny = self.grid
         if nx % self.bev_downsample or ny % self.bev_downsample:
             raise ConfigError(f"[map_model] bev_downsample {self.bev_downsample} must divide the grid {self.grid}")
@@ -129,7 +137,8 @@ class MapTrainConfig:
 # Settings that change how a trained model decodes, not what it learnt: a run's config applies
 # them to a checkpoint trained with other values, and two [map_model] tables that differ only
 # here describe the same trained model.
-INFERENCE_FIELDS = {"detector": ("score_threshold", "max_elements"), "generator": ("decoding", "top_p")}
+INFERENCE_FIELDS = {"detector": ("score_threshold", "max_elements"),
+                    "generator": ("decoding", "top_p", "vertex_window")}
 
 
 def without_inference(table: dict) -> dict:

@@ -12,6 +12,12 @@ one class token and k keypoint tokens (the keypoints quantized to the grid). Eve
 Keys and values are projected once per sample on the BEV map and then sampled
 (bilinear sampling with border padding commutes with a linear map), never once
 per polyline. Logits are masked so EOS may only come where an x would.
+
+Decoding picks tokens (greedy or top-p) and feeds them back as trained; the vertex
+*coordinate* it reports is the probability-weighted mean of the cells within
+``vertex_window`` of each picked token (0, the default: the token's cell centre, as
+in the paper). The generator's coordinate distributions are a few metres wide, and
+their local mean often lies closer to the true line than their mode's cell centre.
 """
 from __future__ import annotations
 
@@ -255,13 +261,15 @@ class PolylineGenerator(nn.Module):
                  rng: torch.Generator | None = None, use_cache: bool = True):
         """Decode all polylines in parallel; finished lines leave the batch.
 
-        Returns tokens [n, T] (EOS after the end) and token_probs [n, T] (probability of each chosen token).
+        Returns tokens [n, T] (EOS after the end), token_probs [n, T] (probability of each chosen
+        token) and coordinates [n, T] float64 (each chosen token refined by ``local_mean``; 0 at EOS).
         """
         n, T = len(labels), self.max_tokens
         tokens = torch.full((n, T), EOS, dtype=torch.int64)
         probs = torch.ones(n, T)
+        coordinates = torch.zeros(n, T, dtype=torch.float64)
         if n == 0:
-            return tokens, probs
+            return tokens, probs, coordinates
         memory = self.memory(bev, batch_index, keypoints)
         prefix = self.embed_prefix(labels, keypoints)
         caches = [{"capacity": prefix.shape[1] + T} for _ in self.layers] if use_cache else None
@@ -274,6 +282,7 @@ class PolylineGenerator(nn.Module):
             choice = p.argmax(dim=-1) if greedy else _top_p_sample(p, top_p, rng)
             tokens[active, t] = choice
             probs[active, t] = p.gather(1, choice[:, None])[:, 0]
+            coordinates[active, t] = local_mean(p, choice, self.config.vertex_window)
             keep = ~((choice == EOS) & (t % 2 == 0))
             if not keep.all():
                 active, choice, prefix = active[keep], choice[keep], prefix[keep]
@@ -287,7 +296,19 @@ class PolylineGenerator(nn.Module):
                 x = self.embed_tokens(choice[:, None], t)
             else:
                 x = torch.cat([prefix, self.embed_tokens(tokens[active, : t + 1], 0)], dim=1)
-        return tokens, probs
+        return tokens, probs, coordinates
+
+
+def local_mean(p: torch.Tensor, choice: torch.Tensor, window: int) -> torch.Tensor:
+    """p [n, vocab], chosen tokens [n] -> [n] float64: the p-weighted mean token within ``window``
+    of each choice (the choice itself for window 0; 0 where the choice is EOS)."""
+    if window == 0:
+        return choice.double()
+    ids = torch.arange(p.shape[1])
+    near = ((ids[None] - choice[:, None]).abs() <= window) & (ids[None] != EOS)
+    mass = p.double() * near
+    mean = (mass * ids).sum(dim=-1) / mass.sum(dim=-1).clamp(min=torch.finfo(torch.float64).tiny)
+    return torch.where(choice == EOS, 0.0, mean)
 
 
 def _top_p_sample(p: torch.Tensor, top_p: float, rng: torch.Generator | None) -> torch.Tensor:
@@ -299,11 +320,14 @@ def _top_p_sample(p: torch.Tensor, top_p: float, rng: torch.Generator | None) ->
     return order.gather(1, picked)[:, 0]
 
 
-def polyline_from_tokens(tokens: torch.Tensor, probs: torch.Tensor):
-    """One decoded row -> (vertex tokens [N, 2] int64, per-vertex scores [N] = p(x) * p(y))."""
+def polyline_from_tokens(tokens: torch.Tensor, probs: torch.Tensor, coordinates: torch.Tensor | None = None):
+    """One decoded row -> (vertices [N, 2] on the token scale, per-vertex scores [N] = p(x) * p(y)).
+
+    The vertices are the tokens themselves (int64), or their refined ``coordinates`` (float64) if given.
+    """
     x_steps = torch.arange(0, len(tokens), 2)
     ends = x_steps[tokens[x_steps] == EOS]
     end = int(ends[0]) if len(ends) else len(tokens) - len(tokens) % 2
-    pairs = tokens[:end].view(-1, 2)
+    pairs = (tokens if coordinates is None else coordinates)[:end].view(-1, 2)
     scores = probs[:end].view(-1, 2).prod(dim=1)
     return pairs, scores
