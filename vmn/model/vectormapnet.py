@@ -87,9 +87,9 @@ class VectorMapNet(nn.Module):
         queries = torch.cat(keep_index)
         keypoints = last["keypoints"][batch_index, queries]
         line_labels, line_scores = labels[batch_index, queries], scores[batch_index, queries]
-        tokens, probs, coordinates = self.generator.generate(levels[0], batch_index, line_labels, keypoints,
-                                                greedy=gen.decoding == "greedy", top_p=gen.top_p, rng=rng,
-                                                use_cache=use_cache)
+        tokens, probs, coordinates = self.generator.generate(
+            levels[0], batch_index, line_labels, keypoints, greedy=gen.decoding == "greedy", top_p=gen.top_p,
+            rng=rng, use_cache=use_cache)
         elements = [[] for _ in range(len(batch))]
         for i in range(len(queries)):
             pairs, vertex_scores = polyline_from_tokens(tokens[i], probs[i], coordinates[i])
