@@ -36,8 +36,8 @@ def run(args: argparse.Namespace, config: dict) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)   # only top-p decoding draws random numbers; greedy is deterministic
-    # --config's [map_model] inference settings (score threshold, element cap, decoding), when it
-    # has that table, replace the checkpoint's own.
+    # --config's [map_model] inference settings (vmn.model.config.INFERENCE_FIELDS: score threshold,
+    # element cap, decoding, vertex window), when it has that table, replace the checkpoint's own.
     model = load_model(args.checkpoint, inference=inference_source(config))
     shard = parse_shard(args.shard)
     frames = open_dataset(args.data, split=args.split, kind=args.kind)
