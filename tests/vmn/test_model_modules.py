@@ -300,6 +300,19 @@ def test_unknown_or_bad_config_values_are_refused():
         model_config({"detector": {"keypoint": "corners"}})
     with pytest.raises(ConfigError, match="vertex_window"):
         model_config({"generator": {"vertex_window": -1}})
+    with pytest.raises(ConfigError, match="extent_tau"):
+        model_config({"detector": {"extent_tau": -1.0}})
+
+
+def test_extent_score_by_hand():
+    """The line's box runs (0, 0)-(4, 2), its keypoints' (1, 0)-(4, 3): corner gaps 1, 0, 0, 1 m,
+    mean 0.5 m, so tau = 2 m scales the score by exp(-0.25); tau = 0 leaves it alone."""
+    from vmn.model.vectormapnet import extent_score
+    points = np.array([[0.0, 0.0], [2.0, 1.0], [4.0, 2.0]])
+    keypoints = np.array([[1.0, 0.0], [4.0, 3.0]])
+    assert extent_score(0.8, points, keypoints, 2.0) == pytest.approx(0.8 * np.exp(-0.25))
+    assert extent_score(0.8, points, keypoints, 0.0) == 0.8
+    assert extent_score(0.8, points, np.array([[0.0, 2.0], [4.0, 0.0]]), 2.0) == pytest.approx(0.8)
 
 
 @pytest.mark.parametrize("name", ["default", pytest.param("paper", marks=pytest.mark.slow)])

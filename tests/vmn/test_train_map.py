@@ -205,9 +205,9 @@ def test_saved_and_loaded_models_predict_identically(frames, overfit_run):
 
 
 def test_a_run_may_set_a_trained_models_inference_settings(frames, overfit_run):
-    """load_model(inference=...) replaces the score threshold, element cap and vertex window the
-    model was trained with (and nothing it learnt): a threshold of 1 keeps no element, a cap of 1
-    one, a window of 0 puts every vertex on its token's cell centre."""
+    """load_model(inference=...) replaces the score threshold, element cap, vertex window and extent
+    rescoring the model was trained with (and nothing it learnt): a threshold of 1 keeps no element,
+    a cap of 1 one, a window of 0 puts every vertex on its token's cell centre, extent_tau lowers scores."""
     out, _ = overfit_run
     trained = load_model(out / "map.pt")
     assert len(trained.predict(frames[0]).elements) > 1
@@ -230,6 +230,14 @@ def test_a_run_may_set_a_trained_models_inference_settings(frames, overfit_run):
     assert not np.allclose(cells["refined"], cells["refined"].round(), atol=1e-6)
     assert cells["refined"].shape == cells["centred"].shape
     assert np.abs(cells["refined"] - cells["centred"]).max() <= 16
+    # extent_tau rescales each line's score by how far its box strays from its keypoints' box
+    config.generator.vertex_window = 0
+    config.detector.extent_tau = 1.0
+    rescored = load_model(out / "map.pt", inference=config).predict(frames[0]).elements
+    plain = centred.predict(frames[0]).elements
+    assert [e.points.tolist() for e in rescored] == [e.points.tolist() for e in plain]
+    assert all(r.score <= p.score for r, p in zip(rescored, plain))
+    assert any(r.score < p.score for r, p in zip(rescored, plain))
 
 
 def test_cli_train_and_predict(frames, tmp_path, monkeypatch):

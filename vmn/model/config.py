@@ -58,6 +58,11 @@ class DetectorConfig:
     # consumers that want only confident elements filter by score themselves (the planner does).
     score_threshold: float = 0.1
     max_elements: int = 35                             # inference: at most this many per frame
+    # Inference: a decoded line's score is the detection score x exp(-gap / extent_tau), where gap
+    # is the mean distance (metres) between the corners of the line's bounding box and of the
+    # keypoints it was drawn from: a line that strays from its box is less likely right (0: off,
+    # as the paper; configs/default.toml sets 4 m).
+    extent_tau: float = 0.0
 
 
 @dataclass
@@ -76,9 +81,8 @@ class GeneratorConfig:
     decoding: str = "greedy"                           # greedy | top_p
     top_p: float = 0.9
     # Inference: a vertex coordinate is the p-weighted mean of the cells within this many of the
-    # decoded token (0: the token's cell centre, as the paper). 16 cells (4.8 m) score 2.8 Chamfer
-    # mAP more on the test split, but the shipped model's maps then drive worse in the closed
-    # loop (BENCHMARKS.md, tenth session), so the default stays the paper's.
+    # decoded token (0: the token's cell centre, as the paper). configs/default.toml sets 16 cells
+    # (4.8 m) with detector.extent_tau = 4, both chosen on the validation split (BENCHMARKS.md).
     vertex_window: int = 0
 
 
@@ -110,6 +114,9 @@ class MapModelConfig:
         if self.generator.decoding not in ("greedy", "top_p"):
             raise ConfigError(f"[map_model.generator] decoding: expected greedy or top_p, "
                               f"got {self.generator.decoding!r}")
+        if self.detector.extent_tau < 0:
+            raise ConfigError(f"[map_model.detector] extent_tau: expected metres >= 0 (0: off), "
+                              f"got {self.detector.extent_tau}")
         if self.generator.vertex_window < 0:
             raise ConfigError(f"[map_model.generator] vertex_window: expected a cell count >= 0, "
                               f"got {self.generator.vertex_window}")
@@ -137,7 +144,7 @@ class MapTrainConfig:
 # Settings that change how a trained model decodes, not what it learnt: a run's config applies
 # them to a checkpoint trained with other values, and two [map_model] tables that differ only
 # here describe the same trained model.
-INFERENCE_FIELDS = {"detector": ("score_threshold", "max_elements"),
+INFERENCE_FIELDS = {"detector": ("score_threshold", "max_elements", "extent_tau"),
                     "generator": ("decoding", "top_p", "vertex_window")}
 
 

@@ -2,10 +2,12 @@
 
 ``model(batch, stage)`` returns the training loss and its terms; ``predict_batch``
 and ``predict`` run inference and post-processing into ``VectorMap`` objects,
-with the detector's instance score and the generator's per-vertex scores.
+with an instance score (the detector's, rescaled by ``extent_score`` when
+``extent_tau`` is set) and the generator's per-vertex scores.
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -96,8 +98,10 @@ class VectorMapNet(nn.Module):
             if len(pairs) < 2:
                 continue
             points = self.encoder.grid.dequantize(pairs.numpy())
+            score = extent_score(float(line_scores[i]), points, self.encoder.denormalize(keypoints[i].numpy()),
+                                 det.extent_tau)
             elements[int(batch_index[i])].append(MapElement(
-                self.config.classes[int(line_labels[i])], points, score=float(line_scores[i]),
+                self.config.classes[int(line_labels[i])], points, score=score,
                 point_scores=vertex_scores.double().numpy()))
         return [VectorMap(frame_id, found, self.encoder.window) for frame_id, found in zip(batch.frame_ids, elements)]
 
@@ -105,6 +109,16 @@ class VectorMapNet(nn.Module):
         """One frame -> its predicted map (switches the model to eval mode)."""
         self.eval()
         return self.predict_batch(self.encoder([frame]))[0]
+
+
+def extent_score(score: float, points, keypoints, tau: float) -> float:
+    """The detection ``score`` x exp(-gap / tau): gap is the mean absolute difference (metres)
+    between the bounding-box corners of the decoded ``points`` [N, 2] and of the ``keypoints``
+    [k, 2] the line was drawn from. tau = 0 leaves the score as it is."""
+    if tau == 0:
+        return score
+    gap = np.abs(np.concatenate([points.min(0) - keypoints.min(0), points.max(0) - keypoints.max(0)])).mean()
+    return score * float(np.exp(-gap / tau))
 
 
 def build_model(config: MapModelConfig) -> VectorMapNet:
