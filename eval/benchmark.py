@@ -88,8 +88,12 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
     started = time.perf_counter()
     metrics["map"] = {m: map_ap(pred_test, gt_test, m) for m in ("chamfer", "frechet")}
 
-    forecasters = {source: _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, seed,
-                                       stages, data_config, map_pt) for source in ("none", "gt", "pred")}
+    from forecasting.inference import load_model as load_forecaster
+
+    forecaster_paths = {source: _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, seed,
+                                            stages, data_config, map_pt) for source in ("none", "gt", "pred")}
+    metrics["run"]["forecasters"] = {source: file_hash(path) for source, path in forecaster_paths.items()}
+    forecasters = {source: load_forecaster(path) for source, path in forecaster_paths.items()}
     forecasting, errors, test_samples = _evaluate_forecasters(forecasters, frames["test"], pred_paths["test"],
                                                               data_config, config, seed)
     metrics["forecasting"] = forecasting
@@ -262,8 +266,9 @@ def _map_inference(config: dict) -> dict:
     return inference_settings(model_config(config.get("map_model")))
 
 
-def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, seed, stages, data_config, map_pt):
-    from forecasting.inference import load_model
+def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, seed, stages, data_config,
+                map_pt) -> Path:
+    """The ``source`` forecaster's checkpoint: the shipped one if it matches this run, else trained."""
     from forecasting.map_sources import build_map_source
     from forecasting.model import ForecastModelConfig
     from forecasting.samples import extract_samples, extract_training_samples
@@ -273,7 +278,7 @@ def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, s
               "forecast_data": config.get("forecast_data", {})}
     shipped = _shipped_forecaster(source, config, bench, stages, map_pt)
     if shipped is not None:
-        return load_model(shipped)
+        return shipped
     run_dir = out_dir / f"forecast-{source}"
     key = {**tables, "source": source, "data": data_hash, "seed": seed,
            "pred": file_hash(pred_paths["train"]) if source == "pred" else None}
@@ -288,7 +293,7 @@ def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, s
               data_config, run_dir, source, seed=seed, resume=True)
 
     stages.run(f"train-forecast-{source}", key, [run_dir / "model.pt"], work)
-    return load_model(run_dir / "model.pt")
+    return run_dir / "model.pt"
 
 
 def _evaluate_forecasters(forecasters, test_frames, pred_test_path, data_config, config, seed):

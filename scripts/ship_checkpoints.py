@@ -27,6 +27,9 @@ in a card is typed by hand:
 By default the map model comes from ``RUN/map`` and the forecasters from
 ``RUN/forecast-<source>``; ``--map-run`` and ``--forecast-run`` name runs of
 ``vmnbench train-map`` / ``vmnbench train-forecast`` instead (same config tables, same data).
+``--keep NAME`` leaves a model that is already in ``--out`` where it is (the run must have used
+that very file) and refreshes only its card's test metrics, so a model whose training run is gone
+can still be re-shipped beside a new one.
 """
 from __future__ import annotations
 
@@ -40,6 +43,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from eval.benchmark import model_tables  # noqa: E402
+from eval.stages import file_hash  # noqa: E402
 from vmn.io import write_json  # noqa: E402
 
 SOURCES = ("none", "gt", "pred")
@@ -72,12 +76,35 @@ def ship_map(bench_run: Path, map_run: Path | None, metrics: dict, out: Path) ->
             "extra_training_data": summary.get("extra_data", []),
             "command": info.get("command"), "git_commit": info.get("git_commit"), "training": summary["history"],
             "schedule_changes": summary.get("schedule_changes", []), "init_from": summary.get("init_from"),
-            "test_metrics": {m: metrics["map"][m]["mAP"] for m in ("chamfer", "frechet")}
+            **_map_test_metrics(metrics)}
+    _copy(run_dir / "map.pt", out / "map.pt")
+    write_json(out / "map.json", card)
+
+
+def _map_test_metrics(metrics: dict) -> dict:
+    return {"test_metrics": {m: metrics["map"][m]["mAP"] for m in ("chamfer", "frechet")}
             | {f"{m}_per_class": {c: v["AP"] for c, v in metrics["map"][m]["per_class"].items()}
                for m in ("chamfer", "frechet")},
             "test_inference": metrics["run"].get("map_inference")}
-    _copy(run_dir / "map.pt", out / "map.pt")
-    write_json(out / "map.json", card)
+
+
+def keep_model(name: str, metrics: dict, out: Path) -> None:
+    """A model already in ``out`` that the run used: its card keeps how it was trained and takes
+    the run's test metrics (a re-ship when only the run's inference settings or code changed)."""
+    model = out / ("map.pt" if name == "map" else f"forecast-{name}.pt")
+    card = _json(model.with_suffix(".json"))
+    used = metrics["run"]["map_checkpoint"] if name == "map" else metrics["run"].get("forecasters", {}).get(name)
+    if used is None or used != file_hash(model):
+        raise SystemExit(f"error: --keep {name}: the run did not use {model} (it used {used})")
+    card["data_manifest"] = metrics["run"]["data_manifest"]
+    if name == "map":
+        card.update(_map_test_metrics(metrics))
+    else:
+        if name == "pred" and (card.get("map_checkpoint"), card.get("map_inference")) != \
+                (metrics["run"].get("map_checkpoint"), metrics["run"].get("map_inference")):
+            raise SystemExit(f"error: --keep pred: {model} learnt on another map model's or inference's maps")
+        card["test_metrics"] = metrics["forecasting"][name]
+    write_json(model.with_suffix(".json"), card)
 
 
 def ship_forecaster(source: str, bench_run: Path, forecast_run: Path | None, metrics: dict, out: Path) -> None:
@@ -104,6 +131,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--map-run", type=Path, help="a `vmnbench train-map` run folder, instead of RUN/map")
     parser.add_argument("--forecast-run", action="append", default=[], metavar="SOURCE=DIR",
                         help="a `vmnbench train-forecast` run folder for one source (repeatable)")
+    parser.add_argument("--keep", action="append", default=[], choices=("map", *SOURCES),
+                        help="a model already in --out that the run used: keep it and its card's training "
+                             "record, refresh its test metrics (repeatable)")
     args = parser.parse_args(argv)
     forecast_runs = {}
     for item in args.forecast_run:
@@ -113,9 +143,13 @@ def main(argv: list[str] | None = None) -> int:
         forecast_runs[source] = Path(folder)
     metrics = _json(args.run / "metrics.json")
     args.out.mkdir(parents=True, exist_ok=True)
-    ship_map(args.run, args.map_run, metrics, args.out)
-    for source in SOURCES:
-        ship_forecaster(source, args.run, forecast_runs.get(source), metrics, args.out)
+    for name in ("map", *SOURCES):
+        if name in args.keep:
+            keep_model(name, metrics, args.out)
+        elif name == "map":
+            ship_map(args.run, args.map_run, metrics, args.out)
+        else:
+            ship_forecaster(name, args.run, forecast_runs.get(name), metrics, args.out)
     print(f"wrote {args.out}: map.pt and forecast-{{{','.join(SOURCES)}}}.pt with their cards")
     return 0
 

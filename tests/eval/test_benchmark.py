@@ -131,6 +131,20 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     assert any("using the shipped checkpoint" in line for line in logs)
     assert not any(line.startswith("[train-") and "running" in line for line in logs)
     assert again["forecasting"] == metrics["forecasting"] and again["map"] == metrics["map"]
+    # --keep re-ships the models the run used with their training record, refreshing test metrics only
+    trained = json.loads((shipped / "forecast-gt.json").read_text())
+    keep = [item for name in ("map", "none", "gt", "pred") for item in ("--keep", name)]
+    done = subprocess.run([sys.executable, str(ROOT / "scripts" / "ship_checkpoints.py"), "--run",
+                           str(tmp_path / "run"), "--out", str(shipped), *keep], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    kept = json.loads((shipped / "forecast-gt.json").read_text())
+    assert kept["training"] == trained["training"] and kept["test_metrics"] == again["forecasting"]["gt"]
+    (shipped / "forecast-none.pt").write_bytes((shipped / "forecast-none.pt").read_bytes() + b"\0")
+    done = subprocess.run([sys.executable, str(ROOT / "scripts" / "ship_checkpoints.py"), "--run",
+                           str(tmp_path / "run"), "--out", str(tmp_path / "shipped"), *keep], capture_output=True,
+                          text=True)
+    assert done.returncode != 0 and "--keep none: the run did not use" in done.stderr
+    (shipped / "forecast-none.pt").write_bytes((shipped / "forecast-none.pt").read_bytes()[:-1])
     manifest = json.loads((Path(again["run"]["data"]) / "manifest.json").read_text())
     assert manifest["generated_splits"] == ["test"] and not (Path(again["run"]["data"]) / "train").exists()
     other = {**with_shipped, "forecast_train": {**config["forecast_train"], "lr": 0.001}}
