@@ -113,10 +113,13 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     import subprocess
     import sys
 
+    def ship(*args):
+        return subprocess.run([sys.executable, str(ROOT / "scripts" / "ship_checkpoints.py"), *map(str, args)],
+                              capture_output=True, text=True)
+
     config, root, out, metrics, _ = quick_run
     shipped = tmp_path / "shipped"
-    done = subprocess.run([sys.executable, str(ROOT / "scripts" / "ship_checkpoints.py"), "--run", str(out),
-                           "--out", str(shipped)], capture_output=True, text=True)
+    done = ship("--run", out, "--out", shipped)
     assert done.returncode == 0, done.stderr
     card = json.loads((shipped / "map.json").read_text())
     assert card["data_manifest"] == metrics["run"]["data_manifest"] and card["training"]
@@ -134,15 +137,12 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     # --keep re-ships the models the run used with their training record, refreshing test metrics only
     trained = json.loads((shipped / "forecast-gt.json").read_text())
     keep = [item for name in ("map", "none", "gt", "pred") for item in ("--keep", name)]
-    done = subprocess.run([sys.executable, str(ROOT / "scripts" / "ship_checkpoints.py"), "--run",
-                           str(tmp_path / "run"), "--out", str(shipped), *keep], capture_output=True, text=True)
+    done = ship("--run", tmp_path / "run", "--out", shipped, *keep)
     assert done.returncode == 0, done.stderr
     kept = json.loads((shipped / "forecast-gt.json").read_text())
     assert kept["training"] == trained["training"] and kept["test_metrics"] == again["forecasting"]["gt"]
     (shipped / "forecast-none.pt").write_bytes((shipped / "forecast-none.pt").read_bytes() + b"\0")
-    done = subprocess.run([sys.executable, str(ROOT / "scripts" / "ship_checkpoints.py"), "--run",
-                           str(tmp_path / "run"), "--out", str(tmp_path / "shipped"), *keep], capture_output=True,
-                          text=True)
+    done = ship("--run", tmp_path / "run", "--out", shipped, *keep)
     assert done.returncode != 0 and "--keep none: the run did not use" in done.stderr
     (shipped / "forecast-none.pt").write_bytes((shipped / "forecast-none.pt").read_bytes()[:-1])
     manifest = json.loads((Path(again["run"]["data"]) / "manifest.json").read_text())
