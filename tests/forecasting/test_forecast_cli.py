@@ -129,3 +129,47 @@ def test_score_forecasters_rescores_what_train_forecast_reported(dataset, tmp_pa
     scored = [float(line.split("minFDE ")[1].split()[0]) for line in lines]
     # keep = "last" (the preset): model.pt is the last epoch, so both score alike, as train-forecast said.
     assert scored == [pytest.approx(reported, abs=5e-4)] * 2
+
+
+def _script(name):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_window_reach_by_hand():
+    import numpy as np
+
+    breakdown = _script("map_gain_breakdown")
+    box = np.array([[-30.0, -15.0], [30.0, -15.0], [30.0, 15.0], [-30.0, 15.0]])
+    assert breakdown.window_reach(box) == pytest.approx(30.0)                    # centred, heading +x
+    assert breakdown.window_reach(box - [25.0, 0.0]) == pytest.approx(5.0)       # 5 m short of the front
+    assert breakdown.window_reach(box[:, ::-1] * [1.0, -1.0]) == pytest.approx(15.0)  # heading across the box
+    assert breakdown.window_reach(box - [40.0, 0.0]) == 0.0                      # past the front edge
+
+
+def test_map_gain_breakdown_groups_cover_every_agent(dataset, tmp_path, capsys):
+    runs = {}
+    for source in ("none", "gt"):
+        runs[source] = tmp_path / source
+        assert main(["train-forecast", "--map-source", source, "--data", str(dataset), "--out", str(runs[source]),
+                     "--no-progress", *QUICK]) == 0
+    breakdown = _script("map_gain_breakdown")
+    capsys.readouterr()
+    assert breakdown.main(["--data", str(dataset), str(runs["none"] / "model.pt"), str(runs["gt"] / "model.pt")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    reported = json.loads((runs["gt"] / "metrics.json").read_text())["forecasting"]["gt"]["minFDE"]
+    test_lines = lines[1:lines.index(next(line for line in lines if line.startswith("train")))]
+    agents = {line.split("agents")[0].rsplit(None, 1)[0].strip(): int(line.split("agents")[0].split()[-1])
+              for line in test_lines}
+    assert agents["straight future"] + agents["curved future"] == agents["all"]
+    assert sum(n for name, n in agents.items() if name.startswith("map reach")) == agents["all"]
+    all_line = next(line for line in test_lines if line.strip().startswith("all"))
+    assert float(all_line.split("map ")[-1].split()[0]) == pytest.approx(reported, abs=5e-4)
+    with pytest.raises(SystemExit):
+        breakdown.main(["--data", str(dataset), str(runs["gt"] / "model.pt"), str(runs["none"] / "model.pt")])
