@@ -111,26 +111,6 @@ def test_bad_frames_file_names_the_line(tmp_path):
         read_frames(path)
 
 
-def test_score_forecasters_rescores_what_train_forecast_reported(dataset, tmp_path, capsys):
-    import importlib.util
-    from pathlib import Path
-
-    out = tmp_path / "run"
-    assert main(["train-forecast", "--map-source", "gt", "--data", str(dataset), "--out", str(out),
-                 "--no-progress", *QUICK, "--set", "forecast_train.epochs=2"]) == 0
-    reported = json.loads((out / "metrics.json").read_text())["forecasting"]["gt"]["minFDE"]
-    script = Path(__file__).resolve().parents[2] / "scripts" / "score_forecasters.py"
-    spec = importlib.util.spec_from_file_location("score_forecasters", script)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    capsys.readouterr()
-    assert module.main(["--data", str(dataset), str(out / "model.pt"), str(out / "checkpoint.pt")]) == 0
-    lines = capsys.readouterr().out.splitlines()
-    scored = [float(line.split("minFDE ")[1].split()[0]) for line in lines]
-    # keep = "last" (the preset): model.pt is the last epoch, so both score alike, as train-forecast said.
-    assert scored == [pytest.approx(reported, abs=5e-4)] * 2
-
-
 def _script(name):
     import importlib.util
     from pathlib import Path
@@ -140,6 +120,20 @@ def _script(name):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def test_score_forecasters_rescores_what_train_forecast_reported(dataset, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["train-forecast", "--map-source", "gt", "--data", str(dataset), "--out", str(out),
+                 "--no-progress", *QUICK, "--set", "forecast_train.epochs=2"]) == 0
+    reported = json.loads((out / "metrics.json").read_text())["forecasting"]["gt"]["minFDE"]
+    module = _script("score_forecasters")
+    capsys.readouterr()
+    assert module.main(["--data", str(dataset), str(out / "model.pt"), str(out / "checkpoint.pt")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    scored = [float(line.split("minFDE ")[1].split()[0]) for line in lines]
+    # keep = "last" (the preset): model.pt is the last epoch, so both score alike, as train-forecast said.
+    assert scored == [pytest.approx(reported, abs=5e-4)] * 2
 
 
 def test_window_reach_by_hand():
