@@ -21,47 +21,43 @@ import numpy as np
 from forecasting.frames_io import load_split
 from forecasting.inference import load_model
 from forecasting.map_sources import build_map_source
+from forecasting.metrics import forecast_errors
 from forecasting.samples import extract_samples
-from forecasting.transforms import apply, invert, se2_from_pose
+from forecasting.transforms import invert, se2_from_pose, yaw_of
+from vmn.types import Window
 
 REACH_BINS = ((0.0, 0.25), (0.25, 0.5), (0.5, 1.0), (1.0, np.inf))
 STRAIGHT_M = 1.0
 
 
-def final_displacement(model, samples) -> np.ndarray:
-    """[M] the best of the K endpoints' distance to the true endpoint."""
-    trajectories, _ = model.predict_samples(samples)
-    future = np.stack([s.future for s in samples])
-    return np.linalg.norm(trajectories[:, :, -1] - future[:, None, -1], axis=-1).min(axis=1)
+def min_fde(model, samples) -> np.ndarray:
+    """[M] each sample's minFDE."""
+    trajectories, probabilities = model.predict_samples(samples)
+    return forecast_errors(trajectories, probabilities, np.stack([s.future for s in samples]))["minFDE"]
 
 
-def window_corners(sample, frame) -> np.ndarray:
-    """[4, 2] the frame's perception window (a box in the ego frame) in the sample's agent frame."""
-    w = frame.gt_map.window
-    box = np.array([[w.xmin, w.ymin], [w.xmax, w.ymin], [w.xmax, w.ymax], [w.xmin, w.ymax]])
-    return apply(invert(sample.world_from_agent) @ se2_from_pose(frame.ego_pose), box)
-
-
-def window_reach(corners: np.ndarray) -> float:
-    """Distance from the agent (origin) along +x to the border of the window [4, 2] (0 outside)."""
-    reach = np.inf
-    for a, b in zip(corners, np.roll(corners, -1, axis=0)):
-        if abs(b[1] - a[1]) < 1e-9:
-            continue
-        t = -a[1] / (b[1] - a[1])
-        x = a[0] + t * (b[0] - a[0])
-        if 0.0 <= t <= 1.0 and x > 0.0:
-            reach = min(reach, x)
-    return 0.0 if np.isinf(reach) else float(reach)
+def window_reach(window: Window, position: np.ndarray, heading: float) -> float:
+    """Distance from ``position`` (ego frame) along ``heading`` to the border of ``window`` (0 past it)."""
+    exits = []
+    for step, at, low, high in zip((np.cos(heading), np.sin(heading)), position,
+                                   (window.xmin, window.ymin), (window.xmax, window.ymax)):
+        if abs(step) > 1e-12:
+            exits.append(((high if step > 0 else low) - at) / step)
+    return max(0.0, min(exits))
 
 
 def breakdown(none_model, map_model, frames) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
     no_map = extract_samples(frames, build_map_source("none"), none_model.data_config)
     with_map = extract_samples(frames, build_map_source("gt"), map_model.data_config)
-    none_fde, map_fde = final_displacement(none_model, no_map), final_displacement(map_model, with_map)
+    none_fde, map_fde = min_fde(none_model, no_map), min_fde(map_model, with_map)
     endpoint = np.stack([s.future[-1] for s in with_map])
     by_id = {frame.frame_id: frame for frame in frames}
-    reach = np.array([window_reach(window_corners(s, by_id[s.frame_id])) for s in with_map])
+    reach = []
+    for sample in with_map:
+        frame = by_id[sample.frame_id]
+        ego_from_agent = invert(se2_from_pose(frame.ego_pose)) @ sample.world_from_agent
+        reach.append(window_reach(frame.gt_map.window, ego_from_agent[:2, 2], yaw_of(ego_from_agent)))
+    reach = np.array(reach)
     fraction = reach / np.maximum(np.linalg.norm(endpoint, axis=1), 1.0)
     straight = np.abs(endpoint[:, 1]) < STRAIGHT_M
     groups = [("all", np.ones(len(endpoint), dtype=bool)), ("straight future", straight),

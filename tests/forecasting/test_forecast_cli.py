@@ -139,12 +139,14 @@ def test_score_forecasters_rescores_what_train_forecast_reported(dataset, tmp_pa
 def test_window_reach_by_hand():
     import numpy as np
 
+    from vmn.types import Window
+
     breakdown = _script("map_gain_breakdown")
-    box = np.array([[-30.0, -15.0], [30.0, -15.0], [30.0, 15.0], [-30.0, 15.0]])
-    assert breakdown.window_reach(box) == pytest.approx(30.0)                    # centred, heading +x
-    assert breakdown.window_reach(box - [25.0, 0.0]) == pytest.approx(5.0)       # 5 m short of the front
-    assert breakdown.window_reach(box[:, ::-1] * [1.0, -1.0]) == pytest.approx(15.0)  # heading across the box
-    assert breakdown.window_reach(box - [40.0, 0.0]) == 0.0                      # past the front edge
+    window = Window(-30.0, 30.0, -15.0, 15.0)
+    assert breakdown.window_reach(window, np.array([0.0, 0.0]), 0.0) == pytest.approx(30.0)          # centred, heading +x
+    assert breakdown.window_reach(window, np.array([25.0, 0.0]), 0.0) == pytest.approx(5.0)          # 5 m short of the front
+    assert breakdown.window_reach(window, np.array([0.0, 0.0]), np.pi / 2) == pytest.approx(15.0)    # heading across the box
+    assert breakdown.window_reach(window, np.array([40.0, 0.0]), 0.0) == 0.0                         # past the front edge
 
 
 def test_map_gain_breakdown_groups_cover_every_agent(dataset, tmp_path, capsys):
