@@ -454,13 +454,21 @@ def model_tables(config: dict, model: str) -> dict:
 
 
 def _card_matches(checkpoint: Path, config: dict, model: str) -> bool:
-    """Whether a shipped checkpoint's card records the same (resolved) config tables as this run."""
+    """Whether a shipped checkpoint's card records the same (resolved) config tables as this run.
+
+    The card's tables are resolved like the run's: a field the card predates takes its default,
+    which by this repository's rule keeps the behaviour models had before the field existed. A
+    card naming a field the code no longer has matches nothing.
+    """
     import json
 
     card = checkpoint.with_suffix(".json")
     if not card.is_file():
         return False
-    recorded = json.loads(card.read_text()).get("config", {})
+    try:
+        recorded = model_tables(json.loads(card.read_text()).get("config", {}), model)
+    except (ValueError, TypeError):
+        return False
     tables = model_tables(config, model)
     if model == "map":   # inference settings are the run's to choose: load_model applies them
         from vmn.model.config import without_inference

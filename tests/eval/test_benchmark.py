@@ -152,6 +152,20 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     from eval.stages import Stages
     assert not _card_matches(shipped / "forecast-gt.pt", other, "forecast")
     assert _card_matches(shipped / "forecast-gt.pt", with_shipped, "forecast")
+    # A card written before a field existed matches when the run leaves that field at its
+    # default; a card naming a field the code does not know matches nothing.
+    card_path = shipped / "forecast-gt.json"
+    card = json.loads(card_path.read_text())
+    older = json.loads(json.dumps(card))
+    del older["config"]["forecast_model"]["velocity_anchor"]
+    card_path.write_text(json.dumps(older))
+    anchored = {**with_shipped, "forecast_model": {**config["forecast_model"], "velocity_anchor": True}}
+    assert _card_matches(shipped / "forecast-gt.pt", with_shipped, "forecast")
+    assert not _card_matches(shipped / "forecast-gt.pt", anchored, "forecast")
+    older["config"]["forecast_model"]["lane_graph"] = True
+    card_path.write_text(json.dumps(older))
+    assert not _card_matches(shipped / "forecast-gt.pt", with_shipped, "forecast")
+    card_path.write_text(json.dumps(card))
     # A map model's inference settings are the run's to choose; what it learnt is not.
     detector = config["map_model"].get("detector", {})
     lower = {**with_shipped, "map_model": {**config["map_model"], "detector": {**detector, "score_threshold": 0.02}}}
