@@ -5,6 +5,11 @@
 the one of the best validation minFDE), and one JSON line per epoch in ``log.jsonl``.
 The batch order of epoch e depends on (seed, e) only, so a resumed run visits the same
 batches as an uninterrupted one.
+
+Under ``torchrun`` (WORLD_SIZE > 1) every process cuts the same batches and trains on its
+round-robin share of them with DistributedDataParallel (gloo on CPU); rank 0 validates and
+writes the files. N processes with ``batch_size`` b take the steps that one process takes
+with batch size N x b, since the loss is a mean over the batch.
 """
 from __future__ import annotations
 
@@ -16,6 +21,8 @@ from typing import Sequence
 
 import numpy as np
 import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
 from forecasting import checkpoint
@@ -24,6 +31,7 @@ from forecasting.metrics import forecast_metrics
 from forecasting.model import ForecastModelConfig, Forecaster, build
 from forecasting.rts import assign_regions, fit_region_centers, rts_loss, select_modes
 from forecasting.samples import ForecastDataConfig, ForecastSample
+from vmn.distributed import deal, rank_and_world
 
 
 KEEP_CHOICES = ("last", "best_val")
@@ -104,11 +112,13 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
     if not train_samples or not val_samples:
         raise ValueError(f"training needs samples: got {len(train_samples)} train and {len(val_samples)} val")
     out_dir = Path(out_dir)
+    rank, world = rank_and_world()
     torch.set_num_threads(train_config.num_threads)
     torch.manual_seed(seed)
     model = build(model_config, data_config.history_steps, data_config.future_steps, map_source != "none")
     optimizer = torch.optim.AdamW(model.parameters(), lr=train_config.lr, weight_decay=train_config.weight_decay)
-    total_steps = train_config.epochs * math.ceil(len(train_samples) / train_config.batch_size)
+    total_steps = train_config.epochs * len(deal(range(math.ceil(len(train_samples) / train_config.batch_size)),
+                                                 rank, world))
     floor = train_config.min_lr_fraction
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda step: floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(step / total_steps, 1.0))))
@@ -138,22 +148,26 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
     meta = _meta(model, data_config, map_source)
     log_path = out_dir / "log.jsonl"
     out_dir.mkdir(parents=True, exist_ok=True)
-    if start_epoch == 0:
+    if start_epoch == 0 and rank == 0:
         log_path.write_text("", encoding="utf-8")
+    wrapped = DistributedDataParallel(model) if world > 1 else model
 
     for epoch in range(start_epoch, train_config.epochs):
         model.train()
         draws = torch.Generator().manual_seed(seed * 100_003 + epoch)
         order = torch.randperm(len(train_samples), generator=draws)
-        batches = order.split(train_config.batch_size)
+        batches = deal(order.split(train_config.batch_size), rank, world)
         losses = []
-        bar = tqdm(batches, desc=f"epoch {epoch + 1}/{train_config.epochs}", disable=not progress, leave=False)
+        bar = tqdm(batches, desc=f"epoch {epoch + 1}/{train_config.epochs}", disable=not progress or rank != 0,
+                   leave=False)
         for index in bar:
             batch, batch_regions = index_batch(train_batch, index), regions[index]
+            # Each rank draws its batches' flips from the same stream: a flip is still independent
+            # of the sample it lands on, which is all that mirroring needs.
             if train_config.mirror_prob > 0:
                 batch = mirrored(batch, torch.rand(len(index), generator=draws) < train_config.mirror_prob)
                 batch_regions = assign_regions(batch["future"][:, -1], model.region_centers)
-            trajectories, logits = model(batch)
+            trajectories, logits = wrapped(batch)
             loss, parts = rts_loss(trajectories, logits, batch["future"], batch_regions,
                                    model_config.proposals_per_region, train_config.confidence_weight)
             optimizer.zero_grad(set_to_none=True)
@@ -163,6 +177,8 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
             scheduler.step()
             losses.append(loss.item())
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+        if rank != 0:
+            continue
         last = {**evaluate(model, val_batch), "epoch": epoch + 1, "train_loss": float(np.mean(losses))}
         if progress:
             tqdm.write(f"epoch {epoch + 1}: loss {last['train_loss']:.3f}  val minADE {last['minADE']:.3f} "
@@ -179,4 +195,6 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
         })
         with log_path.open("a", encoding="utf-8") as handle:
             handle.write(json.dumps(last) + "\n")
-    return {"epochs": train_config.epochs, "best": best, "last": last}
+    if world > 1:
+        dist.barrier()   # model.pt is on disk before any rank goes on to read it
+    return {"epochs": train_config.epochs, "best": best, "last": last, "world_size": world}

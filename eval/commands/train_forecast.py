@@ -18,6 +18,9 @@ folder named train / val / test below the root, test for loose scenarios
 ``--test-data ROOT2 [--test-kind KIND]`` scores on the test split of another dataset
 instead (e.g. train on sensor logs, score on scenarios); ``--dataset`` and ``--root``
 are the same options as ``--kind`` and ``--data``.
+
+Under ``torchrun --nproc_per_node N`` the processes share each step's batches (DDP,
+``forecasting/train.py``) and rank 0 writes everything.
 """
 from __future__ import annotations
 
@@ -92,7 +95,11 @@ def run(args: argparse.Namespace, config: dict) -> int:
     test_root, test_kind = args.test_data or args.data, args.test_kind or args.kind
 
     from eval.config import write_run_info
-    write_run_info(args.out, config, args.seed, " ".join(["vmnbench"] + sys.argv[1:]))
+    from vmn.distributed import rank_and_world
+
+    rank, world = rank_and_world()
+    if rank == 0:
+        write_run_info(args.out, config, args.seed, " ".join(["vmnbench"] + sys.argv[1:]))
     started = time.time()
     frames = _split_frames(args.data, args.kind, data_config)
     if args.kind == "av2-scenarios" and not (frames["train"] and frames["val"]):
@@ -105,14 +112,17 @@ def run(args: argparse.Namespace, config: dict) -> int:
     train_samples = extract_training_samples(frames["train"], train_source, data_config)
     val_samples = extract_samples(frames["val"], train_source, data_config)
     test_samples = extract_samples(frames["test"], eval_source, data_config)
-    print(f"samples: {len(train_samples)} train, {len(val_samples)} val, {len(test_samples)} test "
-          f"(map source {args.map_source}, scored with {eval_source_name} on {test_kind} {test_root})")
+    if rank == 0:
+        print(f"samples: {len(train_samples)} train, {len(val_samples)} val, {len(test_samples)} test "
+              f"(map source {args.map_source}, scored with {eval_source_name} on {test_kind} {test_root})")
     if not test_samples:
         raise ValueError(f"{test_root}: the test split has no forecasting samples")
 
     result = train(train_samples, val_samples, model_config, train_config, data_config, args.out,
                    args.map_source, seed=args.seed, resume=args.resume, progress=not args.no_progress)
     train_seconds = time.time() - started
+    if rank != 0:   # rank 0 scores the model and writes the files
+        return 0
 
     model = load_model(args.out / "model.pt")
     started = time.time()

@@ -189,3 +189,56 @@ def test_model_pt_is_the_epoch_that_keep_names(synthetic_frames, tmp_path, keep)
         assert all(torch.equal(kept["model"][k], last[k]) for k in last)
     with pytest.raises(ValueError, match="keep must be one of"):
         ForecastTrainConfig(keep="best")
+
+
+DDP_SCRIPT = """
+import sys
+sys.path.insert(0, {tests!r})
+from test_forecast_train import ddp_fit
+result = ddp_fit({out!r}, batch_size=8)
+with open({out!r} + "/rank-" + __import__("os").environ["RANK"] + ".txt", "w") as handle:
+    handle.write(str(result["world_size"]))
+"""
+
+
+def ddp_fit(out, batch_size):
+    """32 training samples without mirroring: 2 processes with batches of 8 take the steps that
+    one takes with batches of 16."""
+    from forecasting.synthetic import make_frames
+
+    train_samples = extract_samples(make_frames(4, 1, "train"), GroundTruthMap(), DATA)[:32]
+    val_samples = extract_samples(make_frames(1, 2, "val"), GroundTruthMap(), DATA)
+    config = ForecastTrainConfig(epochs=2, batch_size=batch_size, num_threads=1, mirror_prob=0.0)
+    return train(train_samples, val_samples, TINY, config, DATA, out, "gt", seed=0, progress=False)
+
+
+def test_ddp_with_two_gloo_processes_equals_one_process_with_twice_the_batch(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    single = ddp_fit(str(tmp_path / "single"), batch_size=16)
+    assert single["world_size"] == 1
+    script = tmp_path / "ddp_fit.py"
+    script.write_text(DDP_SCRIPT.format(tests=str(Path(__file__).parent), out=str(tmp_path / "ddp")))
+    done = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                           str(script)], capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"},
+                          timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert [(tmp_path / "ddp" / f"rank-{r}.txt").read_text() for r in (0, 1)] == ["2", "2"]
+    ddp = torch.load(tmp_path / "ddp" / "model.pt", weights_only=True)["model"]
+    alone = torch.load(tmp_path / "single" / "model.pt", weights_only=True)["model"]
+    assert ddp.keys() == alone.keys()
+    # Summation order differs, and Adam scales the float noise of gradients that are zero in exact
+    # arithmetic (attention key biases, the confidence bias) up to ~4e-5.
+    def largest_difference(a, b):
+        return max((a[name] - b[name]).abs().max().item() for name in a)
+
+    assert largest_difference(ddp, alone) < 1e-4
+    # The tolerance can fail: one process with batches of 8 (other steps) ends elsewhere.
+    other = ddp_fit(str(tmp_path / "other"), batch_size=8)
+    assert other["world_size"] == 1
+    assert largest_difference(torch.load(tmp_path / "other" / "model.pt", weights_only=True)["model"], alone) > 1e-3
+    lines = (tmp_path / "ddp" / "log.jsonl").read_text().splitlines()
+    assert [json.loads(line)["epoch"] for line in lines] == [1, 2]   # one log, written by rank 0

@@ -23,6 +23,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from vmn.model.checkpoint import load_checkpoint, model_from_state, save_checkpoint
+from vmn.distributed import deal, rank_and_world
 from vmn.model.config import MapModelConfig, MapTrainConfig, to_dict, without_inference
 from vmn.model.predict import evaluate_model
 from vmn.model.vectormapnet import VectorMapNet
@@ -40,16 +41,7 @@ def learning_rate(config: MapTrainConfig, step: int, steps_per_epoch: int) -> fl
 def epoch_batches(n: int, config: MapTrainConfig, seed: int, epoch: int, rank: int, world: int) -> list[list[int]]:
     """This rank's batches of one epoch: a seeded shuffle, cut into batches, dealt round-robin."""
     order = torch.randperm(n, generator=torch.Generator().manual_seed(seed * 100003 + epoch)).tolist()
-    batches = [order[i: i + config.batch_size] for i in range(0, n, config.batch_size)]
-    usable = len(batches) - len(batches) % world if world > 1 else len(batches)  # every rank the same count
-    return batches[rank:usable:world]
-
-
-def _distributed() -> tuple[int, int]:
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world > 1 and not dist.is_initialized():
-        dist.init_process_group("gloo")
-    return (dist.get_rank(), world) if world > 1 else (0, 1)
+    return deal([order[i: i + config.batch_size] for i in range(0, n, config.batch_size)], rank, world)
 
 
 def _set_stage(model: VectorMapNet, stage: int) -> None:
@@ -79,7 +71,7 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
     if len(train_frames) == 0:
         raise ValueError("train_frames: the training split is empty")
     out_dir = Path(out_dir)
-    rank, world = _distributed()
+    rank, world = rank_and_world()
     config = {"map_model": to_dict(model_config), "map_train": to_dict(train_config)}
     torch.manual_seed(seed)
     model = VectorMapNet(model_config)
