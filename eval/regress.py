@@ -13,8 +13,9 @@ A metric regresses when it moves the wrong way by more than
 regression too. Moves the right way beyond the tolerance are reported as
 improvements (update the baseline to lock them in). A run whose test split has
 another fingerprint (``metrics.json`` ``run.test_data``) scored other scenes, e.g.
-generated with other package versions: ``data_note`` says so, since metrics then
-move for a reason that is not the models.
+generated with other package versions or on another kind of CPU (the traffic simulation
+is chaotic, so the last bits of numpy's maths change the scenes): ``data_note`` says so, since
+metrics then move for a reason that is not the models.
 """
 from __future__ import annotations
 
@@ -128,7 +129,8 @@ def data_note(baseline_path: str | Path, run_path: str | Path) -> str | None:
         return None
     return (f"note: the run's test split (fingerprint {current}) is not the baseline's ({recorded}): it "
             "scored other scenes, so metrics can move for that reason alone. Generating with the "
-            "versions in scripts/constraints.txt (scripts/setup.sh) reproduces the baseline's data.")
+            "versions in scripts/constraints.txt (scripts/setup.sh) on the same kind of CPU reproduces "
+            "the baseline's data; another CPU can simulate other traffic from the same seeds.")
 
 
 def compare(baseline: dict[str, dict], current: dict[str, float],
