@@ -117,8 +117,8 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
     torch.manual_seed(seed)
     model = build(model_config, data_config.history_steps, data_config.future_steps, map_source != "none")
     optimizer = torch.optim.AdamW(model.parameters(), lr=train_config.lr, weight_decay=train_config.weight_decay)
-    total_steps = train_config.epochs * len(deal(range(math.ceil(len(train_samples) / train_config.batch_size)),
-                                                 rank, world))
+    batches_per_epoch = math.ceil(len(train_samples) / train_config.batch_size)
+    total_steps = train_config.epochs * len(deal(range(batches_per_epoch), rank, world))   # this rank's steps
     floor = train_config.min_lr_fraction
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda step: floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(step / total_steps, 1.0))))

@@ -97,7 +97,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
     from eval.config import write_run_info
     from vmn.distributed import rank_and_world
 
-    rank, world = rank_and_world()
+    rank, _ = rank_and_world()
     if rank == 0:
         write_run_info(args.out, config, args.seed, " ".join(["vmnbench"] + sys.argv[1:]))
     started = time.time()

@@ -22,8 +22,8 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from vmn.model.checkpoint import load_checkpoint, model_from_state, save_checkpoint
 from vmn.distributed import deal, rank_and_world
+from vmn.model.checkpoint import load_checkpoint, model_from_state, save_checkpoint
 from vmn.model.config import MapModelConfig, MapTrainConfig, to_dict, without_inference
 from vmn.model.predict import evaluate_model
 from vmn.model.vectormapnet import VectorMapNet
