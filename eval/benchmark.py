@@ -249,7 +249,7 @@ def _shipped_forecaster(source, config, bench, stages, map_pt) -> Path | None:
     import json
 
     shipped = Path(bench.checkpoints) / f"forecast-{source}.pt"
-    if not shipped.is_file() or stages.force or not _card_matches(shipped, config, "forecast"):
+    if not shipped.is_file() or stages.force or not _card_matches(shipped, config, "forecast", source):
         return None
     if source == "pred" and map_pt is not None:
         card = json.loads(shipped.with_suffix(".json").read_text())
@@ -453,12 +453,13 @@ def model_tables(config: dict, model: str) -> dict:
     return json.loads(json.dumps(tables))
 
 
-def _card_matches(checkpoint: Path, config: dict, model: str) -> bool:
+def _card_matches(checkpoint: Path, config: dict, model: str, source: str | None = None) -> bool:
     """Whether a shipped checkpoint's card records the same (resolved) config tables as this run.
 
     The card's tables are resolved like the run's: a field the card predates takes its default,
     which by this repository's rule keeps the behaviour models had before the field existed. A
-    card naming a field the code no longer has matches nothing.
+    card naming a field the code no longer has matches nothing. A no-map forecaster (``source``
+    "none") matches whatever the map aggregator's fields are, since it has no aggregator.
     """
     import json
 
@@ -475,4 +476,10 @@ def _card_matches(checkpoint: Path, config: dict, model: str) -> bool:
 
         recorded = {**recorded, "map_model": without_inference(recorded.get("map_model", {}))}
         tables["map_model"] = without_inference(tables["map_model"])
+    if source == "none":
+        from forecasting.model import MAP_BRANCH_FIELDS
+
+        for fields in (recorded["forecast_model"], tables["forecast_model"]):
+            for name in MAP_BRANCH_FIELDS:
+                fields.pop(name)
     return all(recorded.get(name) == value for name, value in tables.items())

@@ -30,6 +30,10 @@ from forecasting.subgraph import PolylineSubgraph
 HISTORY_FEATURES = 5  # x, y, cos, sin, valid
 
 
+# Fields only the map aggregator reads: a no-map forecaster is the same model whatever they are.
+MAP_BRANCH_FIELDS = ("map_layers", "max_polylines", "polyline_points")
+
+
 @dataclass
 class ForecastModelConfig:
     """The ``[forecast_model]`` table. Defaults are the CPU preset."""

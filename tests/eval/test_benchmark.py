@@ -166,6 +166,11 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     card_path.write_text(json.dumps(older))
     assert not _card_matches(shipped / "forecast-gt.pt", with_shipped, "forecast")
     card_path.write_text(json.dumps(card))
+    # The map aggregator's fields decide a map forecaster, not a no-map one (which has none).
+    more_elements = {**with_shipped, "forecast_model": {**config["forecast_model"], "max_polylines": 40}}
+    assert not _card_matches(shipped / "forecast-gt.pt", more_elements, "forecast", "gt")
+    assert _card_matches(shipped / "forecast-none.pt", more_elements, "forecast", "none")
+    assert not _card_matches(shipped / "forecast-none.pt", anchored, "forecast", "none")
     # A map model's inference settings are the run's to choose; what it learnt is not.
     detector = config["map_model"].get("detector", {})
     lower = {**with_shipped, "map_model": {**config["map_model"], "detector": {**detector, "score_threshold": 0.02}}}
