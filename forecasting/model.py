@@ -49,7 +49,7 @@ class ForecastModelConfig:
     num_regions: int = 6             # RTS regions (k-means over training endpoints)
     proposals_per_region: int = 6    # 6 x 6 = 36 proposals, as in mmTransformer with RTS
     num_modes: int = 6               # K trajectories returned
-    max_polylines: int = 16          # nearest map elements the aggregator sees
+    max_polylines: int = 32          # nearest map elements the aggregator sees (16 drop far-ahead ones)
     polyline_points: int = 10        # vertices each element is resampled to
     coord_scale: float = 10.0        # metres per model unit
     # Add the predicted offsets to a constant-velocity rollout of the history instead of to the

@@ -27,6 +27,8 @@ in a card is typed by hand:
 By default the map model comes from ``RUN/map`` and the forecasters from
 ``RUN/forecast-<source>``; ``--map-run`` and ``--forecast-run`` name runs of
 ``vmnbench train-map`` / ``vmnbench train-forecast`` instead (same config tables, same data).
+Every model shipped must be the very file the benchmark run scored (``metrics.json`` records
+each one's hash), since its card takes that run's test metrics.
 ``--keep NAME`` leaves a model that is already in ``--out`` where it is (the run must have used
 that very file) and refreshes only its card's test metrics, so a model whose training run is gone
 can still be re-shipped beside a new one.
@@ -63,6 +65,16 @@ def _copy(source: Path, target: Path) -> None:
     partial.replace(target)
 
 
+def _check_scored(name: str, model: Path, metrics: dict, what: str) -> None:
+    """Stop unless the run scored this very file: the card takes the run's test metrics."""
+    used = metrics["run"]["map_checkpoint"] if name == "map" else metrics["run"].get("forecasters", {}).get(name)
+    if not model.is_file():
+        raise SystemExit(f"error: {model}: no such file (did the run finish?)")
+    if used is None or used != file_hash(model):
+        raise SystemExit(f"error: {what}: the run did not use {model} (it used {used}), "
+                         "so its test metrics are not this model's")
+
+
 def ship_map(bench_run: Path, map_run: Path | None, metrics: dict, out: Path) -> None:
     run_dir = map_run or bench_run / "map"
     summary = _json(run_dir / "map.json")
@@ -77,6 +89,7 @@ def ship_map(bench_run: Path, map_run: Path | None, metrics: dict, out: Path) ->
             "command": info.get("command"), "git_commit": info.get("git_commit"), "training": summary["history"],
             "schedule_changes": summary.get("schedule_changes", []), "init_from": summary.get("init_from"),
             **_map_test_metrics(metrics)}
+    _check_scored("map", run_dir / "map.pt", metrics, str(run_dir))
     _copy(run_dir / "map.pt", out / "map.pt")
     write_json(out / "map.json", card)
 
@@ -93,9 +106,7 @@ def keep_model(name: str, metrics: dict, out: Path) -> None:
     the run's test metrics (a re-ship when only the run's inference settings or code changed)."""
     model = out / ("map.pt" if name == "map" else f"forecast-{name}.pt")
     card = _json(model.with_suffix(".json"))
-    used = metrics["run"]["map_checkpoint"] if name == "map" else metrics["run"].get("forecasters", {}).get(name)
-    if used is None or used != file_hash(model):
-        raise SystemExit(f"error: --keep {name}: the run did not use {model} (it used {used})")
+    _check_scored(name, model, metrics, f"--keep {name}")
     card["data_manifest"] = metrics["run"]["data_manifest"]
     if name == "map":
         card.update(_map_test_metrics(metrics))
@@ -119,6 +130,7 @@ def ship_forecaster(source: str, bench_run: Path, forecast_run: Path | None, met
     if source == "pred":  # the map model whose predictions it trained on (eval.benchmark checks it)
         card["map_checkpoint"] = metrics["run"].get("map_checkpoint")
         card["map_inference"] = metrics["run"].get("map_inference")
+    _check_scored(source, run_dir / "model.pt", metrics, str(run_dir))
     _copy(run_dir / "model.pt", out / f"forecast-{source}.pt")
     write_json(out / f"forecast-{source}.json", card)
 

@@ -1,5 +1,6 @@
 """The whole benchmark on configs/quick.toml: files, schema, stage skipping, determinism, --pred-maps."""
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -145,6 +146,13 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     done = ship("--run", tmp_path / "run", "--out", shipped, *keep)
     assert done.returncode != 0 and "--keep none: the run did not use" in done.stderr
     (shipped / "forecast-none.pt").write_bytes((shipped / "forecast-none.pt").read_bytes()[:-1])
+    # A training run's model that the benchmark run did not score would take another model's metrics.
+    other_run = tmp_path / "other-gt"
+    shutil.copytree(out / "forecast-gt", other_run)
+    shutil.copyfile(out / "run.json", other_run / "run.json")
+    (other_run / "model.pt").write_bytes((other_run / "model.pt").read_bytes() + b"\0")
+    done = ship("--run", out, "--out", tmp_path / "refused", "--forecast-run", f"gt={other_run}")
+    assert done.returncode != 0 and "the run did not use" in done.stderr
     manifest = json.loads((Path(again["run"]["data"]) / "manifest.json").read_text())
     assert manifest["generated_splits"] == ["test"] and not (Path(again["run"]["data"]) / "train").exists()
     other = {**with_shipped, "forecast_train": {**config["forecast_train"], "lr": 0.001}}
