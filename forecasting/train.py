@@ -104,11 +104,28 @@ def _meta(model: Forecaster, data_config: ForecastDataConfig, map_source: str) -
             "map_source": map_source, "history_steps": model.history_steps, "future_steps": model.future_steps}
 
 
+def _initial_weights(path: str | Path, model: Forecaster) -> dict:
+    """The state dict of ``path``, refused unless it was trained as the same model."""
+    payload = checkpoint.load(path)
+    meta = payload["meta"]
+    same = (meta.get("model_config") == asdict(model.config) and meta.get("use_map") == model.use_map
+            and (meta.get("history_steps"), meta.get("future_steps")) == (model.history_steps, model.future_steps))
+    if not same:
+        raise ValueError(f"{path}: --init-from needs a forecaster with this run's [forecast_model], history and "
+                         f"future steps, and map use (it has use_map={meta.get('use_map')})")
+    return payload["model"]
+
+
 def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[ForecastSample],
           model_config: ForecastModelConfig, train_config: ForecastTrainConfig, data_config: ForecastDataConfig,
           out_dir: str | Path, map_source: str, seed: int = 0, resume: bool = False,
-          progress: bool = True) -> dict:
-    """Train (or resume) and return ``{"epochs": n, "best": {...val metrics...}, "last": {...}}``."""
+          progress: bool = True, init_from: str | Path | None = None) -> dict:
+    """Train (or resume) and return ``{"epochs": n, "best": {...val metrics...}, "last": {...}}``.
+
+    ``init_from`` starts a fresh run from another forecaster's weights and RTS regions (a
+    ``model.pt`` with the same model config and steps, e.g. a GT-map model for a predicted-map
+    one); a resumed run continues from its own checkpoint instead.
+    """
     if not train_samples or not val_samples:
         raise ValueError(f"training needs samples: got {len(train_samples)} train and {len(val_samples)} val")
     out_dir = Path(out_dir)
@@ -135,6 +152,8 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
         scheduler.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["torch_rng"])
         start_epoch, best, last = state["epoch"], dict(state["best"]), dict(state["last"])
+    elif init_from is not None:
+        model.load_state_dict(_initial_weights(init_from, model))
     else:
         endpoints = np.stack([s.future[-1] for s in train_samples])
         if train_config.mirror_prob > 0:  # the regions cover the mirrored endpoints too

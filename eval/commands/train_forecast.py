@@ -77,6 +77,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--strength", type=float, default=1.0, help="perturbation strength (default: 1.0)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt if it exists (a finished run is only re-scored, "
                              "e.g. with another --eval-map-source)")
+    parser.add_argument("--init-from", type=Path, metavar="MODEL_PT",
+                        help="start from this forecaster's weights and RTS regions (same [forecast_model]; e.g. "
+                             "a GT-map model.pt for a predicted-map run); ignored when --resume finds a checkpoint")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -119,7 +122,8 @@ def run(args: argparse.Namespace, config: dict) -> int:
         raise ValueError(f"{test_root}: the test split has no forecasting samples")
 
     result = train(train_samples, val_samples, model_config, train_config, data_config, args.out,
-                   args.map_source, seed=args.seed, resume=args.resume, progress=not args.no_progress)
+                   args.map_source, seed=args.seed, resume=args.resume, progress=not args.no_progress,
+                   init_from=args.init_from)
     train_seconds = time.time() - started
     if rank != 0:   # rank 0 scores the model and writes the files
         return 0
@@ -140,6 +144,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
         "test_data": {"root": str(test_root), "kind": test_kind},
         "perturbation": ({"name": args.perturbation, "strength": args.strength}
                          if "perturbed" in (args.map_source, eval_source_name) else None),
+        "init_from": str(args.init_from) if args.init_from else None,
         "validation_best": result["best"],
         "timing": {"train_seconds": round(train_seconds, 1),
                    "test_agents_per_second": round(len(test_samples) / max(predict_seconds, 1e-9), 1)},

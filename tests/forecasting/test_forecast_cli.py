@@ -46,6 +46,12 @@ def test_train_forecast_gt_then_perturbed(dataset, tmp_path, capsys):
     metrics = json.loads((cross / "metrics.json").read_text())
     assert metrics["eval_map_source"] == "perturbed"
     assert metrics["perturbation"] == {"name": "lateral_shift", "strength": 2.0}
+    # Train on perturbed maps, starting from the GT-map model's weights.
+    warm = tmp_path / "warm"
+    assert main(["train-forecast", "--map-source", "perturbed", "--perturbation", "vertex_jitter",
+                 "--init-from", str(out / "model.pt"), "--data", str(dataset), "--out", str(warm),
+                 "--no-progress", *QUICK]) == 0
+    assert json.loads((warm / "metrics.json").read_text())["init_from"] == str(out / "model.pt")
 
 
 def test_bad_input_exits_2_with_one_line(dataset, tmp_path, capsys):
@@ -53,6 +59,7 @@ def test_bad_input_exits_2_with_one_line(dataset, tmp_path, capsys):
         (["--map-source", "pred"], "needs a predicted-map file"),
         (["--map-source", "none", "--eval-map-source", "gt"], "cannot be scored"),
         (["--map-source", "gt", "--set", "forecast_train.epoch=3"], "unknown key 'epoch'"),
+        (["--map-source", "gt", "--init-from", str(tmp_path / "missing.pt")], "missing.pt"),
     ]
     for extra, message in cases:
         code = main(["train-forecast", "--data", str(dataset), "--out", str(tmp_path / "x"), *extra])

@@ -19,12 +19,13 @@ TINY = ForecastModelConfig(d_model=32, feedforward=64, motion_layers=1, map_laye
 DATA = ForecastDataConfig(max_neighbors=4)
 
 
-def fit(frames, out, source=GroundTruthMap(), name="gt", epochs=2, resume=False, seed=0, keep="last"):
+def fit(frames, out, source=GroundTruthMap(), name="gt", epochs=2, resume=False, seed=0, keep="last",
+        lr=1e-3, init_from=None):
     train_samples = extract_samples(frames["train"][:10], source, DATA)
     val_samples = extract_samples(frames["val"][:4], source, DATA)
-    config = ForecastTrainConfig(epochs=epochs, batch_size=32, num_threads=1, keep=keep)
+    config = ForecastTrainConfig(epochs=epochs, batch_size=32, num_threads=1, keep=keep, lr=lr)
     return train(train_samples, val_samples, TINY, config, DATA, out, name, seed=seed, resume=resume,
-                 progress=False)
+                 progress=False, init_from=init_from)
 
 
 def test_training_writes_safe_checkpoints_and_a_log(synthetic_frames, tmp_path):
@@ -67,6 +68,22 @@ def test_same_seed_same_numbers_and_resume_matches(synthetic_frames, tmp_path, m
         fit(synthetic_frames, tmp_path / "c", epochs=3, resume=True)
     other = fit(synthetic_frames, tmp_path / "d", epochs=2, seed=1)
     assert other["last"]["minFDE"] != straight["last"]["minFDE"]
+
+
+def test_init_from_starts_from_the_given_weights_and_regions(synthetic_frames, tmp_path):
+    fit(synthetic_frames, tmp_path / "gt", seed=1)
+    start = checkpoint.load(tmp_path / "gt" / "model.pt")["model"]
+    # With a vanishing learning rate the weights stay where they began: at the given model's...
+    fit(synthetic_frames, tmp_path / "warm", epochs=1, lr=1e-12, init_from=tmp_path / "gt" / "model.pt")
+    warm = checkpoint.load(tmp_path / "warm" / "model.pt")["model"]
+    assert all(torch.allclose(warm[name], start[name], atol=1e-6) for name in start)
+    # ...and, without it, at a fresh initialisation far from them.
+    fit(synthetic_frames, tmp_path / "cold", epochs=1, lr=1e-12)
+    cold = checkpoint.load(tmp_path / "cold" / "model.pt")["model"]
+    assert not all(torch.allclose(cold[name], start[name], atol=1e-3) for name in start)
+    fit(synthetic_frames, tmp_path / "none", source=NoMap(), name="none", epochs=1)
+    with pytest.raises(ValueError, match="--init-from needs"):
+        fit(synthetic_frames, tmp_path / "bad", epochs=1, init_from=tmp_path / "none" / "model.pt")
 
 
 def test_corrupt_or_missing_checkpoint_is_a_clear_error(tmp_path):
