@@ -58,8 +58,7 @@ def _json(path: Path) -> dict:
 
 
 def _copy(source: Path, target: Path) -> None:
-    if not source.is_file():
-        raise SystemExit(f"error: {source}: no such file (did the run finish?)")
+    """Write then rename; ``source`` exists (``_check_scored`` ran first)."""
     partial = target.with_name(target.name + ".partial")
     shutil.copyfile(source, partial)
     partial.replace(target)
