@@ -16,6 +16,7 @@ Stages (each skipped when its inputs have not changed, see ``eval/stages.py``):
 """
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,10 +26,10 @@ import numpy as np
 from eval import figures
 from eval.config import write_run_info
 from eval.report import render_report
-from eval.stages import Stages, file_hash, key_hash
+from eval.stages import Stages, key_hash
 from eval.stats import gap_closure, paired_comparison, spearman
-from vmn.config import from_dict
-from vmn.io import atomic_output, read_maps, write_json, write_maps
+from vmn.config import ConfigError, from_dict
+from vmn.io import atomic_output, file_hash, read_maps, write_json, write_maps
 from vmn.metrics import map_ap
 
 METRICS_SCHEMA_VERSION = 1
@@ -52,17 +53,53 @@ class BenchmarkConfig:
     real_data: str = ""                              # Argoverse 2 logs: adds the real-data section
 
 
+PRED_INITS = ("scratch", "gt")
+
+
+@dataclass
+class PredForecastConfig:
+    """The ``[forecast_pred]`` table: how ``vmnbench run`` trains the predicted-map forecaster.
+
+    The defaults train it like the other two. ``init = "gt"`` starts it from this run's
+    ground-truth-map forecaster (weights and RTS regions), so that it learns how predicted
+    maps differ from true ones instead of learning maps from scratch on noisy ones.
+    """
+
+    init: str = "scratch"
+    train: dict = dataclasses.field(default_factory=dict)   # [forecast_train] fields that differ for it
+
+    def __post_init__(self):
+        if self.init not in PRED_INITS:
+            raise ConfigError(f"forecast_pred.init: expected one of {', '.join(PRED_INITS)}, got {self.init!r}")
+        if not isinstance(self.train, dict):
+            raise ConfigError(f"forecast_pred.train: expected a table of [forecast_train] fields, got {self.train!r}")
+
+
+def pred_forecast_setup(config: dict) -> tuple[dict, str]:
+    """The config the ``pred`` forecaster trains with (``[forecast_train]`` updated by
+    ``[forecast_pred.train]``) and how it starts (``PredForecastConfig.init``)."""
+    from forecasting.train import ForecastTrainConfig
+
+    pred = from_dict(PredForecastConfig, config.get("forecast_pred"), "forecast_pred")
+    train = {**config.get("forecast_train", {}), **pred.train}
+    from_dict(ForecastTrainConfig, train, "forecast_pred.train")   # refuses a key [forecast_train] lacks
+    return {**config, "forecast_train": train}, pred.init
+
+
 def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: bool = False,
                   pred_maps: str | Path | list | None = None, config_path: str | None = None,
-                  log=print) -> dict:
-    """Run every stage and return the metrics written to ``out_dir/metrics.json``."""
+                  log=print, command: str | None = None) -> dict:
+    """Run every stage and return the metrics written to ``out_dir/metrics.json``.
+
+    ``command`` is the command line that asked for the run, for ``run.json`` (by default
+    ``vmnbench run --config <config_path>``)."""
     from forecasting.samples import ForecastDataConfig
 
     out_dir = Path(out_dir)
     bench = from_dict(BenchmarkConfig, config.get("benchmark"), "benchmark")
     data_config = from_dict(ForecastDataConfig, config.get("forecast_data"), "forecast_data")
     stages = Stages(out_dir, force=retrain, log=log)
-    write_run_info(out_dir, config, seed, f"vmnbench run --config {config_path}")
+    write_run_info(out_dir, config, seed, command or f"vmnbench run --config {config_path}")
 
     splits = _needed_splits(config, bench, stages, pred_maps)
     data_dir = _generate(config, bench, seed, stages, splits)
@@ -84,14 +121,19 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
                              "pred_maps": _paths_text(pred_maps),
                              "map_checkpoint": file_hash(map_pt) if map_pt is not None else None,
                              "map_inference": _map_inference(config) if map_pt is not None else None,
+                             "forecast_pred": dataclasses.asdict(from_dict(PredForecastConfig,
+                                                                           config.get("forecast_pred"),
+                                                                           "forecast_pred")),
                              "git_commit": run_info["git_commit"], "vmnbench_version": run_info["vmnbench_version"]}}
     started = time.perf_counter()
     metrics["map"] = {m: map_ap(pred_test, gt_test, m) for m in ("chamfer", "frechet")}
 
     from forecasting.inference import load_model as load_forecaster
 
-    forecaster_paths = {source: _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, seed,
-                                            stages, data_config, map_pt) for source in ("none", "gt", "pred")}
+    forecaster_paths: dict[str, Path] = {}
+    for source in ("none", "gt", "pred"):   # gt before pred: a warm-started pred begins from it
+        forecaster_paths[source] = _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, seed,
+                                               stages, data_config, map_pt, forecaster_paths.get("gt"))
     metrics["run"]["forecasters"] = {source: file_hash(path) for source, path in forecaster_paths.items()}
     forecasters = {source: load_forecaster(path) for source, path in forecaster_paths.items()}
     forecasting, errors, test_samples = _evaluate_forecasters(forecasters, frames["test"], pred_paths["test"],
@@ -238,21 +280,37 @@ def _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, l
     stages.run("train-map", {**tables, "data": data_hash, "seed": seed}, [run_dir / "map.pt"],
                lambda: train(model_config(tables["map_model"]), train_config(tables["map_train"]),
                              open_dataset(data_dir, "train"), open_dataset(data_dir, "val"), run_dir, seed=seed,
-                             resume=True))
+                             resume=True), work_dir=run_dir)
     return run_dir / "map.pt"
 
 
 def _shipped_forecaster(source, config, bench, stages, map_pt) -> Path | None:
-    """The shipped ``forecast-<source>.pt`` if its card records this run's config tables and,
-    for ``pred`` with the built-in VectorMapNet, was trained on the predictions of this run's
-    map checkpoint (a new map model makes the old predicted-map forecaster stale); else None."""
+    """The shipped ``forecast-<source>.pt`` if its card records this run's config tables (for
+    ``pred``, those of ``pred_forecast_setup``) and start, else None.
+
+    The start: a ``pred`` model warm-started from a GT-map one (``[forecast_pred] init = "gt"``)
+    is used only beside the very GT-map model it began from, shipped and used too; any other
+    model only if it began from nothing. A ``pred`` model for the built-in VectorMapNet must
+    also have learnt on the predictions of this run's map checkpoint (a new map model makes
+    the old predicted-map forecaster stale).
+    """
     import json
 
+    init_hash = None
+    if source == "pred":
+        shipped_gt = _shipped_forecaster("gt", config, bench, stages, map_pt)
+        config, init = pred_forecast_setup(config)
+        if init == "gt":
+            if shipped_gt is None:   # this run trains its GT-map forecaster: pred must begin from that one
+                return None
+            init_hash = file_hash(shipped_gt)
     shipped = Path(bench.checkpoints) / f"forecast-{source}.pt"
     if not shipped.is_file() or stages.force or not _card_matches(shipped, config, "forecast", source):
         return None
+    card = json.loads(shipped.with_suffix(".json").read_text())
+    if card.get("init_from") != init_hash:
+        return None
     if source == "pred" and map_pt is not None:
-        card = json.loads(shipped.with_suffix(".json").read_text())
         if card.get("map_checkpoint") != file_hash(map_pt) or card.get("map_inference") != _map_inference(config):
             return None
     return shipped
@@ -267,20 +325,26 @@ def _map_inference(config: dict) -> dict:
 
 
 def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, seed, stages, data_config,
-                map_pt) -> Path:
-    """The ``source`` forecaster's checkpoint: the shipped one if it matches this run, else trained."""
+                map_pt, gt_model: Path | None) -> Path:
+    """The ``source`` forecaster's checkpoint: the shipped one if it matches this run, else
+    trained (``pred`` as ``[forecast_pred]`` says: from scratch or from ``gt_model``)."""
     from forecasting.map_sources import build_map_source
     from forecasting.model import ForecastModelConfig
     from forecasting.samples import extract_samples, extract_training_samples
     from forecasting.train import ForecastTrainConfig, train
 
-    tables = {"forecast_model": config.get("forecast_model", {}), "forecast_train": config.get("forecast_train", {}),
-              "forecast_data": config.get("forecast_data", {})}
     shipped = _shipped_forecaster(source, config, bench, stages, map_pt)
     if shipped is not None:
         return shipped
+    init_from = None
+    if source == "pred":
+        config, init = pred_forecast_setup(config)
+        init_from = gt_model if init == "gt" else None
+    init_hash = file_hash(init_from) if init_from is not None else None
+    tables = {"forecast_model": config.get("forecast_model", {}), "forecast_train": config.get("forecast_train", {}),
+              "forecast_data": config.get("forecast_data", {})}
     run_dir = out_dir / f"forecast-{source}"
-    key = {**tables, "source": source, "data": data_hash, "seed": seed,
+    key = {**tables, "source": source, "data": data_hash, "seed": seed, "init_from": init_hash,
            "pred": file_hash(pred_paths["train"]) if source == "pred" else None}
 
     def work():
@@ -290,9 +354,9 @@ def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, s
               extract_samples(frames["val"], val_source, data_config),
               from_dict(ForecastModelConfig, tables["forecast_model"], "forecast_model"),
               from_dict(ForecastTrainConfig, tables["forecast_train"], "forecast_train"),
-              data_config, run_dir, source, seed=seed, resume=True)
+              data_config, run_dir, source, seed=seed, resume=True, init_from=init_from)
 
-    stages.run(f"train-forecast-{source}", key, [run_dir / "model.pt"], work)
+    stages.run(f"train-forecast-{source}", key, [run_dir / "model.pt"], work, work_dir=run_dir)
     return run_dir / "model.pt"
 
 
@@ -381,9 +445,11 @@ def _closed_loop_sensitivity(closed_loop: dict, sensitivity: dict, bench, test_f
 
 def _closed_loop(config, bench, seed, forecasters, map_pt) -> dict:
     """gt, pred (VectorMapNet on live sensors), perturbed levels and none, on the same episodes."""
+    from dataclasses import replace
+
     from sim.closedloop.env import ClosedLoopConfig
     from sim.closedloop.planner import PlannerConfig
-    from sim.closedloop.runner import run_closed_loop
+    from sim.closedloop.runner import run_closed_loop_settings
     from sim.config import sensor_config
 
     table = dict(config.get("closed_loop", {}))
@@ -396,23 +462,20 @@ def _closed_loop(config, bench, seed, forecasters, map_pt) -> dict:
     for strength in bench.closed_loop_strengths:
         settings[f"{bench.closed_loop_perturbation}@{strength:g}"] = {
             "map_source": "perturbed", "perturbation": bench.closed_loop_perturbation, "strength": strength}
-    results = {}
-    from dataclasses import replace
-
     map_model = None
     if map_pt is not None:
         from vmn.model.checkpoint import load_model
         from vmn.model.config import model_config
 
         map_model = load_model(map_pt, inference=model_config(config.get("map_model")))
+    runs = {}
     for name, overrides in settings.items():
         loop = replace(base, **overrides)
-        forecaster = forecasters["none"] if loop.map_source == "none" else forecasters.get(loop.map_source,
-                                                                                          forecasters["gt"])
-        results[name] = run_closed_loop(loop, bench.closed_loop_episodes, seed, forecaster, planner,
-                                        map_model=map_model, sensors=sensor_config(config.get("sensors")),
-                                        workers=bench.workers)["summary"]
-    return results
+        runs[name] = (loop, forecasters["none"] if loop.map_source == "none" else
+                      forecasters.get(loop.map_source, forecasters["gt"]))
+    results = run_closed_loop_settings(runs, bench.closed_loop_episodes, seed, planner, map_model=map_model,
+                                       sensors=sensor_config(config.get("sensors")), workers=bench.workers)
+    return {name: result["summary"] for name, result in results.items()}
 
 
 def _paths_text(paths) -> str | None:

@@ -71,6 +71,11 @@ def _forecast_section(metrics: dict) -> list[str]:
     for name, values in settings.items():
         cells = [_value_with_ci(values, c) for c in columns]
         lines.append(f"| {SETTING_NAMES.get(name, name)} | " + " | ".join(cells) + " |")
+    warm = metrics.get("run", {}).get("forecast_pred") or {}
+    if warm.get("init") == "gt" and "pred" in settings:
+        changed = ", ".join(f"{k} {v}" for k, v in warm.get("train", {}).items()) or "none"
+        lines += ["", "The predicted-map forecaster began from the ground-truth-map one (`[forecast_pred] init = "
+                  f"\"gt\"`; its own `[forecast_train]` fields: {changed})."]
     closure = metrics.get("gap_closure")
     if closure:
         lines += ["", "Gap closure (traj - pred) / (traj - gt): "

@@ -10,25 +10,20 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 import time
 from pathlib import Path
 from typing import Callable
 
 from vmn.io import write_json
 
+WORK_KEY_FILE = ".stage-key"   # in a stage's work_dir: the key its files were written for
+
 
 def key_hash(key) -> str:
     """A short, stable hash of a JSON-able key."""
     text = json.dumps(key, sort_keys=True, default=str)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
-
-
-def file_hash(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()[:16]
 
 
 class Stages:
@@ -39,9 +34,13 @@ class Stages:
         self.timings: dict[str, float] = {}
         self.skipped: list[str] = []
 
-    def run(self, name: str, key, outputs: list[Path], work: Callable[[], None]) -> bool:
+    def run(self, name: str, key, outputs: list[Path], work: Callable[[], None],
+            work_dir: Path | None = None) -> bool:
         """Run ``work`` unless a stamp with the same key exists and every output does.
 
+        ``work_dir`` is a folder the work resumes from (a training run's checkpoints): it is
+        kept only for a rerun of the same key, e.g. after an interruption, and emptied when the
+        key changed or ``force`` is set, so a stage never resumes work done for other inputs.
         Returns True when the stage ran, False when it was skipped.
         """
         digest = key_hash(key)
@@ -54,6 +53,8 @@ class Stages:
                 self.timings[name] = 0.0
                 return False
         self.log(f"[{name}] running")
+        if work_dir is not None:
+            self._prepare(Path(work_dir), digest)
         start = time.perf_counter()
         work()
         seconds = time.perf_counter() - start
@@ -64,3 +65,11 @@ class Stages:
         self.timings[name] = seconds
         self.log(f"[{name}] done in {seconds:.1f} s")
         return True
+
+    def _prepare(self, work_dir: Path, digest: str) -> None:
+        marker = work_dir / WORK_KEY_FILE
+        if work_dir.exists() and (self.force or not marker.is_file() or marker.read_text().strip() != digest):
+            self.log(f"[{work_dir.name}] inputs changed since its files were written: starting afresh")
+            shutil.rmtree(work_dir)
+        work_dir.mkdir(parents=True, exist_ok=True)
+        marker.write_text(digest + "\n")

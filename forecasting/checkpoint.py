@@ -2,15 +2,18 @@
 
 Two files per run:
 
-- ``model.pt`` (the best epoch by validation minFDE; what ``load_model`` reads):
+- ``model.pt`` (the last epoch's model, or the best by validation minFDE with
+  ``keep = "best_val"``; what ``load_model`` reads):
   ``{"format": FORMAT, "version": VERSION, "meta": {...}, "model": state_dict}``
 - ``checkpoint.pt`` (the last epoch; what ``--resume`` reads): the same plus
-  ``optimizer``, ``scheduler``, ``epoch``, ``best_minFDE``, ``torch_rng``.
+  ``optimizer``, ``scheduler``, ``epoch``, ``best``, ``last``, ``torch_rng``,
+  ``train_config``.
 
 ``meta`` holds what rebuilds the model: ``model_config`` and ``data_config``
 (dicts of the dataclasses), ``use_map``, ``map_source``, ``history_steps``,
-``future_steps``. Only tensors and plain Python values are stored, so the safe
-loader reads everything.
+``future_steps``; and ``init_from``, the file hash (``vmn.io.file_hash``) of the
+model a warm-started run began from, or None. Only tensors and plain Python values
+are stored, so the safe loader reads everything.
 """
 from __future__ import annotations
 

@@ -32,6 +32,7 @@ from forecasting.model import ForecastModelConfig, Forecaster, build
 from forecasting.rts import assign_regions, fit_region_centers, rts_loss, select_modes
 from forecasting.samples import ForecastDataConfig, ForecastSample
 from vmn.distributed import deal, rank_and_world
+from vmn.io import file_hash
 
 
 KEEP_CHOICES = ("last", "best_val")
@@ -99,9 +100,10 @@ def evaluate(model: Forecaster, batch: dict[str, torch.Tensor]) -> dict[str, flo
     return forecast_metrics(trajs, probs, batch["future"].numpy())
 
 
-def _meta(model: Forecaster, data_config: ForecastDataConfig, map_source: str) -> dict:
+def _meta(model: Forecaster, data_config: ForecastDataConfig, map_source: str, init_from: str | None) -> dict:
     return {"model_config": asdict(model.config), "data_config": asdict(data_config), "use_map": model.use_map,
-            "map_source": map_source, "history_steps": model.history_steps, "future_steps": model.future_steps}
+            "map_source": map_source, "history_steps": model.history_steps, "future_steps": model.future_steps,
+            "init_from": init_from}
 
 
 def _initial_weights(path: str | Path, model: Forecaster) -> dict:
@@ -142,6 +144,7 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
 
     start_epoch, best, last = 0, {"minFDE": float("inf")}, {}
     resume_path = out_dir / "checkpoint.pt"
+    started_from = None   # the file hash of the init_from model, kept in the meta of every file written
     if resume and resume_path.is_file():
         state = checkpoint.load(resume_path)
         if state.get("train_config") != asdict(train_config) or state["meta"]["map_source"] != map_source:
@@ -152,8 +155,10 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
         scheduler.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["torch_rng"])
         start_epoch, best, last = state["epoch"], dict(state["best"]), dict(state["last"])
+        started_from = state["meta"].get("init_from")
     elif init_from is not None:
         model.load_state_dict(_initial_weights(init_from, model))
+        started_from = file_hash(init_from)
     else:
         endpoints = np.stack([s.future[-1] for s in train_samples])
         if train_config.mirror_prob > 0:  # the regions cover the mirrored endpoints too
@@ -164,7 +169,7 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
     train_batch = collate_for(model, train_samples, data_config)
     val_batch = collate_for(model, val_samples, data_config)
     regions = assign_regions(train_batch["future"][:, -1], model.region_centers)
-    meta = _meta(model, data_config, map_source)
+    meta = _meta(model, data_config, map_source, started_from)
     log_path = out_dir / "log.jsonl"
     out_dir.mkdir(parents=True, exist_ok=True)
     if start_epoch == 0 and rank == 0:

@@ -22,7 +22,10 @@ in a card is typed by hand:
   ``test_inference``, the inference settings they were measured with: ``config`` holds the
   training run's);
 - ``map_checkpoint``, ``map_inference`` (forecast-pred): the hash of the map model whose
-  predictions it trained on, and the inference settings (score threshold, decoding) they had.
+  predictions it trained on, and the inference settings (score threshold, decoding) they had;
+- ``init_from`` (forecasters): the file hash of the model a warm start began from (recorded
+  in the model file itself), or None; the benchmark uses a warm-started ``pred`` model only
+  when it began from the run's own GT-map forecaster (``[forecast_pred] init = "gt"``).
 
 By default the map model comes from ``RUN/map`` and the forecasters from
 ``RUN/forecast-<source>``; ``--map-run`` and ``--forecast-run`` name runs of
@@ -44,9 +47,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from eval.benchmark import model_tables  # noqa: E402
-from eval.stages import file_hash  # noqa: E402
-from vmn.io import write_json  # noqa: E402
+from eval.benchmark import model_tables, pred_forecast_setup  # noqa: E402
+from vmn.io import file_hash, write_json  # noqa: E402
 
 SOURCES = ("none", "gt", "pred")
 
@@ -118,18 +120,24 @@ def keep_model(name: str, metrics: dict, out: Path) -> None:
 
 
 def ship_forecaster(source: str, bench_run: Path, forecast_run: Path | None, metrics: dict, out: Path) -> None:
+    from forecasting.checkpoint import load
+
     run_dir = forecast_run or bench_run / f"forecast-{source}"
     info = _json((forecast_run or bench_run) / "run.json")
+    config = info["config"]
+    if source == "pred" and forecast_run is None:   # the benchmark trained it with [forecast_pred]
+        config, _ = pred_forecast_setup(config)
     log_path = run_dir / "log.jsonl"
     log = [json.loads(line) for line in log_path.read_text().splitlines()] if log_path.is_file() else []
-    card = {"model": f"forecaster, map source {source}", "config": model_tables(info["config"], "forecast"),
+    _check_scored(source, run_dir / "model.pt", metrics, str(run_dir))
+    card = {"model": f"forecaster, map source {source}", "config": model_tables(config, "forecast"),
             "seed": info.get("seed"), "data_manifest": metrics["run"]["data_manifest"],
             "command": info.get("command"), "git_commit": info.get("git_commit"), "training": log,
+            "init_from": load(run_dir / "model.pt")["meta"].get("init_from"),
             "test_metrics": metrics["forecasting"][source]}
     if source == "pred":  # the map model whose predictions it trained on (eval.benchmark checks it)
         card["map_checkpoint"] = metrics["run"].get("map_checkpoint")
         card["map_inference"] = metrics["run"].get("map_inference")
-    _check_scored(source, run_dir / "model.pt", metrics, str(run_dir))
     _copy(run_dir / "model.pt", out / f"forecast-{source}.pt")
     write_json(out / f"forecast-{source}.json", card)
 

@@ -93,6 +93,17 @@ def write_maps(path: str | os.PathLike, maps: Iterable[VectorMap]) -> None:
             handle.write(json.dumps(vector_map.to_dict(), allow_nan=False) + "\n")
 
 
+def file_hash(path: str | os.PathLike) -> str:
+    """The first 16 hex digits of a file's sha256: how runs and cards name the files they used."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()[:16]
+
+
 def save_torch(path: str | os.PathLike, payload: dict) -> None:
     """``torch.save`` atomically: a crash never leaves a half-written checkpoint."""
     import torch

@@ -117,7 +117,7 @@ def _run_key(config: dict, loop_config, args: argparse.Namespace) -> str:
     """What decides an episode's result: the config, the map source, the models, the seed."""
     from dataclasses import asdict
 
-    from eval.stages import file_hash
+    from vmn.io import file_hash
 
     models = {name: file_hash(path) if path is not None and Path(path).is_file() else None
               for name, path in (("map_model", args.map_model), ("forecaster", args.forecaster))}

@@ -106,45 +106,10 @@ def drive_episodes(config: ClosedLoopConfig, seeds, forecaster=None, planner: Pl
     ``drive_episode``) for the seeds in ``trace_seeds``. With ``workers`` > 1 the episodes are
     driven in that many forked processes, each with its own environment; every episode is
     seeded on its own, so the results are those of one process."""
-    seeds, traced = list(seeds), set(trace_seeds)
-    jobs = [(seed, seed in traced) for seed in seeds]
-    bar = tqdm(total=len(jobs), desc=f"closed loop ({config.map_source})", disable=not progress)
-    state = (config, forecaster, map_model, sensors, planner)
-    if workers > 1 and len(jobs) > 1:
-        import multiprocessing
-
-        # fork: the workers inherit the loaded models instead of unpickling them.
-        with multiprocessing.get_context("fork").Pool(min(workers, len(jobs)), _start_worker, state) as pool:
-            for result in pool.imap(_drive_job, jobs):
-                bar.update()
-                yield result
-    else:
-        env = MapClosedLoopEnv(config, forecaster, map_model, sensors)
-        for job in jobs:
-            yield _drive(env, planner, job)
-            bar.update()
-        env.close()
-    bar.close()
-
-
-_WORKER: dict = {}  # a worker process's environment and planner
-
-
-def _start_worker(config, forecaster, map_model, sensors, planner) -> None:
-    import torch
-
-    torch.set_num_threads(1)  # one core per worker process
-    _WORKER.update(env=MapClosedLoopEnv(config, forecaster, map_model, sensors), planner=planner)
-
-
-def _drive_job(job: tuple[int, bool]) -> tuple[dict, dict | None]:
-    return _drive(_WORKER["env"], _WORKER["planner"], job)
-
-
-def _drive(env: MapClosedLoopEnv, planner: PlannerConfig, job: tuple[int, bool]) -> tuple[dict, dict | None]:
-    seed, keep_trace = job
-    trace = {} if keep_trace else None
-    return drive_episode(env, seed, planner, trace=trace), trace
+    traced = set(trace_seeds)
+    jobs = [(config.map_source, seed, seed in traced) for seed in seeds]
+    yield from _drive_jobs({config.map_source: (config, forecaster)}, jobs, planner, map_model, sensors, workers,
+                           f"closed loop ({config.map_source})", progress)
 
 
 def run_closed_loop(config: ClosedLoopConfig, episodes: int, seed: int = 0, forecaster=None,
@@ -154,6 +119,75 @@ def run_closed_loop(config: ClosedLoopConfig, episodes: int, seed: int = 0, fore
     results = [result for result, _ in drive_episodes(config, range(seed, seed + episodes), forecaster, planner,
                                                       map_model, sensors, workers, progress=progress)]
     return {"summary": summarize(results), "episodes": results}
+
+
+def run_closed_loop_settings(settings: dict, episodes: int, seed: int = 0, planner: PlannerConfig = PlannerConfig(),
+                             progress: bool = True, map_model=None, sensors=None, workers: int = 1) -> dict:
+    """``run_closed_loop`` for several settings (name -> ``(config, forecaster)``) on the same
+    episodes, all in one pool of workers: a setting's slowest episodes overlap the next
+    setting's instead of leaving a worker idle, and each worker starts once. The results
+    are those of one ``run_closed_loop`` per setting."""
+    jobs = [(name, episode, False) for name in settings for episode in range(seed, seed + episodes)]
+    results: dict[str, list] = {name: [] for name in settings}
+    for job, (result, _) in zip(jobs, _drive_jobs(settings, jobs, planner, map_model, sensors, workers,
+                                                  "closed loop", progress)):
+        results[job[0]].append(result)
+    return {name: {"summary": summarize(found), "episodes": found} for name, found in results.items()}
+
+
+def _drive_jobs(settings: dict, jobs: list, planner, map_model, sensors, workers: int, desc: str, progress: bool):
+    """Yield ``(metrics, trace or None)`` for each job ``(setting name, seed, keep trace)``, in order."""
+    bar = tqdm(total=len(jobs), desc=desc, disable=not progress)
+    if workers > 1 and len(jobs) > 1:
+        import multiprocessing
+
+        # fork: the workers inherit the loaded models instead of unpickling them.
+        with multiprocessing.get_context("fork").Pool(min(workers, len(jobs)), _start_worker,
+                                                      (settings, map_model, sensors, planner)) as pool:
+            for result in pool.imap(_drive_job, jobs):
+                bar.update()
+                yield result
+    else:
+        driver = _Driver(settings, map_model, sensors, planner)
+        for job in jobs:
+            yield driver(job)
+            bar.update()
+        driver.close()
+    bar.close()
+
+
+class _Driver:
+    """Drives one job at a time, in an environment per setting made on first use."""
+
+    def __init__(self, settings: dict, map_model, sensors, planner: PlannerConfig):
+        self.settings, self.map_model, self.sensors, self.planner = settings, map_model, sensors, planner
+        self.envs: dict[str, MapClosedLoopEnv] = {}
+
+    def __call__(self, job: tuple[str, int, bool]) -> tuple[dict, dict | None]:
+        name, seed, keep_trace = job
+        if name not in self.envs:
+            config, forecaster = self.settings[name]
+            self.envs[name] = MapClosedLoopEnv(config, forecaster, self.map_model, self.sensors)
+        trace = {} if keep_trace else None
+        return drive_episode(self.envs[name], seed, self.planner, trace=trace), trace
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+
+
+_WORKER: dict = {}  # a worker process's driver
+
+
+def _start_worker(settings, map_model, sensors, planner) -> None:
+    import torch
+
+    torch.set_num_threads(1)  # one core per worker process
+    _WORKER["driver"] = _Driver(settings, map_model, sensors, planner)
+
+
+def _drive_job(job: tuple[str, int, bool]) -> tuple[dict, dict | None]:
+    return _WORKER["driver"](job)
 
 
 def summarize(results: list[dict], seed: int = 0) -> dict:

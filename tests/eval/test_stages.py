@@ -38,3 +38,31 @@ def test_an_interrupted_stage_runs_again(tmp_path):
 
 def test_key_hash_is_order_independent():
     assert key_hash({"a": 1, "b": [1, 2]}) == key_hash({"b": [1, 2], "a": 1}) != key_hash({"a": 2, "b": [1, 2]})
+
+
+def test_a_work_dir_is_resumed_only_for_the_same_key(tmp_path):
+    """A training stage resumes its checkpoint after an interruption, but never one written
+    for other inputs (that would hand back the old model under the new key)."""
+    work_dir, out = tmp_path / "train", tmp_path / "train" / "model.pt"
+    stages = Stages(tmp_path, log=lambda _: None)
+
+    def interrupted():
+        (work_dir / "checkpoint.pt").write_text("epoch 1")
+        raise KeyboardInterrupt
+
+    seen = []
+
+    def resuming():
+        seen.append((work_dir / "checkpoint.pt").read_text() if (work_dir / "checkpoint.pt").exists() else None)
+        out.write_text("model")
+
+    with pytest.raises(KeyboardInterrupt):
+        stages.run("train", {"lr": 1}, [out], interrupted, work_dir=work_dir)
+    stages.run("train", {"lr": 1}, [out], resuming, work_dir=work_dir)
+    assert seen == ["epoch 1"]                                          # same key: resumed
+    (work_dir / "checkpoint.pt").write_text("epoch 6")
+    stages.run("train", {"lr": 2}, [out], resuming, work_dir=work_dir)
+    assert seen[-1] is None                                             # new key: started afresh
+    (work_dir / "checkpoint.pt").write_text("epoch 6")
+    Stages(tmp_path, force=True, log=lambda _: None).run("train", {"lr": 2}, [out], resuming, work_dir=work_dir)
+    assert seen[-1] is None                                             # --retrain: afresh too

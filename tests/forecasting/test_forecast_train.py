@@ -12,6 +12,7 @@ from forecasting.map_sources import GroundTruthMap, NoMap
 from forecasting.model import ForecastModelConfig
 from forecasting.samples import ForecastDataConfig, extract_samples
 from forecasting.train import ForecastTrainConfig, train
+from vmn.io import file_hash
 
 TINY = ForecastModelConfig(d_model=32, feedforward=64, motion_layers=1, map_layers=1, social_layers=1,
                            subgraph_layers=2, num_regions=3, proposals_per_region=2, num_modes=3,
@@ -77,11 +78,23 @@ def test_init_from_starts_from_the_given_weights_and_regions(synthetic_frames, t
     fit(synthetic_frames, tmp_path / "warm", epochs=1, lr=1e-12, init_from=tmp_path / "gt" / "model.pt")
     warm = checkpoint.load(tmp_path / "warm" / "model.pt")["model"]
     assert all(torch.allclose(warm[name], start[name], atol=1e-6) for name in start)
+    # The model file records what it began from (a card and the benchmark check it).
+    started_from = checkpoint.load(tmp_path / "warm" / "model.pt")["meta"]["init_from"]
+    assert started_from == file_hash(tmp_path / "gt" / "model.pt")
+    assert checkpoint.load(tmp_path / "gt" / "model.pt")["meta"]["init_from"] is None
     # ...and, without it, at a fresh initialisation far from them.
     fit(synthetic_frames, tmp_path / "cold", epochs=1, lr=1e-12)
     cold = checkpoint.load(tmp_path / "cold" / "model.pt")["model"]
     assert not all(torch.allclose(cold[name], start[name], atol=1e-3) for name in start)
     fit(synthetic_frames, tmp_path / "none", source=NoMap(), name="none", epochs=1)
+    # A resumed warm run keeps that record although it no longer loads the starting model.
+    fit(synthetic_frames, tmp_path / "warm", epochs=2, lr=1e-12, init_from=tmp_path / "gt" / "model.pt")
+    state = checkpoint.load(tmp_path / "warm" / "checkpoint.pt")
+    checkpoint.save(tmp_path / "warm" / "checkpoint.pt", {**state, "epoch": 1})   # as if stopped after epoch 1
+    (tmp_path / "warm" / "model.pt").unlink()
+    (tmp_path / "gt" / "model.pt").rename(tmp_path / "gt" / "moved.pt")
+    fit(synthetic_frames, tmp_path / "warm", epochs=2, lr=1e-12, resume=True)
+    assert checkpoint.load(tmp_path / "warm" / "model.pt")["meta"]["init_from"] == started_from
     with pytest.raises(ValueError, match="--init-from needs"):
         fit(synthetic_frames, tmp_path / "bad", epochs=1, init_from=tmp_path / "none" / "model.pt")
 

@@ -47,6 +47,27 @@ def test_parallel_episodes_equal_sequential_ones():
     np.testing.assert_allclose(runs[0][1][1]["ego"], runs[1][1][1]["ego"])
 
 
+def test_settings_in_one_pool_equal_one_run_per_setting():
+    """The benchmark drives every map setting's episodes in one pool; each setting's episodes
+    must come out as a run of that setting alone gives them."""
+    from sim.closedloop.runner import run_closed_loop, run_closed_loop_settings
+
+    short = {**SHORT, "duration_s": 2.0}
+    settings = {"gt": (ClosedLoopConfig(map_source="gt", **short), None),
+                "dropout": (ClosedLoopConfig(map_source="perturbed", perturbation="dropout", strength=1.0, **short),
+                            None)}
+    pooled = run_closed_loop_settings(settings, episodes=3, seed=4, workers=2, progress=False)
+    assert list(pooled) == ["gt", "dropout"]
+    for name, (config, _) in settings.items():
+        alone = run_closed_loop(config, episodes=3, seed=4, progress=False)
+        assert [e["seed"] for e in pooled[name]["episodes"]] == [4, 5, 6]
+        strip = [{k: v for k, v in e.items() if k != "seconds"} for e in alone["episodes"]]
+        assert [{k: v for k, v in e.items() if k != "seconds"} for e in pooled[name]["episodes"]] == strip
+        assert pooled[name]["summary"] == alone["summary"]
+    assert [e["used_map"] for e in pooled["gt"]["episodes"]] == [1.0] * 3              # each setting its own env
+    assert [e["used_map"] for e in pooled["dropout"]["episodes"]] == [0.0] * 3
+
+
 def test_registered_environment_and_bad_config():
     env = gym.make("vmnbench/MapClosedLoop-v0", config=ClosedLoopConfig(**{**SHORT, "duration_s": 0.5}))
     observation, info = env.reset(seed=0)
