@@ -4,18 +4,19 @@
         vmnbench_regression("runs/nightly", "baselines/nightly.json")
 
 The fixture fails the test with the comparison table when a tracked metric
-regressed or is missing.
+regressed or is missing. The baseline may be a folder of baselines by test split
+fingerprint (see ``eval/regress.py``).
 """
 from __future__ import annotations
 
 import pytest
 
-from eval.regress import compare, format_table, read_baseline, read_run_metrics
+from eval.regress import compare, format_table, read_baseline, read_run_metrics, resolve_baseline
 
 
 def check_regression(run, baseline, tolerance: float = 1.0) -> list:
     """Compare and fail (``pytest.fail``) on a regression; returns the comparison rows."""
-    rows = compare(read_baseline(baseline), read_run_metrics(run), tolerance)
+    rows = compare(read_baseline(resolve_baseline(baseline, run)), read_run_metrics(run), tolerance)
     if any(r.status in ("REGRESSED", "MISSING") for r in rows):
         pytest.fail("metrics regressed against the baseline:\n" + format_table(rows), pytrace=False)
     return rows

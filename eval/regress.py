@@ -16,6 +16,11 @@ another fingerprint (``metrics.json`` ``run.test_data``) scored other scenes, e.
 generated with other package versions or on another kind of CPU (the traffic simulation
 is chaotic, so the last bits of numpy's maths change the scenes): ``data_note`` says so, since
 metrics then move for a reason that is not the models.
+
+A baseline may also be a folder of such files, one per test split, named by fingerprint
+(``baselines/quick/<test_data>.json``): the gate then compares a run with the file of its
+own test split, for presets whose models are trained in the run and so follow the machine
+(``resolve_baseline``).
 """
 from __future__ import annotations
 
@@ -113,6 +118,34 @@ def read_baseline(path: str | Path) -> dict[str, dict]:
         if unknown:
             raise BaselineError(f"{path}: metrics.{name}.{sorted(unknown)[0]}: unknown field")
     return metrics
+
+
+def resolve_baseline(path: str | Path, run_path: str | Path, for_update: bool = False) -> Path:
+    """``path`` itself, or for a folder of baselines the one recorded on the run's test split
+    (with ``for_update``, the file to write: ``<folder>/<fingerprint>.json``)."""
+    path = Path(path)
+    if not path.is_dir():
+        return path
+    fingerprint = read_run_test_data(run_path)
+    if fingerprint is None:
+        raise BaselineError(f"{_run_file(run_path)}: records no test split fingerprint (run.test_data), so no "
+                            f"baseline of {path}/ can be chosen for it")
+    target = path / f"{fingerprint}.json"
+    if not target.is_file() and not for_update:
+        known = sorted(p.stem for p in path.glob("*.json"))
+        raise BaselineError(f"{path}/: no baseline for this run's test split {fingerprint} (it has "
+                            f"{', '.join(known) or 'none'}); this machine generated other scenes. Write one with "
+                            f"`vmnbench regress --baseline {path} --run RUN --update`")
+    return target
+
+
+def template_baseline(path: str | Path) -> Path | None:
+    """A baseline to take the tracked metrics and tolerances from when a folder gets its first
+    file for a new test split: any file already there."""
+    path = Path(path)
+    if not path.is_dir():
+        return path if path.exists() else None
+    return next(iter(sorted(path.glob("*.json"))), None)
 
 
 def _run_file(path: str | Path) -> Path:

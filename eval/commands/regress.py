@@ -5,14 +5,16 @@ import argparse
 from pathlib import Path
 
 from eval.regress import (compare, data_note, format_table, new_baseline, read_baseline, read_run_metrics,
-                          read_run_test_data, write_baseline)
+                          read_run_test_data, resolve_baseline, template_baseline, write_baseline)
 
 NAME = "regress"
 HELP = "compare a run's metrics.json with a baseline file; exit 1 on a regression"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--baseline", required=True, type=Path, help="baseline JSON (see eval/regress.py)")
+    parser.add_argument("--baseline", required=True, type=Path,
+                        help="baseline JSON (see eval/regress.py), or a folder of them named by the test split's "
+                             "fingerprint: the run is compared with the one of its own test split")
     parser.add_argument("--run", required=True, type=Path, help="run directory (or its metrics.json)")
     parser.add_argument("--tolerance", type=float, default=1.0, metavar="SCALE",
                         help="multiply every tolerance in the baseline by SCALE (default: 1.0)")
@@ -24,15 +26,17 @@ def run(args: argparse.Namespace, config: dict) -> int:
     if not args.tolerance >= 0:
         raise ValueError(f"--tolerance: must be >= 0, got {args.tolerance}")
     current = read_run_metrics(args.run)
+    baseline_path = resolve_baseline(args.baseline, args.run, for_update=args.update)
     if args.update:
-        previous = read_baseline(args.baseline) if args.baseline.exists() else None
+        template = baseline_path if baseline_path.exists() else template_baseline(args.baseline)
+        previous = read_baseline(template) if template is not None else None
         baseline = new_baseline(current, previous, read_run_test_data(args.run))
-        write_baseline(args.baseline, baseline)
-        print(f"wrote {args.baseline} ({len(baseline['metrics'])} tracked metrics)")
+        write_baseline(baseline_path, baseline)
+        print(f"wrote {baseline_path} ({len(baseline['metrics'])} tracked metrics)")
         return 0
-    rows = compare(read_baseline(args.baseline), current, args.tolerance)
+    rows = compare(read_baseline(baseline_path), current, args.tolerance)
     print(format_table(rows))
-    note = data_note(args.baseline, args.run)
+    note = data_note(baseline_path, args.run)
     if note:
         print(note)
     failed = [r for r in rows if r.status in ("REGRESSED", "MISSING")]

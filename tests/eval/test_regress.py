@@ -96,6 +96,34 @@ def test_a_run_on_other_test_scenes_is_flagged_but_not_failed(tmp_path, capsys):
     assert "(fingerprint bbbb) is not the baseline's (aaaa)" in out and out.rstrip().endswith("within tolerance")
 
 
+def test_a_folder_of_baselines_compares_each_run_with_its_own_test_split(tmp_path, capsys):
+    folder = tmp_path / "baselines"
+    folder.mkdir()
+    on_a = {**RUN, "run": {"test_data": "aaaa"}}
+    assert main(["regress", "--baseline", str(folder), "--run", str(write_run(tmp_path, on_a, "a")), "--update"]) == 0
+    assert json.loads((folder / "aaaa.json").read_text())["test_data"] == "aaaa"
+    data = json.loads((folder / "aaaa.json").read_text())
+    data["metrics"]["forecasting.pred.minFDE"]["abs_tol"] = 0.5
+    (folder / "aaaa.json").write_text(json.dumps(data))
+    # Another machine's scenes: no baseline for them is a clear error, not a comparison with another split.
+    on_b = {**degraded(forecasting__pred__minFDE=1.9), "run": {"test_data": "bbbb"}}
+    run_b = write_run(tmp_path, on_b, "b")
+    capsys.readouterr()
+    assert main(["regress", "--baseline", str(folder), "--run", str(run_b)]) == 2
+    assert "no baseline for this run's test split bbbb (it has aaaa)" in capsys.readouterr().err
+    # --update adds that split's file, with the tracked metrics and tolerances of the one there.
+    assert main(["regress", "--baseline", str(folder), "--run", str(run_b), "--update"]) == 0
+    written = read_baseline(folder / "bbbb.json")["forecasting.pred.minFDE"]
+    assert written["value"] == 1.9 and written["abs_tol"] == 0.5
+    worse_on_a = {**degraded(forecasting__pred__minFDE=2.2), "run": {"test_data": "aaaa"}}
+    assert main(["regress", "--baseline", str(folder), "--run", str(write_run(tmp_path, worse_on_a, "c"))]) == 1
+    assert main(["regress", "--baseline", str(folder), "--run", str(run_b)]) == 0
+    with pytest.raises(pytest.fail.Exception, match="forecasting.pred.minFDE"):
+        check_regression(tmp_path / "c", folder)
+    assert main(["regress", "--baseline", str(folder), "--run", str(write_run(tmp_path, RUN, "no-fingerprint"))]) == 2
+    assert "records no test split fingerprint" in capsys.readouterr().err
+
+
 def test_bad_baselines_are_refused(tmp_path, capsys):
     path = tmp_path / "bad.json"
     path.write_text(json.dumps({"schema_version": 1, "metrics": {"x": {"value": 1, "better": "up"}}}))
