@@ -140,12 +140,10 @@ def resolve_baseline(path: str | Path, run_path: str | Path, for_update: bool = 
 
 
 def template_baseline(path: str | Path) -> Path | None:
-    """A baseline to take the tracked metrics and tolerances from when a folder gets its first
-    file for a new test split: any file already there."""
+    """For a folder of baselines getting a file for a new test split, a file already there to
+    take the tracked metrics and tolerances from (None for a plain file path, or none there)."""
     path = Path(path)
-    if not path.is_dir():
-        return path if path.exists() else None
-    return next(iter(sorted(path.glob("*.json"))), None)
+    return next(iter(sorted(path.glob("*.json"))), None) if path.is_dir() else None
 
 
 def _run_file(path: str | Path) -> Path:
