@@ -290,14 +290,16 @@ def _shipped_forecaster(source, config, bench, stages, map_pt) -> Path | None:
 
     The start: a ``pred`` model warm-started from a GT-map one (``[forecast_pred] init = "gt"``)
     is used only beside the very GT-map model it began from, shipped and used too; any other
-    model only if it began from nothing. A ``pred`` model for the built-in VectorMapNet must
-    also have learnt on the predictions of this run's map checkpoint (a new map model makes
-    the old predicted-map forecaster stale).
+    model only if it began from nothing. A ``pred`` model must also have learnt on the
+    predictions of this run's map checkpoint (a new map model makes the old predicted-map
+    forecaster stale), so none is shipped for another mapper's maps (``--pred-maps``).
     """
     import json
 
     init_hash = None
     if source == "pred":
+        if map_pt is None:   # --pred-maps: another mapper's maps, which no shipped model learnt on
+            return None
         shipped_gt = _shipped_forecaster("gt", config, bench, stages, map_pt)
         config, init = pred_forecast_setup(config)
         if init == "gt":
@@ -310,9 +312,9 @@ def _shipped_forecaster(source, config, bench, stages, map_pt) -> Path | None:
     card = json.loads(shipped.with_suffix(".json").read_text())
     if card.get("init_from") != init_hash:
         return None
-    if source == "pred" and map_pt is not None:
-        if card.get("map_checkpoint") != file_hash(map_pt) or card.get("map_inference") != _map_inference(config):
-            return None
+    if source == "pred" and (card.get("map_checkpoint") != file_hash(map_pt)
+                             or card.get("map_inference") != _map_inference(config)):
+        return None
     return shipped
 
 
@@ -344,8 +346,10 @@ def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, s
     tables = {"forecast_model": config.get("forecast_model", {}), "forecast_train": config.get("forecast_train", {}),
               "forecast_data": config.get("forecast_data", {})}
     run_dir = out_dir / f"forecast-{source}"
-    key = {**tables, "source": source, "data": data_hash, "seed": seed, "init_from": init_hash,
+    key = {**tables, "source": source, "data": data_hash, "seed": seed,
            "pred": file_hash(pred_paths["train"]) if source == "pred" else None}
+    if init_hash is not None:   # a model that begins from nothing keeps the key it had before warm starts
+        key["init_from"] = init_hash
 
     def work():
         map_source = build_map_source(source, pred_maps=pred_paths["train"] if source == "pred" else None)

@@ -157,7 +157,7 @@ def real_forecasting(av2_root: Path, out_dir: Path, config: dict, train_config: 
         results["scenarios"] = {"cv": score(*constant_velocity(scenarios, model_config.num_modes, data_config.dt),
                                             scenario_gt, seed)}
     for source, samples in (("none", without_map), ("gt", with_map)):
-        run_dir = out_dir / f"forecast-{source}"
+        run_dir = out_dir / f"real-forecast-{source}"   # not the benchmark's forecast-<source>, which it would replace
         train(samples["train"], samples["val"], model_config, train_config, data_config, run_dir, source,
               seed=seed, progress=progress)
         model = load_forecaster(run_dir / "model.pt")

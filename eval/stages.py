@@ -53,6 +53,7 @@ class Stages:
                 self.timings[name] = 0.0
                 return False
         self.log(f"[{name}] running")
+        stamp.unlink(missing_ok=True)   # an interrupted rerun (e.g. under --retrain) must not pass for done
         if work_dir is not None:
             self._prepare(Path(work_dir), digest)
         start = time.perf_counter()

@@ -130,11 +130,14 @@ def ship_forecaster(source: str, bench_run: Path, forecast_run: Path | None, met
     log_path = run_dir / "log.jsonl"
     log = [json.loads(line) for line in log_path.read_text().splitlines()] if log_path.is_file() else []
     _check_scored(source, run_dir / "model.pt", metrics, str(run_dir))
+    init_from = load(run_dir / "model.pt")["meta"].get("init_from")
+    if init_from is not None and init_from != metrics["run"]["forecasters"].get("gt"):
+        raise SystemExit(f"error: {run_dir}/model.pt began from model {init_from}, not from the GT-map forecaster "
+                         f"the run used ({metrics['run']['forecasters'].get('gt')}): no run would reuse it")
     card = {"model": f"forecaster, map source {source}", "config": model_tables(config, "forecast"),
             "seed": info.get("seed"), "data_manifest": metrics["run"]["data_manifest"],
             "command": info.get("command"), "git_commit": info.get("git_commit"), "training": log,
-            "init_from": load(run_dir / "model.pt")["meta"].get("init_from"),
-            "test_metrics": metrics["forecasting"][source]}
+            "init_from": init_from, "test_metrics": metrics["forecasting"][source]}
     if source == "pred":  # the map model whose predictions it trained on (eval.benchmark checks it)
         card["map_checkpoint"] = metrics["run"].get("map_checkpoint")
         card["map_inference"] = metrics["run"].get("map_inference")

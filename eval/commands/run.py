@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 from pathlib import Path
 
@@ -36,7 +37,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
             raise FileNotFoundError(f"--real-data {args.real_data}: no such folder")
         config.setdefault("benchmark", {})["real_data"] = str(args.real_data)
     metrics = run_benchmark(config, args.out, seed=args.seed, retrain=args.retrain, pred_maps=args.pred_maps,
-                            config_path=args.config, command=" ".join(["vmnbench"] + sys.argv[1:]))
+                            config_path=args.config, command=shlex.join(["vmnbench"] + sys.argv[1:]))
     f = metrics["forecasting"]
     print(f"map mAP: chamfer {100 * metrics['map']['chamfer']['mAP']:.1f}, "
           f"frechet {100 * metrics['map']['frechet']['mAP']:.1f}")

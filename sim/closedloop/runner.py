@@ -157,7 +157,8 @@ def _drive_jobs(settings: dict, jobs: list, planner, map_model, sensors, workers
 
 
 class _Driver:
-    """Drives one job at a time, in an environment per setting made on first use."""
+    """Drives one job at a time, in an environment for its setting, made when the setting's
+    first job comes (a setting whose jobs are split between workers gets one in each)."""
 
     def __init__(self, settings: dict, map_model, sensors, planner: PlannerConfig):
         self.settings, self.map_model, self.sensors, self.planner = settings, map_model, sensors, planner
@@ -165,7 +166,8 @@ class _Driver:
 
     def __call__(self, job: tuple[str, int, bool]) -> tuple[dict, dict | None]:
         name, seed, keep_trace = job
-        if name not in self.envs:
+        if name not in self.envs:   # jobs come setting by setting: the last setting's env is done with
+            self.close()
             config, forecaster = self.settings[name]
             self.envs[name] = MapClosedLoopEnv(config, forecaster, self.map_model, self.sensors)
         trace = {} if keep_trace else None
@@ -174,6 +176,7 @@ class _Driver:
     def close(self) -> None:
         for env in self.envs.values():
             env.close()
+        self.envs.clear()
 
 
 _WORKER: dict = {}  # a worker process's driver

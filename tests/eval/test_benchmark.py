@@ -197,6 +197,8 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     other_map.write_bytes((shipped / "map.pt").read_bytes() + b"\0")
     assert _shipped_forecaster("pred", with_shipped, bench, stages, other_map) is None
     assert _shipped_forecaster("gt", with_shipped, bench, stages, other_map) == shipped / "forecast-gt.pt"
+    # Another mapper's maps (--pred-maps, no map checkpoint): no shipped model learnt on them.
+    assert _shipped_forecaster("pred", with_shipped, bench, stages, None) is None
 
 
 def test_the_test_split_fingerprint_ignores_other_splits_and_order(tmp_path, quick_run):
@@ -281,6 +283,18 @@ def test_a_warm_started_pred_forecaster_begins_from_the_runs_gt_one(quick_run, t
     card = json.loads((shipped / "forecast-pred.json").read_text())
     assert card["init_from"] == gt_hash and card["config"]["forecast_train"]["epochs"] == 1
     assert json.loads((shipped / "forecast-gt.json").read_text())["init_from"] is None
+    # A pred model that began from another GT-map model than the run's would never be reused.
+    from forecasting.checkpoint import save
+
+    moved = tmp_path / "moved"
+    shutil.copytree(run, moved)
+    save(moved / "forecast-pred" / "model.pt", {**model, "meta": {**model["meta"], "init_from": "0123456789abcdef"}})
+    scored = json.loads((moved / "metrics.json").read_text())
+    scored["run"]["forecasters"]["pred"] = file_hash(moved / "forecast-pred" / "model.pt")   # as if the run scored it
+    (moved / "metrics.json").write_text(json.dumps(scored))
+    refused = subprocess.run([sys.executable, str(ROOT / "scripts" / "ship_checkpoints.py"), "--run", str(moved),
+                              "--out", str(tmp_path / "refused")], capture_output=True, text=True)
+    assert refused.returncode != 0 and "not from the GT-map forecaster the run used" in refused.stderr
     bench, stages = BenchmarkConfig(checkpoints=str(shipped)), Stages(tmp_path / "stages")
     map_pt = shipped / "map.pt"
     assert pred_forecast_setup(warm)[0]["forecast_train"] == {**config["forecast_train"], "epochs": 1, "lr": 0.0005}

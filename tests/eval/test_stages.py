@@ -32,6 +32,10 @@ def test_an_interrupted_stage_runs_again(tmp_path):
     with pytest.raises(KeyboardInterrupt):
         stages.run("make", {}, [out], broken)
     assert stages.run("make", {}, [out], lambda: out.write_text("whole")) is True
+    # A forced rerun cut short leaves no stamp either, though the first run's stamp and output were there.
+    with pytest.raises(KeyboardInterrupt):
+        Stages(tmp_path, force=True, log=lambda _: None).run("make", {}, [out], broken)
+    assert stages.run("make", {}, [out], lambda: out.write_text("whole")) is True
     with pytest.raises(RuntimeError, match="without writing"):
         stages.run("other", {}, [tmp_path / "never"], lambda: None)
 
