@@ -300,12 +300,13 @@ def _shipped_forecaster(source, config, bench, stages, map_pt) -> Path | None:
     if source == "pred":
         if map_pt is None:   # --pred-maps: another mapper's maps, which no shipped model learnt on
             return None
-        shipped_gt = _shipped_forecaster("gt", config, bench, stages, map_pt)
-        config, init = pred_forecast_setup(config)
+        pred_config, init = pred_forecast_setup(config)
         if init == "gt":
+            shipped_gt = _shipped_forecaster("gt", config, bench, stages, map_pt)
             if shipped_gt is None:   # this run trains its GT-map forecaster: pred must begin from that one
                 return None
             init_hash = file_hash(shipped_gt)
+        config = pred_config
     shipped = Path(bench.checkpoints) / f"forecast-{source}.pt"
     if not shipped.is_file() or stages.force or not _card_matches(shipped, config, "forecast", source):
         return None
