@@ -46,11 +46,15 @@ class BenchmarkConfig:
                                       "class_flip", "truncation")
     strengths: tuple[float, ...] = (0.25, 0.5, 1.0)
     figure_frames: int = 3
-    workers: int = 1
+    workers: int = 1                                 # processes: generation, map prediction, sweep, closed loop
     closed_loop_episodes: int = 0
     closed_loop_perturbation: str = "lateral_shift"
     closed_loop_strengths: tuple[float, ...] = (0.5, 1.0, 1.5)
     real_data: str = ""                              # Argoverse 2 logs: adds the real-data section
+
+    def __post_init__(self):
+        if self.workers < 1:
+            raise ConfigError(f"benchmark.workers: expected at least 1 process, got {self.workers}")
 
 
 PRED_INITS = ("scratch", "gt")
@@ -241,7 +245,8 @@ def _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, p
 
         model = load_model(map_pt, inference=inference)
         for split in needed:
-            write_maps(paths[split], predict_frames(model, open_dataset(data_dir, split), progress=True))
+            write_maps(paths[split], predict_frames(model, open_dataset(data_dir, split), progress=True,
+                                                    workers=bench.workers))
 
     stages.run("predict-map", {"checkpoint": file_hash(map_pt), "data": data_hash, "splits": list(needed),
                                "inference": _map_inference(config)},
@@ -397,29 +402,37 @@ def _evaluate_forecasters(forecasters, test_frames, pred_test_path, data_config,
 
 def _sensitivity(gt_model, test_frames, test_samples, gt_test, bench, seed, log) -> dict:
     """Map quality against downstream error: the GT-map forecaster fed perturbed maps
-    (on ``test_samples``, the test split's samples, each setting's maps swapped in)."""
+    (on ``test_samples``, the test split's samples, each setting's maps swapped in).
+    The settings are independent, so ``bench.workers`` processes share them out."""
+    from vmn.parallel import forked_imap
+
+    settings = [(family, strength) for family in bench.perturbations for strength in bench.strengths
+                if not (family in ("dropout", "class_flip", "truncation") and strength > 1)]
+    state = (gt_model, test_frames, test_samples, gt_test, seed)
+    curves, map_quality, downstream = {family: [] for family in bench.perturbations}, [], []
+    for (family, strength), point in zip(settings, forked_imap(_sweep_point, state, settings, bench.workers)):
+        curves[family].append(point)
+        map_quality.append(point["mAP"])
+        downstream.append(point["minFDE"])
+        log(f"[sensitivity] {family} {strength:g}: mAP {100 * point['mAP']:.1f}, minFDE {point['minFDE']:.3f}")
+    return {"spearman_map_vs_minFDE": spearman(map_quality, downstream), "curves": curves}
+
+
+def _sweep_point(state: tuple, setting: tuple[str, float]) -> dict:
+    """One perturbation family at one strength: the perturbed maps' Chamfer mAP and the
+    GT-map forecaster's errors on them."""
     from forecasting.evaluate import score
     from forecasting.map_sources import build_map_source
     from forecasting.samples import with_maps
 
-    futures = np.stack([s.future for s in test_samples])
-    curves, map_quality, downstream = {}, [], []
-    for family in bench.perturbations:
-        points = []
-        for strength in bench.strengths:
-            if family in ("dropout", "class_flip", "truncation") and strength > 1:
-                continue
-            source = build_map_source("perturbed", perturbation=family, strength=strength, seed=seed)
-            quality = _perturbed_quality(source, test_frames, gt_test)
-            trajs, probs = gt_model.predict_samples(with_maps(test_samples, test_frames, source))
-            result = score(trajs, probs, futures, seed)
-            points.append({"strength": strength, "mAP": quality, "minADE": result["minADE"],
-                           "minFDE": result["minFDE"], "MR": result["MR"]})
-            map_quality.append(quality)
-            downstream.append(result["minFDE"])
-            log(f"[sensitivity] {family} {strength:g}: mAP {100 * quality:.1f}, minFDE {result['minFDE']:.3f}")
-        curves[family] = points
-    return {"spearman_map_vs_minFDE": spearman(map_quality, downstream), "curves": curves}
+    gt_model, test_frames, test_samples, gt_test, seed = state
+    family, strength = setting
+    source = build_map_source("perturbed", perturbation=family, strength=strength, seed=seed)
+    quality = _perturbed_quality(source, test_frames, gt_test)
+    trajs, probs = gt_model.predict_samples(with_maps(test_samples, test_frames, source))
+    result = score(trajs, probs, np.stack([s.future for s in test_samples]), seed)
+    return {"strength": strength, "mAP": quality, "minADE": result["minADE"], "minFDE": result["minFDE"],
+            "MR": result["MR"]}
 
 
 def _perturbed_quality(source, test_frames, gt_test) -> float:

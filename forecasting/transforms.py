@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vmn.types import MapElement, VectorMap
+from vmn.types import VectorMap
 
 
 def se2(x: float, y: float, yaw: float) -> np.ndarray:
@@ -52,6 +52,7 @@ def transform_map(vector_map: VectorMap, transform: np.ndarray) -> VectorMap:
     The returned map keeps the source map's window, which stays the window of the
     frame the map was made in (the window is not a box in the new frame).
     """
-    elements = [MapElement(e.label, apply(transform, e.points), e.score, e.point_scores)
-                for e in vector_map.elements]
+    if not np.all(np.isfinite(transform)):
+        raise ValueError(f"transform_map: the transform has a non-finite entry (NaN or inf pose?): {transform.tolist()}")
+    elements = [e.with_points(apply(transform, e.points)) for e in vector_map.elements]
     return VectorMap(vector_map.frame_id, elements, vector_map.window)

@@ -9,6 +9,8 @@ seconds.
 """
 from __future__ import annotations
 
+import copy
+
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -117,6 +119,17 @@ class MapElement:
             if not np.all(np.isfinite(scores)):
                 raise ValueError("point_scores: non-finite value (NaN or inf)")
             self.point_scores = scores
+
+    def with_points(self, points: np.ndarray) -> "MapElement":
+        """This element with ``points`` (float64, the shape of its own) in their place; label and
+        scores kept. For an element moved rigidly, whose points stay finite if the move is: the
+        checks of ``__post_init__`` are not run again, since the forecasting samples move every
+        map element into each agent's frame (over 800,000 of them in one benchmark run)."""
+        if not isinstance(points, np.ndarray) or points.shape != self.points.shape or points.dtype != np.float64:
+            raise ValueError(f"points: expected a float64 array of shape {self.points.shape}")
+        moved = copy.copy(self)
+        moved.points = points
+        return moved
 
     @property
     def is_closed(self) -> bool:

@@ -21,6 +21,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(--dataset is the same option)")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="processes of one torch thread each, one batch at a time (default: 1); on a "
+                             "small CPU model more processes beat more threads")
     parser.add_argument("--shard", metavar="i/N", help="predict only shard i of N of the frames (see vmn/shards.py); "
                         "the shards' files together cover the split, and `vmnbench run --pred-maps` or "
                         "`vmnbench evaluate --pred` take them all")
@@ -33,6 +36,8 @@ def run(args: argparse.Namespace, config: dict) -> int:
     from vmn.model.config import inference_source
     from vmn.shards import ShardView, parse_shard
 
+    if args.workers < 1:
+        raise ValueError(f"--workers: expected at least 1, got {args.workers}")
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)   # only top-p decoding draws random numbers; greedy is deterministic
@@ -44,7 +49,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
     if len(frames) == 0:
         raise ValueError(f"{args.data}: the {args.split} split has no frames")
     frames = ShardView(frames, shard)
-    maps = predict_frames(model, frames, args.batch_size, progress=True)
+    maps = predict_frames(model, frames, args.batch_size, progress=True, workers=args.workers)
     write_maps(args.out, maps)
     print(f"wrote {args.out} ({len(maps)} frames, {sum(len(m.elements) for m in maps)} elements)")
     return 0

@@ -270,22 +270,32 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
             xy, heading = _along(shifted, s)
             ego = Trace(times, xy[:, 0], xy[:, 1], heading, v, cfg.ego_length, cfg.ego_width)
             near = _near(ego, agent_traces, score_cfg)
-            collided = bool(at_fault_collisions(ego, near, score_cfg))
-            outside = 0.0 if drivable is None else float(np.max(shapely.distance(
-                shapely.points(ego.corners().reshape(-1, 2)), drivable)))
-            multiplier = float(not collided) * float(outside <= cfg.drivable_margin)
-            ttc_ok = float(min_time_to_collision(ego, near, score_cfg).min() >= score_cfg.ttc_threshold)
-            # Progress is the distance driven along the proposal's own path: measured along the
-            # unshifted one, an offset to the inside of a curve would look further.
-            progress = s[-1] / max(speed_limit * cfg.horizon, 1e-6)
-            weighted = (5 * min(progress, 1.0) + 5 * ttc_ok + 2 * comfort_score(ego, score_cfg)) / 12
             # Prefer the lane centre on ties: PDM-Closed scores offsets the same way.
-            score = multiplier * weighted - 1e-3 * abs(offset)
+            score = -1e-3 * abs(offset)
+            # The at-fault and drivable-area multipliers: where either is 0 the weighted terms
+            # count for nothing, so they are computed only where both are 1.
+            if not (at_fault_collisions(ego, near, score_cfg) or _leaves_drivable(ego, drivable, cfg.drivable_margin)):
+                ttc_ok = float(min_time_to_collision(ego, near, score_cfg).min() >= score_cfg.ttc_threshold)
+                # Progress is the distance driven along the proposal's own path: measured along the
+                # unshifted one, an offset to the inside of a curve would look further.
+                progress = s[-1] / max(speed_limit * cfg.horizon, 1e-6)
+                score += (5 * min(progress, 1.0) + 5 * ttc_ok + 2 * comfort_score(ego, score_cfg)) / 12
             if best is None or score > best[0]:
                 best = (score, offset, float(target), xy, v, accel[0])
     score, offset, target, xy, v, acceleration = best
     return Plan(xy, v, float(acceleration), _pure_pursuit(xy, speed, cfg), float(score), offset, target, from_map,
                 _with_tail(path, cfg.memory_tail) if on_lane else None, from_memory)
+
+
+def _leaves_drivable(ego: Trace, drivable, margin: float) -> bool:
+    """Whether a footprint corner of ``ego`` lies more than ``margin`` outside ``drivable``
+    (None: no drivable area, nothing to leave). The distance is measured only for the corners
+    outside it, which are few: every corner inside is at distance 0."""
+    if drivable is None:
+        return False
+    corners = ego.corners().reshape(-1, 2)
+    outside = corners[~shapely.intersects_xy(drivable, corners[:, 0], corners[:, 1])]
+    return len(outside) > 0 and float(np.max(shapely.distance(shapely.points(outside), drivable))) > margin
 
 
 def _near(ego: Trace, agents: list[Trace], score_cfg: ScoreConfig) -> list[Trace]:
@@ -408,8 +418,10 @@ def _offset_path(path: np.ndarray, offset: float) -> np.ndarray:
 
 
 def _drivable_area(corridors: list[tuple[np.ndarray, float]], cfg: PlannerConfig):
-    return shapely.union_all([shapely.LineString(_extended(c, _length(c) + cfg.path_length))
+    area = shapely.union_all([shapely.LineString(_extended(c, _length(c) + cfg.path_length))
                               .buffer(half, cap_style="flat") for c, half in corridors])
+    shapely.prepare(area)   # every proposal asks which of its corners lie in it
+    return area
 
 
 def _with_tail(path: np.ndarray, length: float) -> np.ndarray:

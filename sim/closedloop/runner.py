@@ -9,6 +9,7 @@ from tqdm import tqdm
 from sim.closedloop.env import ClosedLoopConfig, MapClosedLoopEnv
 from sim.closedloop.planner import AgentForecast, PlannerConfig, plan
 from vmn.geometry import world_to_ego_xy
+from vmn.parallel import forked_imap
 
 TRACE_MAP_EVERY = 20  # steps between the maps a trace plot keeps
 TRACE_FRAME_EVERY = 5  # steps between the snapshots an animation of the trace shows
@@ -136,24 +137,18 @@ def run_closed_loop_settings(settings: dict, episodes: int, seed: int = 0, plann
 
 
 def _drive_jobs(settings: dict, jobs: list, planner, map_model, sensors, workers: int, desc: str, progress: bool):
-    """Yield ``(metrics, trace or None)`` for each job ``(setting name, seed, keep trace)``, in order."""
-    bar = tqdm(total=len(jobs), desc=desc, disable=not progress)
-    if workers > 1 and len(jobs) > 1:
-        import multiprocessing
-
-        # fork: the workers inherit the loaded models instead of unpickling them.
-        with multiprocessing.get_context("fork").Pool(min(workers, len(jobs)), _start_worker,
-                                                      (settings, map_model, sensors, planner)) as pool:
-            for result in pool.imap(_drive_job, jobs):
-                bar.update()
-                yield result
-    else:
-        driver = _Driver(settings, map_model, sensors, planner)
-        for job in jobs:
-            yield driver(job)
-            bar.update()
+    """Yield ``(metrics, trace or None)`` for each job ``(setting name, seed, keep trace)``, in order,
+    driven in ``workers`` processes (``vmn.parallel``), each with a ``_Driver`` of its own."""
+    driver = _Driver(settings, map_model, sensors, planner)
+    try:
+        yield from tqdm(forked_imap(_drive_job, driver, jobs, workers), total=len(jobs), desc=desc,
+                        disable=not progress)
+    finally:
         driver.close()
-    bar.close()
+
+
+def _drive_job(driver: "_Driver", job: tuple[str, int, bool]) -> tuple[dict, dict | None]:
+    return driver(job)
 
 
 class _Driver:
@@ -177,20 +172,6 @@ class _Driver:
         for env in self.envs.values():
             env.close()
         self.envs.clear()
-
-
-_WORKER: dict = {}  # a worker process's driver
-
-
-def _start_worker(settings, map_model, sensors, planner) -> None:
-    import torch
-
-    torch.set_num_threads(1)  # one core per worker process
-    _WORKER["driver"] = _Driver(settings, map_model, sensors, planner)
-
-
-def _drive_job(job: tuple[str, int, bool]) -> tuple[dict, dict | None]:
-    return _WORKER["driver"](job)
 
 
 def summarize(results: list[dict], seed: int = 0) -> dict:

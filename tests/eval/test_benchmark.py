@@ -329,3 +329,12 @@ def test_the_pred_forecaster_trains_like_the_others_by_default():
 
     config = load_config(QUICK)
     assert pred_forecast_setup(config) == (config, "scratch")
+
+
+@pytest.mark.parametrize("workers", [0, -2, 1.5, "2"])
+def test_a_bad_number_of_workers_is_refused(workers):
+    from eval.benchmark import BenchmarkConfig
+    from vmn.config import ConfigError, from_dict
+
+    with pytest.raises(ConfigError, match="benchmark.workers"):
+        from_dict(BenchmarkConfig, {"workers": workers}, "benchmark")

@@ -162,3 +162,17 @@ def test_swapping_maps_equals_cutting_the_samples_again(synthetic_frames, source
             assert [e.label for e in a.map.elements] == [e.label for e in b.map.elements]
             for ea, eb in zip(a.map.elements, b.map.elements):
                 np.testing.assert_array_equal(ea.points, eb.points)
+
+
+def test_a_moved_map_keeps_labels_and_scores_and_a_non_finite_move_is_refused():
+    from vmn.types import MapElement, VectorMap
+
+    element = MapElement("divider", [[0.0, 0.0], [1.0, 0.0], [2.0, 1.0]], 0.4, [0.1, 0.2, 0.3])
+    moved = transform_map(VectorMap("f", [element]), se2(1.0, 2.0, np.pi / 2)).elements[0]
+    np.testing.assert_allclose(moved.points, [[1.0, 2.0], [1.0, 3.0], [0.0, 4.0]], atol=1e-12)
+    assert (moved.label, moved.score, list(moved.point_scores)) == ("divider", 0.4, [0.1, 0.2, 0.3])
+    assert element.points[1].tolist() == [1.0, 0.0]   # the source element is left as it was
+    with pytest.raises(ValueError, match="non-finite"):
+        transform_map(VectorMap("f", [element]), se2(np.nan, 0.0, 0.0))
+    with pytest.raises(ValueError, match="shape"):
+        element.with_points(np.zeros((2, 2)))

@@ -196,3 +196,29 @@ def test_a_scene_does_not_depend_on_the_scenes_its_process_made_before(make_scen
     again = make_scene("proc_road", index=3, sensors={"lidar": False, "cameras": False})
     for key in first:
         np.testing.assert_array_equal(first[key], again[key], err_msg=key)
+
+
+def _frame_and_inherited_files(data, i):
+    frame = data[i]
+    return frame, sum(hasattr(shard, "opened_by_the_parent") for shard, _, _ in data._open.values())
+
+
+def test_forked_workers_read_the_frames_their_parent_has_open(quick_dataset):
+    """The parent has the split's shards open when it forks. Reading them through the parent's
+    files would share their offsets (a seek in one process moves the other's read), so each
+    worker opens its own (the parent's are marked here), and reads every frame's bytes."""
+    from vmn.datasets import open_dataset
+    from vmn.parallel import forked_imap
+
+    root, _ = quick_dataset
+    frames = open_dataset(root, "train")
+    expected = [frames[i] for i in range(len(frames))]
+    for shard, _, _ in frames._open.values():
+        shard.opened_by_the_parent = True
+    got = list(forked_imap(_frame_and_inherited_files, frames, range(len(frames)), workers=2))
+    assert len(got) == len(expected) > 1
+    for a, (b, inherited) in zip(expected, got):
+        assert inherited == 0
+        assert a.frame_id == b.frame_id and a.gt_map.elements == b.gt_map.elements
+        assert all(np.array_equal(x.image, y.image) for x, y in zip(a.cameras, b.cameras))
+        assert np.array_equal(a.lidar, b.lidar)

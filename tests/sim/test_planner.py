@@ -1,6 +1,9 @@
 """The planner in the ego frame on hand-made maps and forecasts."""
 import numpy as np
 import pytest
+import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from sim.closedloop.planner import AgentForecast, PlannerConfig, lane_centerlines, plan
 from vmn.types import MapElement, VectorMap
@@ -160,3 +163,20 @@ def test_braking_stops_at_standstill_and_never_reverses():
     step = PlannerConfig().step
     assert -0.3 / step - 1e-9 <= result.acceleration < 0.0
     assert (result.speeds >= 0.0).all()
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-12, 12), st.floats(-6, 6), st.floats(-np.pi, np.pi), st.floats(0.0, 0.5), st.floats(1.0, 4.0))
+def test_leaving_the_drivable_area_is_the_largest_corner_distance_beyond_the_margin(x, y, heading, margin, half):
+    """``_leaves_drivable`` measures only the corners outside the (prepared) area: the same
+    answer as the largest distance of all the footprint's corners, whichever side of the edge."""
+    from sim.closedloop.metrics import Trace
+    from sim.closedloop.planner import _drivable_area, _leaves_drivable
+
+    times = np.arange(3) * 0.1
+    ego = Trace(times, x + times * 5, np.full(3, y), np.full(3, heading), np.full(3, 5.0), 5.0, 2.0)
+    centre = np.array([[-20.0, 0.0], [0.0, 1.0], [20.0, -2.0]])
+    area = _drivable_area([(centre, half)], PlannerConfig())
+    every_corner = float(np.max(shapely.distance(shapely.points(ego.corners().reshape(-1, 2)), area)))
+    assert _leaves_drivable(ego, area, margin) == (every_corner > margin)
+    assert not _leaves_drivable(ego, None, margin)

@@ -309,3 +309,15 @@ def test_ddp_with_two_gloo_processes(tmp_path):
     for rank in (0, 1):
         assert (tmp_path / "run" / f"rank{rank}.txt").read_text() == "steps 4 world 2"
     assert load_checkpoint(tmp_path / "run" / "map.pt")["model"]
+
+
+def test_predicting_in_two_processes_gives_the_maps_of_one(frames, overfit_run):
+    """``workers=2`` shares the same batches out to two forked processes of one thread each:
+    greedy maps equal those of one process with one thread (this module's setting), in order."""
+    out, _ = overfit_run
+    model = load_model(out / "map.pt")
+    alone = predict_frames(model, frames, batch_size=1)
+    shared = predict_frames(model, frames, batch_size=1, workers=2)
+    assert [m.frame_id for m in shared] == [f.frame_id for f in frames]
+    assert any(m.elements for m in alone)
+    assert [m.elements for m in shared] == [m.elements for m in alone]

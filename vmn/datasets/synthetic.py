@@ -27,6 +27,8 @@ frame loads without its neighbours' sensors:
 """
 from __future__ import annotations
 
+import os
+
 import json
 from collections import OrderedDict
 from pathlib import Path
@@ -76,6 +78,7 @@ class SyntheticDataset(Sequence):
         self.scenes = self.manifest["splits"][split]
         self._index = [(s, k) for s, scene in enumerate(self.scenes) for k in range(scene["frames"])]
         self._open: OrderedDict[int, tuple] = OrderedDict()
+        self._opened_by = os.getpid()
         window = self.manifest["window"]
         self.window = window
 
@@ -103,6 +106,10 @@ class SyntheticDataset(Sequence):
         return _tracks(meta, tracks, 0, len(tracks["tracks_t"]))
 
     def _shard(self, s: int):
+        if self._opened_by != os.getpid():
+            # A forked worker (vmn.parallel): the shards its parent opened share their file offsets
+            # with the parent's, so reading them here would garble both; it opens its own.
+            self._open, self._opened_by = OrderedDict(), os.getpid()
         if s in self._open:
             self._open.move_to_end(s)
             return self._open[s]

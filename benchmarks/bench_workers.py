@@ -1,0 +1,99 @@
+"""``benchmark.workers``: the stages of ``vmnbench run`` that share their work out over processes,
+timed with 1 worker (the baseline) and with N, in the same run, on the same inputs.
+
+    .venv/bin/python benchmarks/bench_workers.py [--workers 2] [--frames 48] [--settings 6]
+
+- map prediction: ``predict_frames`` on ``--frames`` synthetic frames (VectorMapNet, the default
+  config's size, random weights; the timing hardly depends on them), the baseline with torch's
+  own choice of threads, as ``vmnbench run`` predicted before;
+- the sensitivity sweep: ``--settings`` perturbed-map settings, each scoring the map AP of the
+  perturbed maps of ``--frames`` test frames of the quick dataset (generated in a temporary
+  folder) and the shipped ground-truth-map forecaster on their samples.
+
+Wall-clock seconds; the ratio only means something on an otherwise idle machine with at
+least ``--workers`` cores. Each pair of runs must also give the same results, which is checked.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def timed(function):
+    started = time.perf_counter()
+    result = function()
+    return time.perf_counter() - started, result
+
+
+def bench_prediction(frame_count: int, workers: int) -> tuple[float, float]:
+    from vmn.model.config import model_config
+    from vmn.model.predict import predict_frames
+    from vmn.model.synthetic import toy_frames
+    from vmn.model.vectormapnet import VectorMapNet
+
+    config = tomllib.loads((ROOT / "configs" / "default.toml").read_text())
+    torch.manual_seed(0)
+    model = VectorMapNet(model_config(config["map_model"])).eval()
+    frames = toy_frames(frame_count, seed=0)
+    alone, maps_alone = timed(lambda: predict_frames(model, frames))
+    shared, maps_shared = timed(lambda: predict_frames(model, frames, workers=workers))
+    same = [[(e.label, e.points.round(3).tolist()) for e in m.elements] for m in maps_alone] == \
+        [[(e.label, e.points.round(3).tolist()) for e in m.elements] for m in maps_shared]
+    print(f"predict_frames, {frame_count} frames: {alone:.1f} s with 1 process ({torch.get_num_threads()} "
+          f"threads), {shared:.1f} s with {workers} (1 thread each): {alone / shared:.2f}x"
+          f"{'' if same else '  (maps differ beyond 1 mm!)'}")
+    return alone, shared
+
+
+def bench_sweep(frame_count: int, setting_count: int, workers: int) -> tuple[float, float]:
+    import tempfile
+
+    from eval.benchmark import BenchmarkConfig, _sensitivity
+    from forecasting.frames_io import load_split
+    from forecasting.inference import load_model
+    from forecasting.map_sources import build_map_source
+    from forecasting.samples import extract_samples
+    from sim.dataset import generate_dataset, quick_config
+
+    with tempfile.TemporaryDirectory() as scratch:
+        generate_dataset(quick_config(), Path(scratch), seed=0, workers=workers, splits=("test",))
+        frames = load_split(Path(scratch), "test")[:frame_count]
+    model = load_model(ROOT / "checkpoints" / "default" / "forecast-gt.pt")
+    samples = extract_samples(frames, build_map_source("none"), model.data_config)
+    gt = [f.gt_map for f in frames]
+    families = ("vertex_jitter", "lateral_shift", "dropout", "false_positive", "class_flip", "truncation")
+    bench = BenchmarkConfig(perturbations=families[:setting_count], strengths=(0.5,))
+    quiet = dict(log=lambda line: None)
+    alone, one = timed(lambda: _sensitivity(model, frames, samples, gt, bench, 0, **quiet))
+    shared, many = timed(lambda: _sensitivity(model, frames, samples, gt,
+                                              BenchmarkConfig(**{**bench.__dict__, "workers": workers}), 0, **quiet))
+    close = np.allclose([p["minFDE"] for c in one["curves"].values() for p in c],
+                        [p["minFDE"] for c in many["curves"].values() for p in c], atol=1e-5)
+    print(f"sensitivity sweep, {len(bench.perturbations)} settings x {len(frames)} frames ({len(samples)} samples): "
+          f"{alone:.1f} s with 1 process, {shared:.1f} s with {workers}: {alone / shared:.2f}x"
+          f"{'' if close else '  (results differ!)'}")
+    return alone, shared
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--frames", type=int, default=48)
+    parser.add_argument("--settings", type=int, default=6)
+    args = parser.parse_args()
+    print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}")
+    bench_prediction(args.frames, args.workers)
+    bench_sweep(args.frames, args.settings, args.workers)
+
+
+if __name__ == "__main__":
+    main()
