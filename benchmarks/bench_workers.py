@@ -1,14 +1,18 @@
 """``benchmark.workers``: the stages of ``vmnbench run`` that share their work out over processes,
 timed with 1 worker (the baseline) and with N, in the same run, on the same inputs.
 
-    .venv/bin/python benchmarks/bench_workers.py [--workers 2] [--frames 48] [--settings 6]
+    .venv/bin/python benchmarks/bench_workers.py [--workers 2] [--frames 120] [--settings 6] [--data DIR]
 
 - map prediction: ``predict_frames`` on ``--frames`` synthetic frames (VectorMapNet, the default
   config's size, random weights; the timing hardly depends on them), the baseline with torch's
   own choice of threads, as ``vmnbench run`` predicted before;
 - the sensitivity sweep: ``--settings`` perturbed-map settings, each scoring the map AP of the
-  perturbed maps of ``--frames`` test frames of the quick dataset (generated in a temporary
-  folder) and the shipped ground-truth-map forecaster on their samples.
+  perturbed maps of ``--frames`` test frames and the shipped ground-truth-map forecaster on
+  their samples. The frames are ``--data``'s test split (e.g. the default dataset that
+  ``vmnbench run`` generates), else those of the quick preset with 12 test scenes, generated
+  into a temporary folder.
+
+Both pairs start after a warm-up call, so that neither pays for the first imports.
 
 Wall-clock seconds; the ratio only means something on an otherwise idle machine with at
 least ``--workers`` cores. Each pair of runs must also give the same results, which is checked.
@@ -44,6 +48,7 @@ def bench_prediction(frame_count: int, workers: int) -> tuple[float, float]:
     torch.manual_seed(0)
     model = VectorMapNet(model_config(config["map_model"])).eval()
     frames = toy_frames(frame_count, seed=0)
+    predict_frames(model, frames[:2])   # warm-up
     alone, maps_alone = timed(lambda: predict_frames(model, frames))
     shared, maps_shared = timed(lambda: predict_frames(model, frames, workers=workers))
     same = [[(e.label, e.points.round(3).tolist()) for e in m.elements] for m in maps_alone] == \
@@ -54,7 +59,7 @@ def bench_prediction(frame_count: int, workers: int) -> tuple[float, float]:
     return alone, shared
 
 
-def bench_sweep(frame_count: int, setting_count: int, workers: int) -> tuple[float, float]:
+def bench_sweep(frame_count: int, setting_count: int, workers: int, data: Path | None) -> tuple[float, float]:
     import tempfile
 
     from eval.benchmark import BenchmarkConfig, _sensitivity
@@ -64,15 +69,23 @@ def bench_sweep(frame_count: int, setting_count: int, workers: int) -> tuple[flo
     from forecasting.samples import extract_samples
     from sim.dataset import generate_dataset, quick_config
 
-    with tempfile.TemporaryDirectory() as scratch:
-        generate_dataset(quick_config(), Path(scratch), seed=0, workers=workers, splits=("test",))
-        frames = load_split(Path(scratch), "test")[:frame_count]
+    if data is None:
+        config = quick_config()
+        config["data"]["test_scenes"] = 12
+        with tempfile.TemporaryDirectory() as scratch:
+            generate_dataset(config, Path(scratch), seed=0, workers=workers, splits=("test",))
+            frames = load_split(Path(scratch), "test")[:frame_count]
+    else:
+        frames = load_split(data, "test")[:frame_count]
     model = load_model(ROOT / "checkpoints" / "default" / "forecast-gt.pt")
     samples = extract_samples(frames, build_map_source("none"), model.data_config)
     gt = [f.gt_map for f in frames]
     families = ("vertex_jitter", "lateral_shift", "dropout", "false_positive", "class_flip", "truncation")
     bench = BenchmarkConfig(perturbations=families[:setting_count], strengths=(0.5,))
     quiet = dict(log=lambda line: None)
+    first = {f.frame_id for f in frames[:2]}
+    _sensitivity(model, frames[:2], [s for s in samples if s.frame_id in first], gt[:2],
+                 BenchmarkConfig(perturbations=families[:1], strengths=(0.5,)), 0, **quiet)   # warm-up
     alone, one = timed(lambda: _sensitivity(model, frames, samples, gt, bench, 0, **quiet))
     shared, many = timed(lambda: _sensitivity(model, frames, samples, gt,
                                               BenchmarkConfig(**{**bench.__dict__, "workers": workers}), 0, **quiet))
@@ -87,12 +100,13 @@ def bench_sweep(frame_count: int, setting_count: int, workers: int) -> tuple[flo
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--frames", type=int, default=48)
+    parser.add_argument("--frames", type=int, default=120)
     parser.add_argument("--settings", type=int, default=6)
+    parser.add_argument("--data", type=Path, default=None, help="a generated dataset (default: quick, generated)")
     args = parser.parse_args()
     print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}")
     bench_prediction(args.frames, args.workers)
-    bench_sweep(args.frames, args.settings, args.workers)
+    bench_sweep(args.frames, args.settings, args.workers, args.data)
 
 
 if __name__ == "__main__":
