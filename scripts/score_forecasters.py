@@ -7,7 +7,9 @@
 A training run keeps two models: ``model.pt`` (the one ``[forecast_train] keep`` names) and
 ``checkpoint.pt`` (the last epoch, for ``--resume``). This scores any of them on the same
 samples, so the choice between them can be checked without retraining. Prints one line a
-checkpoint: minADE, minFDE, MR and the minFDE's 95% bootstrap interval.
+checkpoint: minADE, minFDE, MR and the minFDE's 95% bootstrap interval. ``--paired`` adds
+each checkpoint's minFDE minus the first one's on the same agents, with its interval and
+p-value (``eval.stats.paired_comparison``, as ``vmnbench run`` reports them).
 """
 from __future__ import annotations
 
@@ -17,9 +19,12 @@ from pathlib import Path
 import numpy as np
 
 from eval.commands.train_forecast import _split_frames
+from eval.stats import paired_comparison
 from forecasting.evaluate import score
+from forecasting.frames_io import load_split
 from forecasting.inference import load_model
 from forecasting.map_sources import build_map_source
+from forecasting.metrics import forecast_errors
 from forecasting.samples import extract_samples
 
 
@@ -33,11 +38,16 @@ def main(argv=None) -> int:
                         help="score map models with this source instead of the one each was trained on "
                              "(e.g. a GT-map model on predicted maps)")
     parser.add_argument("--seed", type=int, default=0, help="bootstrap seed (default: 0)")
+    parser.add_argument("--paired", action="store_true",
+                        help="also compare each checkpoint with the first on the same agents")
     args = parser.parse_args(argv)
 
     models = [(path, load_model(path)) for path in args.checkpoints]
-    test = _split_frames(args.data, args.kind, models[0][1].data_config)["test"]
-    samples_by_source = {}
+    if args.kind == "synthetic":   # a generated test split alone will do
+        test = load_split(args.data, "test")
+    else:
+        test = _split_frames(args.data, args.kind, models[0][1].data_config)["test"]
+    samples_by_source, first = {}, None
     for path, model in models:
         source = model.map_source
         if args.map_source and source != "none":
@@ -53,6 +63,17 @@ def main(argv=None) -> int:
         low, high = metrics["ci95"]["minFDE"]
         print(f"{path}  map {source:5s}  minADE {metrics['minADE']:.3f}  minFDE {metrics['minFDE']:.3f} "
               f"[{low:.3f}, {high:.3f}]  MR {100 * metrics['MR']:.1f}%  ({len(samples)} agents)", flush=True)
+        errors = forecast_errors(trajs, probs, np.stack([s.future for s in samples]))["minFDE"]
+        agents = [(s.frame_id, s.track_id) for s in samples]
+        if first is None:
+            first = (path, agents, errors)
+        elif args.paired:
+            if agents != first[1]:
+                raise SystemExit(f"{path}: not the agents of {first[0]}, so no paired comparison")
+            paired = paired_comparison(first[2], errors, seed=args.seed)
+            low, high = paired["ci95"]
+            print(f"    minFDE minus {first[0]}'s: {paired['mean_diff']:+.3f} [{low:+.3f}, {high:+.3f}], "
+                  f"p = {paired['p_value']:.3g}", flush=True)
     return 0
 
 

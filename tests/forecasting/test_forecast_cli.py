@@ -136,11 +136,13 @@ def test_score_forecasters_rescores_what_train_forecast_reported(dataset, tmp_pa
     reported = json.loads((out / "metrics.json").read_text())["forecasting"]["gt"]["minFDE"]
     module = _script("score_forecasters")
     capsys.readouterr()
-    assert module.main(["--data", str(dataset), str(out / "model.pt"), str(out / "checkpoint.pt")]) == 0
+    assert module.main(["--data", str(dataset), str(out / "model.pt"), str(out / "checkpoint.pt"), "--paired"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    scored = [float(line.split("minFDE ")[1].split()[0]) for line in lines]
+    scored = [float(line.split("minFDE ")[1].split()[0]) for line in lines if "minFDE minus" not in line]
     # keep = "last" (the preset): model.pt is the last epoch, so both score alike, as train-forecast said.
     assert scored == [pytest.approx(reported, abs=5e-4)] * 2
+    # ... on the same agents, agent by agent: the paired difference is 0 and nothing like significant.
+    assert [line.split(": ", 1)[1] for line in lines if "minFDE minus" in line] == ["+0.000 [+0.000, +0.000], p = 1"]
 
 
 def test_window_reach_by_hand():
