@@ -3,9 +3,11 @@ timed with 1 worker (the baseline) and with N, in the same run, on the same inpu
 
     .venv/bin/python benchmarks/bench_workers.py [--workers 2] [--frames 120] [--settings 6] [--data DIR]
 
-- map prediction: ``predict_frames`` on ``--frames`` synthetic frames (VectorMapNet, the default
-  config's size, random weights; the timing hardly depends on them), the baseline with torch's
-  own choice of threads, as ``vmnbench run`` predicted before;
+- map prediction: ``predict_frames`` on ``--frames`` toy frames (VectorMapNet, the default
+  config's size, random weights), the baseline with torch's own choice of threads, as
+  ``vmnbench run`` predicted before. How long decoding runs depends on the weights (toy frames
+  take about 60 ms each here, real ones 150-190 ms with the shipped model), so the ratio is the
+  result, not the seconds;
 - the sensitivity sweep: ``--settings`` perturbed-map settings, each scoring the map AP of the
   perturbed maps of ``--frames`` test frames and the shipped ground-truth-map forecaster on
   their samples. The frames are ``--data``'s test split (e.g. the default dataset that

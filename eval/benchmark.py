@@ -246,11 +246,13 @@ def _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, p
         model = load_model(map_pt, inference=inference)
         for split in needed:
             write_maps(paths[split], predict_frames(model, open_dataset(data_dir, split), progress=True,
-                                                    workers=bench.workers))
+                                                    workers=bench.workers, seed=seed))
 
-    stages.run("predict-map", {"checkpoint": file_hash(map_pt), "data": data_hash, "splits": list(needed),
-                               "inference": _map_inference(config)},
-               list(paths.values()), predict)
+    key = {"checkpoint": file_hash(map_pt), "data": data_hash, "splits": list(needed),
+           "inference": _map_inference(config)}
+    if inference.generator.decoding == "top_p":
+        key["seed"] = seed   # the maps are drawn with it
+    stages.run("predict-map", key, list(paths.values()), predict)
     return paths, map_pt
 
 

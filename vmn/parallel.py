@@ -17,19 +17,28 @@ _WORKER: dict = {}   # a worker process's function and state
 def forked_imap(function: Callable[[Any, Any], Any], state: Any, items: Iterable, workers: int) -> Iterator:
     """Yield ``function(state, item)`` for each item, in order.
 
-    With ``workers`` > 1 (and more than one item) the calls run in that many forked processes;
-    each has its own copy of ``state``, so ``function`` may keep per-process caches in it.
-    Otherwise they run here, in turn, on ``state`` itself."""
+    With ``workers`` > 1 and more than one item the calls run in that many forked processes;
+    each has its own copy of ``state``, so ``function`` may keep per-process caches in it. A
+    worker that dies (killed, out of memory) stops the work with a RuntimeError. Otherwise the
+    calls run here, in turn, on ``state`` itself and on this process's torch threads."""
     items = list(items)
     if workers <= 1 or len(items) <= 1:
         for item in items:
             yield function(state, item)
         return
     import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
 
-    with multiprocessing.get_context("fork").Pool(min(workers, len(items)), _start_worker,
-                                                  (function, state)) as pool:
-        yield from pool.imap(_call, items)
+    executor = ProcessPoolExecutor(min(workers, len(items)), mp_context=multiprocessing.get_context("fork"),
+                                   initializer=_start_worker, initargs=(function, state))
+    try:
+        yield from executor.map(_call, items)
+    except BrokenProcessPool as err:
+        raise RuntimeError("a worker process died before finishing its work (killed, or out of memory?): "
+                           "run again with fewer workers") from err
+    finally:
+        executor.shutdown(wait=True, cancel_futures=True)   # also when the caller stops early
 
 
 def _start_worker(function, state) -> None:

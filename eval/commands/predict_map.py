@@ -40,7 +40,6 @@ def run(args: argparse.Namespace, config: dict) -> int:
         raise ValueError(f"--workers: expected at least 1, got {args.workers}")
     if args.threads:
         torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)   # only top-p decoding draws random numbers; greedy is deterministic
     # --config's [map_model] inference settings (vmn.model.config.INFERENCE_FIELDS: score threshold,
     # element cap, decoding, vertex window), when it has that table, replace the checkpoint's own.
     model = load_model(args.checkpoint, inference=inference_source(config))
@@ -49,7 +48,8 @@ def run(args: argparse.Namespace, config: dict) -> int:
     if len(frames) == 0:
         raise ValueError(f"{args.data}: the {args.split} split has no frames")
     frames = ShardView(frames, shard)
-    maps = predict_frames(model, frames, args.batch_size, progress=True, workers=args.workers)
+    maps = predict_frames(model, frames, args.batch_size, progress=True, workers=args.workers,
+                          seed=args.seed)   # only top-p decoding draws random numbers
     write_maps(args.out, maps)
     print(f"wrote {args.out} ({len(maps)} frames, {sum(len(m.elements) for m in maps)} elements)")
     return 0

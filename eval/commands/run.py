@@ -19,7 +19,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="score these predicted maps (JSON Lines covering the train, val and test frames; "
                              "several files, e.g. the shards of `predict-map --shard`, are merged) "
                              "instead of the built-in VectorMapNet")
-    parser.add_argument("--workers", type=int, help="parallel processes for data generation")
+    parser.add_argument("--workers", type=int,
+                        help="parallel processes for data generation, map prediction, the sensitivity sweep and "
+                             "the closed loop (sets benchmark.workers; the default config has 2)")
     parser.add_argument("--real-data", type=Path, metavar="AV2_ROOT",
                         help="a folder of Argoverse 2 sensor logs: add the real-data section to the report "
                              "(sets benchmark.real_data)")

@@ -270,16 +270,17 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
             xy, heading = _along(shifted, s)
             ego = Trace(times, xy[:, 0], xy[:, 1], heading, v, cfg.ego_length, cfg.ego_width)
             near = _near(ego, agent_traces, score_cfg)
-            # Prefer the lane centre on ties: PDM-Closed scores offsets the same way.
-            score = -1e-3 * abs(offset)
             # The at-fault and drivable-area multipliers: where either is 0 the weighted terms
             # count for nothing, so they are computed only where both are 1.
+            weighted = 0.0
             if not (at_fault_collisions(ego, near, score_cfg) or _leaves_drivable(ego, drivable, cfg.drivable_margin)):
                 ttc_ok = float(min_time_to_collision(ego, near, score_cfg).min() >= score_cfg.ttc_threshold)
                 # Progress is the distance driven along the proposal's own path: measured along the
                 # unshifted one, an offset to the inside of a curve would look further.
                 progress = s[-1] / max(speed_limit * cfg.horizon, 1e-6)
-                score += (5 * min(progress, 1.0) + 5 * ttc_ok + 2 * comfort_score(ego, score_cfg)) / 12
+                weighted = (5 * min(progress, 1.0) + 5 * ttc_ok + 2 * comfort_score(ego, score_cfg)) / 12
+            # Prefer the lane centre on ties: PDM-Closed scores offsets the same way.
+            score = weighted - 1e-3 * abs(offset)
             if best is None or score > best[0]:
                 best = (score, offset, float(target), xy, v, accel[0])
     score, offset, target, xy, v, acceleration = best
@@ -289,13 +290,15 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
 
 def _leaves_drivable(ego: Trace, drivable, margin: float) -> bool:
     """Whether a footprint corner of ``ego`` lies more than ``margin`` outside ``drivable``
-    (None: no drivable area, nothing to leave). The distance is measured only for the corners
-    outside it, which are few: every corner inside is at distance 0."""
+    (None: no drivable area, nothing to leave; an empty one is left by every corner). The
+    distance is measured only for the corners outside it, which are few: every corner inside
+    is at distance 0."""
     if drivable is None:
         return False
     corners = ego.corners().reshape(-1, 2)
     outside = corners[~shapely.intersects_xy(drivable, corners[:, 0], corners[:, 1])]
-    return len(outside) > 0 and float(np.max(shapely.distance(shapely.points(outside), drivable))) > margin
+    # Against an empty area the distance is NaN, which must count as leaving it.
+    return len(outside) > 0 and not float(np.max(shapely.distance(shapely.points(outside), drivable))) <= margin
 
 
 def _near(ego: Trace, agents: list[Trace], score_cfg: ScoreConfig) -> list[Trace]:

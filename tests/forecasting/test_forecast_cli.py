@@ -130,19 +130,26 @@ def _script(name):
 
 
 def test_score_forecasters_rescores_what_train_forecast_reported(dataset, tmp_path, capsys):
-    out = tmp_path / "run"
+    out, short = tmp_path / "run", tmp_path / "short"
     assert main(["train-forecast", "--map-source", "gt", "--data", str(dataset), "--out", str(out),
                  "--no-progress", *QUICK, "--set", "forecast_train.epochs=2"]) == 0
+    assert main(["train-forecast", "--map-source", "gt", "--data", str(dataset), "--out", str(short),
+                 "--no-progress", *QUICK]) == 0
     reported = json.loads((out / "metrics.json").read_text())["forecasting"]["gt"]["minFDE"]
     module = _script("score_forecasters")
     capsys.readouterr()
-    assert module.main(["--data", str(dataset), str(out / "model.pt"), str(out / "checkpoint.pt"), "--paired"]) == 0
+    assert module.main(["--data", str(dataset), str(out / "model.pt"), str(out / "checkpoint.pt"),
+                        str(short / "model.pt"), "--paired"]) == 0
     lines = capsys.readouterr().out.splitlines()
     scored = [float(line.split("minFDE ")[1].split()[0]) for line in lines if "minFDE minus" not in line]
     # keep = "last" (the preset): model.pt is the last epoch, so both score alike, as train-forecast said.
-    assert scored == [pytest.approx(reported, abs=5e-4)] * 2
-    # ... on the same agents, agent by agent: the paired difference is 0 and nothing like significant.
-    assert [line.split(": ", 1)[1] for line in lines if "minFDE minus" in line] == ["+0.000 [+0.000, +0.000], p = 1"]
+    assert scored[:2] == [pytest.approx(reported, abs=5e-4)] * 2
+    # Paired on the same agents: the same model twice differs by exactly 0; the 1-epoch model by
+    # its minFDE minus the first one's (each printed to 3 decimals).
+    paired = [line.split(": ", 1)[1] for line in lines if "minFDE minus" in line]
+    assert paired[0] == "+0.000 [+0.000, +0.000], p = 1"
+    assert float(paired[1].split()[0]) == pytest.approx(scored[2] - scored[0], abs=1.5e-3)
+    assert scored[2] != scored[0]
 
 
 def test_window_reach_by_hand():

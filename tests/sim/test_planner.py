@@ -180,3 +180,6 @@ def test_leaving_the_drivable_area_is_the_largest_corner_distance_beyond_the_mar
     every_corner = float(np.max(shapely.distance(shapely.points(ego.corners().reshape(-1, 2)), area)))
     assert _leaves_drivable(ego, area, margin) == (every_corner > margin)
     assert not _leaves_drivable(ego, None, margin)
+    # No drivable area at all (an empty union): every corner leaves it, as the full distance
+    # (NaN against an empty geometry) also said.
+    assert _leaves_drivable(ego, shapely.union_all([]), margin)

@@ -26,3 +26,25 @@ def test_one_worker_or_one_item_runs_here_on_the_state_itself():
     assert state == [0, 1, 2] and [r[3] for r in results] == [1, 2, 3]
     assert [r[1] for r in forked_imap(_square_noting_the_process, [], [5], workers=4)] == [os.getpid()]
     assert list(forked_imap(_square_noting_the_process, [], [], workers=4)) == []
+
+
+def _dies_at_three(state, item):
+    if item == 3:
+        os._exit(1)   # as the kernel's out-of-memory killer would end it
+    return item
+
+
+def test_a_worker_that_dies_is_a_clear_error_not_a_hang():
+    import pytest
+
+    with pytest.raises(RuntimeError, match="worker process died"):
+        list(forked_imap(_dies_at_three, None, range(8), workers=2))
+
+
+def test_stopping_early_leaves_no_worker_behind():
+    import multiprocessing
+
+    results = forked_imap(_square_noting_the_process, [], range(50), workers=2)
+    assert next(results)[0] == 0
+    results.close()
+    assert multiprocessing.active_children() == []

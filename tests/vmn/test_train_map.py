@@ -321,3 +321,18 @@ def test_predicting_in_two_processes_gives_the_maps_of_one(frames, overfit_run):
     assert [m.frame_id for m in shared] == [f.frame_id for f in frames]
     assert any(m.elements for m in alone)
     assert [m.elements for m in shared] == [m.elements for m in alone]
+
+
+def test_top_p_maps_depend_on_the_seed_alone_not_on_workers_or_earlier_draws(frames, overfit_run):
+    """Each batch draws from a generator seeded by ``seed`` and the batch: the same maps from one
+    process or two, whatever drew random numbers before."""
+    out, _ = overfit_run
+    trained = load_model(out / "map.pt")
+    sampling = dataclasses.replace(trained.config, generator=dataclasses.replace(trained.config.generator,
+                                                                                 decoding="top_p", top_p=0.9))
+    model = load_model(out / "map.pt", inference=sampling)
+    alone = predict_frames(model, frames, batch_size=1, seed=7)
+    torch.rand(10)
+    shared = predict_frames(model, frames, batch_size=1, workers=2, seed=7)
+    assert any(m.elements for m in alone)
+    assert [m.elements for m in shared] == [m.elements for m in alone]

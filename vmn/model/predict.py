@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -11,22 +12,22 @@ from vmn.types import Frame, VectorMap
 
 
 def predict_frames(model: VectorMapNet, frames: Sequence[Frame], batch_size: int = 4,
-                   progress: bool = False, workers: int = 1) -> list[VectorMap]:
+                   progress: bool = False, workers: int = 1, seed: int = 0) -> list[VectorMap]:
     """The model's map for every frame, in order (eval mode, greedy unless the config says top_p).
 
     ``workers`` > 1 predicts batches in that many processes of one torch thread each
     (``vmn.parallel``): a second thread barely helps a model this small (9.2 s against 9.7 s for
-    60 frames), a second process nearly halves the time. The batches are the same ones, so greedy
-    maps are those of one process with one thread; top-p draws are seeded per batch instead.
+    60 frames), a second process nearly halves the time. Top-p decoding draws each batch's
+    samples from a generator seeded by ``seed`` and the batch's first frame, so its maps do
+    not depend on the number of workers or on what drew random numbers before.
     """
     from vmn.parallel import forked_imap
 
     model.eval()
     starts = range(0, len(frames), batch_size)
-    state = (model, frames, batch_size, torch.initial_seed() if workers > 1 else None)
     maps = []
-    for batch_maps in tqdm(forked_imap(_predict_batch, state, starts, workers), total=len(starts),
-                           desc="predict", disable=not progress):
+    for batch_maps in tqdm(forked_imap(_predict_batch, (model, frames, batch_size, seed), starts, workers),
+                           total=len(starts), desc="predict", disable=not progress):
         maps.extend(batch_maps)
     return maps
 
@@ -34,9 +35,12 @@ def predict_frames(model: VectorMapNet, frames: Sequence[Frame], batch_size: int
 def _predict_batch(state: tuple, start: int) -> list[VectorMap]:
     """The maps of frames ``start .. start + batch_size - 1``."""
     model, frames, batch_size, seed = state
-    if seed is not None:
-        torch.manual_seed((seed + start) % 2**63)
-    return model.predict_batch(model.encoder([frames[i] for i in range(start, min(start + batch_size, len(frames)))]))
+    rng = None
+    if model.config.generator.decoding == "top_p":
+        entropy = np.random.SeedSequence([seed, start]).generate_state(2, np.uint64)[0]
+        rng = torch.Generator().manual_seed(int(entropy) % 2**63)
+    batch = model.encoder([frames[i] for i in range(start, min(start + batch_size, len(frames)))])
+    return model.predict_batch(batch, rng=rng)
 
 
 @torch.no_grad()
