@@ -22,6 +22,7 @@ least ``--workers`` cores. Each pair of runs must also give the same results, wh
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 import time
@@ -89,8 +90,8 @@ def bench_sweep(frame_count: int, setting_count: int, workers: int, data: Path |
     _sensitivity(model, frames[:2], [s for s in samples if s.frame_id in first], gt[:2],
                  BenchmarkConfig(perturbations=families[:1], strengths=(0.5,)), 0, **quiet)   # warm-up
     alone, one = timed(lambda: _sensitivity(model, frames, samples, gt, bench, 0, **quiet))
-    shared, many = timed(lambda: _sensitivity(model, frames, samples, gt,
-                                              BenchmarkConfig(**{**bench.__dict__, "workers": workers}), 0, **quiet))
+    shared, many = timed(lambda: _sensitivity(model, frames, samples, gt, dataclasses.replace(bench, workers=workers),
+                                              0, **quiet))
     close = np.allclose([p["minFDE"] for c in one["curves"].values() for p in c],
                         [p["minFDE"] for c in many["curves"].values() for p in c], atol=1e-5)
     print(f"sensitivity sweep, {len(bench.perturbations)} settings x {len(frames)} frames ({len(samples)} samples): "

@@ -59,21 +59,24 @@ def main(argv=None) -> int:
             samples_by_source[source] = extract_samples(test, map_source, model.data_config)
         samples = samples_by_source[source]
         trajs, probs = model.predict_samples(samples)
-        metrics = score(trajs, probs, np.stack([s.future for s in samples]), args.seed)
+        futures = np.stack([s.future for s in samples])
+        metrics = score(trajs, probs, futures, args.seed)
         low, high = metrics["ci95"]["minFDE"]
         print(f"{path}  map {source:5s}  minADE {metrics['minADE']:.3f}  minFDE {metrics['minFDE']:.3f} "
               f"[{low:.3f}, {high:.3f}]  MR {100 * metrics['MR']:.1f}%  ({len(samples)} agents)", flush=True)
-        errors = forecast_errors(trajs, probs, np.stack([s.future for s in samples]))["minFDE"]
+        if not args.paired:
+            continue
+        errors = forecast_errors(trajs, probs, futures)["minFDE"]
         agents = [(s.frame_id, s.track_id) for s in samples]
         if first is None:
             first = (path, agents, errors)
-        elif args.paired:
-            if agents != first[1]:
-                raise SystemExit(f"{path}: not the agents of {first[0]}, so no paired comparison")
-            paired = paired_comparison(first[2], errors, seed=args.seed)
-            low, high = paired["ci95"]
-            print(f"    minFDE minus {first[0]}'s: {paired['mean_diff']:+.3f} [{low:+.3f}, {high:+.3f}], "
-                  f"p = {paired['p_value']:.3g}", flush=True)
+            continue
+        if agents != first[1]:
+            raise SystemExit(f"{path}: not the agents of {first[0]}, so no paired comparison")
+        paired = paired_comparison(first[2], errors, seed=args.seed)
+        low, high = paired["ci95"]
+        print(f"    minFDE minus {first[0]}'s: {paired['mean_diff']:+.3f} [{low:+.3f}, {high:+.3f}], "
+              f"p = {paired['p_value']:.3g}", flush=True)
     return 0
 
 

@@ -141,14 +141,10 @@ def _drive_jobs(settings: dict, jobs: list, planner, map_model, sensors, workers
     driven in ``workers`` processes (``vmn.parallel``), each with a ``_Driver`` of its own."""
     driver = _Driver(settings, map_model, sensors, planner)
     try:
-        yield from tqdm(forked_imap(_drive_job, driver, jobs, workers), total=len(jobs), desc=desc,
+        yield from tqdm(forked_imap(_Driver.__call__, driver, jobs, workers), total=len(jobs), desc=desc,
                         disable=not progress)
     finally:
         driver.close()
-
-
-def _drive_job(driver: "_Driver", job: tuple[str, int, bool]) -> tuple[dict, dict | None]:
-    return driver(job)
 
 
 class _Driver:
