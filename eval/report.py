@@ -1,6 +1,7 @@
 """``report.md`` from a run's ``metrics.json``: the tables a person reads.
 
-Every section is rendered from the metrics file alone (plus the PNGs found in
+The verdict (``eval.verdict``) comes first, then the tables behind it. Every
+section is rendered from the metrics file alone (plus the PNGs found in
 ``figures/``), so ``vmnbench report`` can rebuild the report of any run. Sections
 whose metrics a run does not have are left out. AP values are fractions in the
 file and percentages here.
@@ -9,13 +10,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-#: The paper's nuScenes Table 4 (minADE, minFDE, MR %), for comparing the shape.
-PAPER_TABLE_4 = {
-    "none": {"minADE": 0.909, "minFDE": 1.577, "MR": 0.196},
-    "gt": {"minADE": 0.779, "minFDE": 1.390, "MR": 0.180},
-    "pred": {"minADE": 0.826, "minFDE": 1.477, "MR": 0.182},
-}
-PAPER_GAP_CLOSURE = {"minADE": 0.64, "minFDE": 0.53, "MR": 0.88}
+from eval.verdict import PAPER_GAP_CLOSURE, PAPER_TABLE_4, render_verdict
+
 SETTING_NAMES = {"cv": "constant velocity (no learning)", "ctrv": "constant turn rate (no learning)",
                  "none": "trajectories only", "gt": "+ ground-truth map", "pred": "+ predicted map"}
 FORECAST_COLUMNS = ("minADE", "minFDE", "MR", "MR_nuscenes", "brier_minFDE")
@@ -30,7 +26,7 @@ def render_report(metrics: dict, run_dir: Path | None = None) -> str:
         parts += [f"- config: `{run.get('config_path', '?')}`, seed {run.get('seed', '?')}, "
                   f"git commit `{run.get('git_commit') or 'unknown'}`, vmnbench {run.get('vmnbench_version', '?')}",
                   ""]
-    for section in (_map_section, _forecast_section, _paired_section, _sensitivity_section,
+    for section in (render_verdict, _map_section, _forecast_section, _paired_section, _sensitivity_section,
                     _closed_loop_section, _timing_section):
         lines = section(metrics)
         if lines:

@@ -1,0 +1,143 @@
+"""The verdict at the top of ``report.md``: what the predicted map is worth downstream, and
+which of the benchmark's targets this run meets.
+
+Like the rest of the report it is computed from ``metrics.json`` alone, so ``vmnbench report``
+gives the same verdict for any finished run. A target whose metrics the run lacks is left out
+rather than called met or missed.
+
+The targets (issue 6, from the paper's Table 4):
+
+- the paper's ordering on minFDE, trajectories only > predicted map > ground-truth map, with
+  95% intervals that do not overlap;
+- gap closure (traj - pred) / (traj - gt) at least the paper's on minADE, minFDE and MR;
+- downstream minFDE rising with perturbation strength in every family of the sweep, starting
+  from the unperturbed ground-truth map;
+- |Spearman rho| between map mAP and minFDE over the sweep at least ``SPEARMAN_TARGET``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+#: The paper's nuScenes Table 4 (minADE, minFDE, MR as a fraction), for comparing the shape.
+PAPER_TABLE_4 = {
+    "none": {"minADE": 0.909, "minFDE": 1.577, "MR": 0.196},
+    "gt": {"minADE": 0.779, "minFDE": 1.390, "MR": 0.180},
+    "pred": {"minADE": 0.826, "minFDE": 1.477, "MR": 0.182},
+}
+PAPER_GAP_CLOSURE = {"minADE": 0.64, "minFDE": 0.53, "MR": 0.88}
+SPEARMAN_TARGET = 0.9
+SIGNIFICANCE = 0.05   # two-sided p below this counts as a difference
+
+
+@dataclass(frozen=True)
+class Check:
+    """One target: a short name, what it asks, whether the run meets it, and the numbers that decide it."""
+    name: str        # "ordering", "gap_closure", "monotone" or "spearman"
+    target: str
+    met: bool
+    measured: str
+
+
+def headline(metrics: dict) -> str | None:
+    """One paragraph: the predicted map's minFDE against no map and the ground-truth map, the
+    share of the ground-truth map's gain it recovers, and whether its paired difference from
+    no map is significant. ``None`` when the run has no predicted-map forecaster."""
+    settings = metrics.get("forecasting", {})
+    if not all(name in settings for name in ("none", "gt", "pred")):
+        return None
+    none, gt, pred = (settings[name]["minFDE"] for name in ("none", "gt", "pred"))
+    chamfer = metrics.get("map", {}).get("chamfer", {}).get("mAP")
+    quality = f" (Chamfer mAP {100 * chamfer:.1f})" if chamfer is not None else ""
+    text = (f"With the predicted map{quality} the forecaster's minFDE is {pred:.3f} m, against {none:.3f} m "
+            f"with trajectories only and {gt:.3f} m with the ground-truth map.")
+    closure = metrics.get("gap_closure", {}).get("minFDE")
+    if closure is not None:
+        share = f"{100 * closure:.0f}%" if closure > 0 else "none"
+        text += (f" It recovers {share} of the ground-truth map's gain (minFDE gap closure {closure:.2f}; "
+                 f"the paper: {PAPER_GAP_CLOSURE['minFDE']:.2f}).")
+    paired = metrics.get("paired", {}).get("pred_vs_none", {}).get("minFDE")
+    if paired is not None:
+        lo, hi = paired["ci95"]
+        if paired["p_value"] >= SIGNIFICANCE:
+            finding = "is not significant"
+        elif paired["mean_diff"] < 0:
+            finding = "is significant: the predicted map helps"
+        else:
+            finding = "is significant: the predicted map hurts"
+        text += (f" Its paired difference from trajectories only, {paired['mean_diff']:+.3f} m "
+                 f"(95% [{lo:+.3f}, {hi:+.3f}], p = {paired['p_value']:.3g}), {finding}.")
+    return text
+
+
+def check_targets(metrics: dict) -> list[Check]:
+    """The targets this run has the metrics for, in the order of the module docstring."""
+    checks = [_ordering(metrics), _gap_closure(metrics), _monotone(metrics), _spearman(metrics)]
+    return [check for check in checks if check is not None]
+
+
+def render_verdict(metrics: dict) -> list[str]:
+    """The report's "Verdict" section as lines of Markdown; empty when nothing can be judged."""
+    text, checks = headline(metrics), check_targets(metrics)
+    if text is None and not checks:
+        return []
+    lines = ["## Verdict", ""]
+    if text is not None:
+        lines += [text, ""]
+    if checks:
+        lines += ["| target | met | measured |", "|---|---|---|"]
+        lines += [f"| {c.target} | {'yes' if c.met else '**no**'} | {c.measured} |" for c in checks]
+    return lines
+
+
+def _ordering(metrics: dict) -> Check | None:
+    settings = metrics.get("forecasting", {})
+    names = ("none", "pred", "gt")
+    if not all("minFDE" in settings.get(name, {}).get("ci95", {}) for name in names):
+        return None
+    (none_lo, _), (pred_lo, pred_hi), (_, gt_hi) = (settings[name]["ci95"]["minFDE"] for name in names)
+    met = none_lo > pred_hi and pred_lo > gt_hi
+    measured = "; ".join(f"{name} {settings[name]['minFDE']:.3f} [{lo:.3f}, {hi:.3f}]"
+                         for name in names for lo, hi in [settings[name]["ci95"]["minFDE"]])
+    return Check("ordering", "minFDE: trajectories only > predicted map > ground-truth map, 95% intervals apart",
+                 met, measured)
+
+
+def _gap_closure(metrics: dict) -> Check | None:
+    closure = metrics.get("gap_closure")
+    if not closure:
+        return None
+    names = [name for name in PAPER_GAP_CLOSURE if name in closure]
+    met = all(closure[name] is not None and closure[name] >= PAPER_GAP_CLOSURE[name] for name in names)
+    measured = ", ".join(f"{name} {_number(closure[name])} (paper {PAPER_GAP_CLOSURE[name]:.2f})" for name in names)
+    return Check("gap_closure", "gap closure at least the paper's", met, measured)
+
+
+def _monotone(metrics: dict) -> Check | None:
+    """minFDE rises strictly along each family's strengths, from the ground-truth map's own."""
+    curves = metrics.get("sensitivity", {}).get("curves")
+    start = metrics.get("forecasting", {}).get("gt", {}).get("minFDE")
+    if not curves or start is None:
+        return None
+    broken = []
+    for family, points in curves.items():
+        values = [start] + [p["minFDE"] for p in sorted(points, key=lambda p: p["strength"])]
+        if any(later <= earlier for earlier, later in zip(values, values[1:])):
+            broken.append(family)
+    measured = (f"rises in all {len(curves)} families" if not broken
+                else f"not monotone in {', '.join(broken)} (of {len(curves)})")
+    return Check("monotone", "minFDE rises with perturbation strength in every family", not broken, measured)
+
+
+def _spearman(metrics: dict) -> Check | None:
+    sweep = metrics.get("sensitivity", {})
+    if "spearman_map_vs_minFDE" not in sweep:
+        return None
+    rho = sweep["spearman_map_vs_minFDE"]
+    met = rho is not None and abs(rho) >= SPEARMAN_TARGET
+    # The bars are escaped: a bare | would split the Markdown table's cell.
+    return Check("spearman", f"\\|Spearman rho\\| of map mAP and minFDE over the sweep >= {SPEARMAN_TARGET}",
+                 met, f"rho = {_number(rho, 3)}")
+
+
+def _number(value, digits: int = 2) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"

@@ -1,0 +1,84 @@
+"""The report's verdict: each target judged from hand-built metrics, met and missed."""
+import copy
+
+import pytest
+
+from eval.report import render_report
+from eval.verdict import check_targets, headline, render_verdict
+
+#: A run that meets every target: ordered, well apart, the paper's gap closure exceeded.
+GOOD = {
+    "map": {"chamfer": {"per_class": {"divider": {"AP": 0.8}}, "mAP": 0.8, "thresholds": [0.5, 1.0, 1.5]}},
+    "forecasting": {
+        "none": {"minADE": 1.0, "minFDE": 2.0, "MR": 0.30, "ci95": {"minFDE": [1.9, 2.1]}},
+        "pred": {"minADE": 0.82, "minFDE": 1.6, "MR": 0.21, "ci95": {"minFDE": [1.5, 1.7]}},
+        "gt": {"minADE": 0.8, "minFDE": 1.2, "MR": 0.20, "ci95": {"minFDE": [1.1, 1.3]}},
+    },
+    "gap_closure": {"minADE": 0.9, "minFDE": 0.6, "MR": 0.9},
+    "paired": {"pred_vs_none": {"minFDE": {"mean_diff": -0.4, "ci95": [-0.5, -0.3], "p_value": 0.0001}}},
+    "sensitivity": {"spearman_map_vs_minFDE": -0.95, "curves": {
+        "dropout": [{"strength": 1.0, "mAP": 0.0, "minFDE": 3.0}, {"strength": 0.5, "mAP": 0.5, "minFDE": 1.5}],
+        "vertex_jitter": [{"strength": 0.5, "mAP": 0.9, "minFDE": 1.25}]}},
+}
+
+
+def _judged(metrics):
+    return {check.name: check.met for check in check_targets(metrics)}
+
+
+def test_a_run_that_meets_every_target():
+    checks = check_targets(GOOD)
+    assert len(checks) == 4 and all(check.met for check in checks)
+    text = headline(GOOD)
+    assert "1.600 m, against 2.000 m" in text and "(Chamfer mAP 80.0)" in text
+    assert "recovers 60% of" in text and "significant: the predicted map helps" in text
+
+
+@pytest.mark.parametrize("path, value, target", [
+    (("forecasting", "pred", "ci95", "minFDE"), [1.5, 1.95], "ordering"),   # pred's interval reaches none's
+    (("forecasting", "pred", "ci95", "minFDE"), [1.25, 1.7], "ordering"),   # ... or the ground truth's
+    (("gap_closure", "MR"), 0.87, "gap_closure"),                                  # one metric below the paper
+    (("gap_closure", "minFDE"), None, "gap_closure"),                              # the GT map did not help at all
+    (("sensitivity", "spearman_map_vs_minFDE"), -0.89, "spearman"),
+    (("sensitivity", "spearman_map_vs_minFDE"), None, "spearman"),
+])
+def test_each_target_can_be_missed(path, value, target):
+    metrics = copy.deepcopy(GOOD)
+    node = metrics
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = value
+    judged = _judged(metrics)
+    assert judged.pop(target) is False
+    assert all(judged.values()), "only the changed target is missed"
+
+
+@pytest.mark.parametrize("first_strength_minFDE", [1.2, 1.1])   # equal to the GT map's, or below it
+def test_a_family_that_does_not_rise_from_the_ground_truth_map_is_named(first_strength_minFDE):
+    metrics = copy.deepcopy(GOOD)
+    metrics["sensitivity"]["curves"]["vertex_jitter"][0]["minFDE"] = first_strength_minFDE
+    check = next(c for c in check_targets(metrics) if c.name == "monotone")
+    assert not check.met and check.measured == "not monotone in vertex_jitter (of 2)"
+
+
+@pytest.mark.parametrize("mean_diff, p_value, finding", [
+    (-0.4, 0.2, "is not significant"), (+0.3, 0.01, "significant: the predicted map hurts")])
+def test_the_headline_says_whether_the_predicted_map_helps(mean_diff, p_value, finding):
+    metrics = copy.deepcopy(GOOD)
+    metrics["paired"]["pred_vs_none"]["minFDE"].update(mean_diff=mean_diff, p_value=p_value)
+    metrics["gap_closure"]["minFDE"] = -0.1
+    text = headline(metrics)
+    assert finding in text and "recovers none of" in text and "gap closure -0.10" in text
+
+
+def test_a_run_without_the_metrics_has_no_verdict():
+    assert render_verdict({"map": GOOD["map"]}) == []
+    partial = {"forecasting": {"none": GOOD["forecasting"]["none"]}, "gap_closure": GOOD["gap_closure"]}
+    assert headline(partial) is None and [c.name for c in check_targets(partial)] == ["gap_closure"]
+
+
+def test_the_verdict_opens_the_report():
+    text = render_report(GOOD)
+    assert text.index("## Verdict") < text.index("## Map quality") < text.index("## Motion forecasting")
+    row = next(line for line in text.splitlines() if "Spearman rho" in line)
+    assert row.replace("\\|", "").count("|") == 4, "the escaped bars do not split the table's cells"
