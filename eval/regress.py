@@ -89,9 +89,12 @@ def read_run_metrics(path: str | Path) -> dict[str, float]:
     if not file.is_file():
         raise BaselineError(f"{file}: no such metrics file")
     try:
-        return flatten(json.loads(file.read_text()))
-    except json.JSONDecodeError as err:
-        raise BaselineError(f"{file}: invalid JSON ({err.msg})") from None
+        data = json.loads(file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise BaselineError(f"{file}: invalid JSON ({getattr(err, 'msg', err.reason)})") from None
+    if not isinstance(data, dict):
+        raise BaselineError(f"{file}: expected a JSON object of metrics, got {type(data).__name__}")
+    return flatten(data)
 
 
 def read_baseline(path: str | Path) -> dict[str, dict]:
@@ -100,8 +103,10 @@ def read_baseline(path: str | Path) -> dict[str, dict]:
         raise BaselineError(f"{path}: no such baseline file")
     try:
         data = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise BaselineError(f"{path}: invalid JSON ({err.msg})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise BaselineError(f"{path}: invalid JSON ({getattr(err, 'msg', err.reason)})") from None
+    if not isinstance(data, dict):
+        raise BaselineError(f"{path}: expected a JSON object, got {type(data).__name__}")
     if data.get("schema_version") != BASELINE_SCHEMA_VERSION:
         raise BaselineError(f"{path}: schema_version: expected {BASELINE_SCHEMA_VERSION}, "
                             f"got {data.get('schema_version')!r}")
@@ -189,13 +194,16 @@ def format_table(rows: list[Comparison]) -> str:
 def new_baseline(current: dict[str, float], previous: dict[str, dict] | None = None,
                  test_data: str | None = None) -> dict:
     """A baseline holding the current values: the previous file's metrics and tolerances
-    where there is one, else the ``DEFAULT_TRACKED`` metrics found in the run; ``test_data``
+    where there is one (all of which the run must have), else the ``DEFAULT_TRACKED`` metrics found in the run; ``test_data``
     is the run's test-split fingerprint."""
     metrics = {}
     if previous:
-        for name, entry in previous.items():
-            if name in current:
-                metrics[name] = {**entry, "value": current[name]}
+        missing = sorted(set(previous) - set(current))
+        if missing:
+            raise BaselineError(f"the run lacks {len(missing)} of the baseline's {len(previous)} tracked metrics "
+                                f"({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''}); a baseline "
+                                "is rewritten only from a run that has them all")
+        metrics = {name: {**entry, "value": current[name]} for name, entry in previous.items()}
     else:
         for name, value in sorted(current.items()):
             for pattern, better, abs_tol, rel_tol in DEFAULT_TRACKED:

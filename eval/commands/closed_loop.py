@@ -8,6 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from eval.config import write_run_info
+from forecasting.perturb import PERTURBATIONS
 from vmn.config import from_dict
 from vmn.io import atomic_output, write_json
 
@@ -18,6 +19,10 @@ HELP = "drive highway-env episodes on a map source (gt, perturbed, pred, none) a
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map-source", choices=("gt", "perturbed", "pred", "none"),
                         help="overrides closed_loop.map_source")
+    parser.add_argument("--perturbation", choices=PERTURBATIONS, help="with --map-source perturbed: the "
+                        "degradation (overrides closed_loop.perturbation, default lateral_shift)")
+    parser.add_argument("--strength", type=float, default=None,
+                        help="with --map-source perturbed: its strength, above 0 (overrides closed_loop.strength)")
     parser.add_argument("--map-model", type=Path, default=None,
                         help="VectorMapNet checkpoint (map.pt) for --map-source pred: it maps the live sensors")
     parser.add_argument("--episodes", type=int, default=None, help="number of episodes (default: closed_loop.episodes)")
@@ -50,6 +55,11 @@ def run(args: argparse.Namespace, config: dict) -> int:
     loop_config = from_dict(ClosedLoopConfig, table, "closed_loop")
     if args.map_source:
         loop_config = replace(loop_config, map_source=args.map_source)
+    if args.perturbation is not None or args.strength is not None:
+        if loop_config.map_source != "perturbed":
+            raise ValueError("--perturbation and --strength go with --map-source perturbed")
+        loop_config = replace(loop_config, perturbation=args.perturbation or loop_config.perturbation,
+                              strength=loop_config.strength if args.strength is None else args.strength)
     planner = from_dict(PlannerConfig, config.get("planner"), "planner")
     if episodes < 1:
         raise ValueError(f"--episodes: need at least 1, got {episodes}")
@@ -107,7 +117,10 @@ def run(args: argparse.Namespace, config: dict) -> int:
         with atomic_output(args.out / "episodes.jsonl") as handle:
             handle.writelines(json.dumps(r) + "\n" for r in results)
     summary = summarize(results)
-    write_json(args.out / "metrics.json", {"schema_version": 1, "closed_loop": {loop_config.map_source: summary}})
+    setting = loop_config.map_source
+    if setting == "perturbed":   # named as `vmnbench run` names its perturbed settings
+        setting = f"{loop_config.perturbation}@{loop_config.strength:g}"
+    write_json(args.out / "metrics.json", {"schema_version": 1, "closed_loop": {setting: summary}})
     print(" ".join(f"{key}={value:.3f}" if isinstance(value, float) else f"{key}={value}"
                    for key, value in summary.items()))
     return 0

@@ -40,8 +40,9 @@ def run(args: argparse.Namespace, config: dict) -> int:
         raise ValueError(f"--workers: expected at least 1, got {args.workers}")
     if args.threads:
         torch.set_num_threads(args.threads)
-    # --config's [map_model] inference settings (vmn.model.config.INFERENCE_FIELDS: score threshold,
-    # element cap, decoding, vertex window), when it has that table, replace the checkpoint's own.
+    # The inference settings that --config and --set name (vmn.model.config.INFERENCE_FIELDS: score
+    # threshold, element cap, decoding, top-p, vertex window, extent rescoring) replace the
+    # checkpoint's own; the others keep the checkpoint's.
     model = load_model(args.checkpoint, inference=inference_source(config))
     shard = parse_shard(args.shard)
     frames = open_dataset(args.data, split=args.split, kind=args.kind)

@@ -52,9 +52,9 @@ class ClosedLoopConfig:
     lanes: int = 3
     vehicles_count: int = 20
     vehicles_density: float = 1.5
-    map_source: str = "gt"                   # gt | perturbed | none
-    perturbation: str = "lateral_shift"      # with map_source = perturbed
-    strength: float = 0.0
+    map_source: str = "gt"                   # gt | perturbed | pred | none
+    perturbation: str = "lateral_shift"      # with map_source = perturbed (forecasting.perturb)
+    strength: float = 0.0                    # with map_source = perturbed: must be set above 0
     window_x: tuple[float, float] = (-30.0, 30.0)
     window_y: tuple[float, float] = (-15.0, 15.0)
     simplify_tolerance: float = 0.1
@@ -102,6 +102,15 @@ class MapClosedLoopEnv(gym.Env):
             raise ValueError(f"map_source: expected gt, perturbed, pred or none, got {config.map_source!r}")
         if config.map_source == "pred" and (map_model is None or sensors is None):
             raise ValueError("map_source 'pred' needs a map model and a sensor config")
+        if config.map_source == "perturbed":
+            from forecasting.perturb import PERTURBATIONS
+
+            if config.perturbation not in PERTURBATIONS:
+                raise ValueError(f"perturbation: unknown {config.perturbation!r}; "
+                                 f"expected one of {', '.join(PERTURBATIONS)}")
+            if not config.strength > 0:
+                raise ValueError(f"map_source 'perturbed' needs a strength above 0 (closed_loop.strength, or "
+                                 f"closed-loop --strength), got {config.strength}: at 0 it is the ground-truth map")
         self.map_model, self.sensors = map_model, sensors
         unknown = [s for s in config.scenarios if s not in SCENARIOS]
         if unknown:

@@ -135,6 +135,26 @@ def test_bad_baselines_are_refused(tmp_path, capsys):
         new_baseline({"unrelated.value": 1.0})
 
 
+def test_update_from_a_run_that_lacks_tracked_metrics_is_refused(tmp_path, baseline, capsys):
+    """An ``evaluate`` run (map AP only) must not shrink a benchmark's baseline to its few metrics."""
+    before = baseline.read_text()
+    partial = write_run(tmp_path, {"schema_version": 1, "map": RUN["map"]}, "map-only")
+    assert main(["regress", "--baseline", str(baseline), "--run", str(partial), "--update"]) == 2
+    assert "lacks 4 of the baseline's 5 tracked metrics" in capsys.readouterr().err
+    assert baseline.read_text() == before
+
+
+def test_metrics_and_baselines_that_are_not_json_objects_are_refused(tmp_path, baseline, capsys):
+    listed = tmp_path / "listed"
+    listed.mkdir()
+    (listed / "metrics.json").write_text("[1]")
+    assert main(["regress", "--baseline", str(baseline), "--run", str(listed)]) == 2
+    assert "expected a JSON object of metrics, got list" in capsys.readouterr().err
+    baseline.write_text("[]")
+    assert main(["regress", "--baseline", str(baseline), "--run", str(write_run(tmp_path, RUN, "good"))]) == 2
+    assert "expected a JSON object, got list" in capsys.readouterr().err
+
+
 def test_pytest_fixture_fails_on_regression(tmp_path, baseline):
     good = write_run(tmp_path, degraded(), "good")
     assert all(row.status == "ok" for row in check_regression(good, baseline))

@@ -1,4 +1,6 @@
 """Closed-loop episodes in highway-env with the suite's planner."""
+import json
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -80,6 +82,11 @@ def test_registered_environment_and_bad_config():
     assert 0.0 <= info["metrics"]["score"] <= 1.0
     with pytest.raises(ValueError, match="map_source"):
         MapClosedLoopEnv(ClosedLoopConfig(map_source="pred-ish"))
+    # a perturbed map at strength 0 (the default) would silently be the ground truth
+    with pytest.raises(ValueError, match="strength above 0"):
+        MapClosedLoopEnv(ClosedLoopConfig(map_source="perturbed"))
+    with pytest.raises(ValueError, match="unknown 'shift'"):
+        MapClosedLoopEnv(ClosedLoopConfig(map_source="perturbed", perturbation="shift", strength=1.0))
 
 
 class OracleMapper:
@@ -192,6 +199,19 @@ def test_closed_loop_command_writes_the_trace_plot_and_the_gif(tmp_path):
     assert main(["closed-loop", "--config", "configs/quick.toml", "--map-source", "gt", "--episodes", "2",
                  "--plots", "1", "--gif", "--set", "closed_loop.duration_s=1.0", "--out", str(tmp_path)]) == 0
     assert sorted(p.name for p in (tmp_path / "figures").iterdir()) == ["episode-gt-000.gif", "trace-gt-000.png"]
+
+
+def test_closed_loop_command_takes_the_perturbation_and_refuses_it_without_a_perturbed_map(tmp_path, capsys):
+    from eval.cli import main
+
+    common = ["closed-loop", "--config", "configs/quick.toml", "--episodes", "1", "--plots", "0",
+              "--set", "closed_loop.duration_s=0.5", "--out", str(tmp_path)]
+    assert main(common + ["--map-source", "perturbed"]) == 2
+    assert "strength above 0" in capsys.readouterr().err
+    assert main(common + ["--map-source", "gt", "--strength", "1"]) == 2
+    assert "go with --map-source perturbed" in capsys.readouterr().err
+    assert main(common + ["--map-source", "perturbed", "--perturbation", "dropout", "--strength", "1"]) == 0
+    assert list(json.loads((tmp_path / "metrics.json").read_text())["closed_loop"]) == ["dropout@1"]
 
 
 def test_the_planner_brakes_no_harder_than_the_action_allows():

@@ -240,6 +240,30 @@ def test_a_run_may_set_a_trained_models_inference_settings(frames, overfit_run):
     assert any(r.score < p.score for r, p in zip(rescored, plain))
 
 
+def test_a_command_changes_only_the_inference_settings_it_names(frames, overfit_run, tmp_path):
+    """``predict-map --set map_model.detector.max_elements=1`` changes the cap alone: the
+    checkpoint's other inference settings stay, rather than falling back to the defaults."""
+    from vmn.model.config import ConfigError, inference_source
+
+    out, _ = overfit_run
+    state = load_checkpoint(out / "map.pt")
+    state["config"]["map_model"]["detector"]["score_threshold"] = 0.3
+    save_checkpoint(tmp_path / "map.pt", state)
+    named = inference_source({"map_model": {"detector": {"max_elements": 1}}})
+    assert named == {"detector": {"max_elements": 1}, "generator": {}}
+    model = load_model(tmp_path / "map.pt", inference=named)
+    assert (model.config.detector.max_elements, model.config.detector.score_threshold) == (1, 0.3)
+    assert len(model.predict(frames[0]).elements) == 1
+    assert inference_source({"map_model": {"modality": "lidar"}}) is None
+    assert inference_source({}) is None
+    for section, key, value in [("detector", "max_elements", 0), ("detector", "score_threshold", 2.0),
+                                ("generator", "top_p", -3.0), ("generator", "nucleus", 0.5)]:
+        with pytest.raises(ConfigError, match=key):
+            inference_source({"map_model": {section: {key: value}}})
+        with pytest.raises(ConfigError, match=key):
+            load_model(tmp_path / "map.pt", inference={section: {key: value}})
+
+
 def test_cli_train_and_predict(frames, tmp_path, monkeypatch):
     import vmn.io
     from eval import cli

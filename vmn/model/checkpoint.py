@@ -47,11 +47,12 @@ def model_from_state(state: dict, where: str = "checkpoint") -> VectorMapNet:
     return model
 
 
-def load_model(path: str | os.PathLike, inference: MapModelConfig | None = None) -> VectorMapNet:
+def load_model(path: str | os.PathLike, inference: MapModelConfig | dict | None = None) -> VectorMapNet:
     """A trained VectorMapNet in eval mode; ``model.predict(frame) -> VectorMap``.
 
     ``inference``: a config whose inference settings (``config.INFERENCE_FIELDS``: score
-    threshold, element cap, decoding) replace those the checkpoint was trained with."""
+    threshold, element cap, decoding, ...) replace those the checkpoint was trained with, or a
+    dict of only some of them (``config.inference_source``)."""
     model = model_from_state(load_checkpoint(path), str(path))
     if inference is not None:
         apply_inference(model.config, inference)

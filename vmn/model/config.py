@@ -117,6 +117,13 @@ class MapModelConfig:
         if self.detector.extent_tau < 0:
             raise ConfigError(f"[map_model.detector] extent_tau: expected metres >= 0 (0: off), "
                               f"got {self.detector.extent_tau}")
+        if not 0.0 <= self.detector.score_threshold <= 1.0:
+            raise ConfigError(f"[map_model.detector] score_threshold: expected a score in [0, 1], "
+                              f"got {self.detector.score_threshold}")
+        if self.detector.max_elements < 1:
+            raise ConfigError(f"[map_model.detector] max_elements: expected at least 1, got {self.detector.max_elements}")
+        if not 0.0 < self.generator.top_p <= 1.0:
+            raise ConfigError(f"[map_model.generator] top_p: expected a probability in (0, 1], got {self.generator.top_p}")
         if self.generator.vertex_window < 0:
             raise ConfigError(f"[map_model.generator] vertex_window: expected a cell count >= 0, "
                               f"got {self.generator.vertex_window}")
@@ -162,17 +169,33 @@ def inference_settings(config: MapModelConfig) -> dict:
             for section, names in INFERENCE_FIELDS.items()}
 
 
-def inference_source(config: dict) -> MapModelConfig | None:
-    """A command's config as the source of inference settings: its [map_model] table, or None
-    (keep the checkpoint's own) when it has none."""
-    return model_config(config["map_model"]) if "map_model" in config else None
+def inference_source(config: dict) -> dict | None:
+    """The inference settings a command's config names, ``{"detector": {...}, "generator": {...}}``,
+    or None when it names none. The settings it leaves out keep the checkpoint's own values, so
+    ``--set map_model.detector.max_elements=50`` changes the cap alone."""
+    table = config.get("map_model")
+    if not table:
+        return None
+    model_config(table)   # refuses unknown keys and wrong types
+    named = {section: {name: table[section][name] for name in names if name in table.get(section, {})}
+             for section, names in INFERENCE_FIELDS.items()}
+    return named if any(named.values()) else None
 
 
-def apply_inference(config: MapModelConfig, source: MapModelConfig) -> None:
-    """Set ``config``'s inference settings to ``source``'s, in place (a loaded model's config)."""
+def apply_inference(config: MapModelConfig, source: MapModelConfig | dict) -> None:
+    """Set ``config``'s inference settings (a loaded model's, in place: its modules hold it) to
+    every one of a ``MapModelConfig``'s, or to those a dict from ``inference_source`` names. The
+    result is checked as a whole first, so a bad value leaves ``config`` as it was."""
+    table = to_dict(config)
+    for section, names in INFERENCE_FIELDS.items():
+        if isinstance(source, MapModelConfig):
+            table[section].update({name: getattr(getattr(source, section), name) for name in names})
+        else:
+            table[section].update(source.get(section, {}))
+    checked = model_config(table)
     for section, names in INFERENCE_FIELDS.items():
         for name in names:
-            setattr(getattr(config, section), name, getattr(getattr(source, section), name))
+            setattr(getattr(config, section), name, getattr(getattr(checked, section), name))
 
 
 def model_config(data: dict | None) -> MapModelConfig:
