@@ -16,8 +16,15 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
 
+#: The config's tables, each read by the package that owns it; the keys inside a table are
+#: checked by its dataclass (``vmn.config.from_dict``) where it is read.
+TABLES = ("data", "sensors", "map_model", "map_train", "forecast_data", "forecast_model", "forecast_train",
+          "forecast_pred", "benchmark", "closed_loop", "planner")
+
+
 def load_config(path: str | Path | None, overrides: list[str] = ()) -> dict[str, Any]:
-    """The config as nested dicts. ``overrides`` are ``section.key=value`` with TOML values."""
+    """The config as nested dicts. ``overrides`` are ``section.key=value`` with TOML values.
+    A table outside ``TABLES`` (a typo such as ``map_trian``) is refused, whichever command runs."""
     config: dict[str, Any] = {}
     if path is not None:
         path = Path(path)
@@ -27,6 +34,8 @@ def load_config(path: str | Path | None, overrides: list[str] = ()) -> dict[str,
             config = tomllib.loads(path.read_text(encoding="utf-8"))
         except tomllib.TOMLDecodeError as err:
             raise ConfigError(f"{path}: invalid TOML ({err})") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"{path}: not a UTF-8 text file") from None
     for override in overrides:
         key, sep, raw = override.partition("=")
         if not sep or not key.strip():
@@ -38,6 +47,9 @@ def load_config(path: str | Path | None, overrides: list[str] = ()) -> dict[str,
             if not isinstance(node, dict):
                 raise ConfigError(f"--set {override!r}: {part!r} is a value, not a table")
         node[leaf] = _parse_value(raw.strip())
+    unknown = sorted(name for name in config if name not in TABLES or not isinstance(config[name], dict))
+    if unknown:
+        raise ConfigError(f"[{unknown[0]}]: not a config table (a typo?); the tables are {', '.join(TABLES)}")
     return config
 
 

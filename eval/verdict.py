@@ -16,6 +16,7 @@ The targets (issue 6, from the paper's Table 4):
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 #: The paper's nuScenes Table 4 (minADE, minFDE, MR as a fraction), for comparing the shape.
@@ -43,20 +44,20 @@ def headline(metrics: dict) -> str | None:
     share of the ground-truth map's gain it recovers, and whether its paired difference from
     no map is significant. ``None`` when the run has no predicted-map forecaster."""
     settings = metrics.get("forecasting", {})
-    if not all(name in settings for name in ("none", "gt", "pred")):
+    none, gt, pred = (settings.get(name, {}).get("minFDE") for name in ("none", "gt", "pred"))
+    if not _finite(none, gt, pred):
         return None
-    none, gt, pred = (settings[name]["minFDE"] for name in ("none", "gt", "pred"))
     chamfer = metrics.get("map", {}).get("chamfer", {}).get("mAP")
     quality = f" (Chamfer mAP {100 * chamfer:.1f})" if chamfer is not None else ""
     text = (f"With the predicted map{quality} the forecaster's minFDE is {pred:.3f} m, against {none:.3f} m "
             f"with trajectories only and {gt:.3f} m with the ground-truth map.")
     closure = metrics.get("gap_closure", {}).get("minFDE")
-    if closure is not None:
+    if _finite(closure):
         share = f"{100 * closure:.0f}%" if closure > 0 else "none"
         text += (f" It recovers {share} of the ground-truth map's gain (minFDE gap closure {closure:.2f}; "
                  f"the paper: {PAPER_GAP_CLOSURE['minFDE']:.2f}).")
     paired = metrics.get("paired", {}).get("pred_vs_none", {}).get("minFDE")
-    if paired is not None:
+    if paired is not None and _finite(paired.get("mean_diff"), paired.get("p_value"), *paired.get("ci95", [None])):
         lo, hi = paired["ci95"]
         if paired["p_value"] >= SIGNIFICANCE:
             finding = "is not significant"
@@ -92,8 +93,10 @@ def render_verdict(metrics: dict) -> list[str]:
 def _ordering(metrics: dict) -> Check | None:
     settings = metrics.get("forecasting", {})
     names = ("none", "pred", "gt")
-    if not all("minFDE" in settings.get(name, {}).get("ci95", {}) for name in names):
-        return None
+    for name in names:
+        values = settings.get(name, {})
+        if not _finite(values.get("minFDE"), *values.get("ci95", {}).get("minFDE", [None])):
+            return None
     (none_lo, _), (pred_lo, pred_hi), (_, gt_hi) = (settings[name]["ci95"]["minFDE"] for name in names)
     met = none_lo > pred_hi and pred_lo > gt_hi
     measured = "; ".join(f"{name} {settings[name]['minFDE']:.3f} [{lo:.3f}, {hi:.3f}]"
@@ -107,7 +110,7 @@ def _gap_closure(metrics: dict) -> Check | None:
     if not closure:
         return None
     names = [name for name in PAPER_GAP_CLOSURE if name in closure]
-    met = all(closure[name] is not None and closure[name] >= PAPER_GAP_CLOSURE[name] for name in names)
+    met = all(_finite(closure[name]) and closure[name] >= PAPER_GAP_CLOSURE[name] for name in names)
     measured = ", ".join(f"{name} {_number(closure[name])} (paper {PAPER_GAP_CLOSURE[name]:.2f})" for name in names)
     return Check("gap_closure", "gap closure at least the paper's", met, measured)
 
@@ -116,12 +119,12 @@ def _monotone(metrics: dict) -> Check | None:
     """minFDE rises strictly along each family's strengths, from the ground-truth map's own."""
     curves = metrics.get("sensitivity", {}).get("curves")
     start = metrics.get("forecasting", {}).get("gt", {}).get("minFDE")
-    if not curves or start is None:
+    if not curves or not _finite(start):
         return None
     broken = []
     for family, points in curves.items():
-        values = [start] + [p["minFDE"] for p in sorted(points, key=lambda p: p["strength"])]
-        if any(later <= earlier for earlier, later in zip(values, values[1:])):
+        values = [start] + [p.get("minFDE") for p in sorted(points, key=lambda p: p["strength"])]
+        if not _finite(*values) or not all(later > earlier for earlier, later in zip(values, values[1:])):
             broken.append(family)
     measured = (f"rises in all {len(curves)} families" if not broken
                 else f"not monotone in {', '.join(broken)} (of {len(curves)})")
@@ -133,10 +136,15 @@ def _spearman(metrics: dict) -> Check | None:
     if "spearman_map_vs_minFDE" not in sweep:
         return None
     rho = sweep["spearman_map_vs_minFDE"]
-    met = rho is not None and abs(rho) >= SPEARMAN_TARGET
+    met = _finite(rho) and abs(rho) >= SPEARMAN_TARGET
     # The bars are escaped: a bare | would split the Markdown table's cell.
     return Check("spearman", f"\\|Spearman rho\\| of map mAP and minFDE over the sweep >= {SPEARMAN_TARGET}",
                  met, f"rho = {_number(rho, 3)}")
+
+
+def _finite(*values) -> bool:
+    """Whether every value is a finite number (a missing or NaN metric decides nothing)."""
+    return all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values)
 
 
 def _number(value, digits: int = 2) -> str:

@@ -5,8 +5,10 @@ places; every vehicle keeps its lane at its own (slowly varying) speed. One seco
 of history shows the current curvature only, so a forecaster that sees the lane
 dividers ahead can predict where a curve starts and a map-blind one cannot.
 
-This is a stand-in until the ``sim/`` datasets exist, not the benchmark's data:
-``python -m forecasting.synthetic --out DIR`` writes ``DIR/{train,val,test}/frames.jsonl``.
+It is not the benchmark's data (that is ``sim/``'s highway-env scenes): it is small and
+fast, and its map provably matters, which the forecasting tests and
+``benchmarks/bench_forecast.py`` need. ``python -m forecasting.synthetic --out DIR`` writes
+``DIR/{train,val,test}/frames.jsonl``.
 """
 from __future__ import annotations
 

@@ -60,7 +60,8 @@ def read_json_lines(path: str | os.PathLike, parse: Callable[[dict], object],
             try:
                 data = json.loads(line)
             except json.JSONDecodeError as err:
-                raise error(f"{path}:{number}: invalid JSON ({err.msg} at column {err.colno})") from None
+                reason = err.msg.removesuffix(" at")   # json's "Invalid control character at"
+                raise error(f"{path}:{number}: invalid JSON ({reason} at column {err.colno})") from None
             try:
                 out.append(parse(data))
             except KeyError as err:

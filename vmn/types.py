@@ -66,9 +66,14 @@ class Window:
 
 DEFAULT_WINDOW = Window()
 
+#: Metres. Coordinates beyond this are no map frame's (10,000 km); squared in the map metrics
+#: they would overflow float64 and silently zero a class's AP, so they are refused.
+MAX_COORDINATE = 1e7
+
 
 def as_points(points, name: str = "points") -> np.ndarray:
-    """``points`` as a finite float64 array of shape [N, 2] with N >= 2, or a ValueError."""
+    """``points`` as a finite float64 array of shape [N, 2] with N >= 2, within ``MAX_COORDINATE``
+    of the origin, or a ValueError."""
     try:
         array = np.array(points, dtype=np.float64)
     except (TypeError, ValueError) as err:
@@ -80,6 +85,9 @@ def as_points(points, name: str = "points") -> np.ndarray:
     if not np.all(np.isfinite(array)):
         bad = int(np.argwhere(~np.isfinite(array))[0, 0])
         raise ValueError(f"{name}: non-finite coordinate (NaN or inf) at point {bad}")
+    if np.abs(array).max() > MAX_COORDINATE:
+        bad = int(np.argwhere(np.abs(array) > MAX_COORDINATE)[0, 0])
+        raise ValueError(f"{name}: coordinate beyond {MAX_COORDINATE:g} m at point {bad}")
     return array
 
 

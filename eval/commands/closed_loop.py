@@ -7,6 +7,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from eval.commands import positive_int
 from eval.config import write_run_info
 from forecasting.perturb import PERTURBATIONS
 from vmn.config import from_dict
@@ -35,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true",
                         help="keep the episodes an interrupted run with the same config, map source, models and "
                              "seed already drove (OUT/episodes*.progress.jsonl) and drive only the rest")
-    parser.add_argument("--workers", type=int, default=1,
+    parser.add_argument("--workers", type=positive_int, default=1,
                         help="episodes driven in parallel processes (default: 1; each uses one core)")
     parser.add_argument("--shard", metavar="i/N", help="drive only shard i of N of the episodes (see vmn/shards.py) "
                         "into OUT/episodes.shard-i-of-N.jsonl; the shard that finds all N files present writes "

@@ -6,6 +6,7 @@ import sys
 import time
 from pathlib import Path
 
+from eval.commands import positive_int
 from vmn.datasets.synthetic import SPLITS
 
 NAME = "generate"
@@ -14,7 +15,7 @@ HELP = "simulate scenes and write a sharded, resumable dataset of camera, LiDAR,
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, help="output directory (re-run to resume)")
-    parser.add_argument("--workers", type=int, default=1, help="parallel processes, one scene each (default: 1)")
+    parser.add_argument("--workers", type=positive_int, default=1, help="parallel processes, one scene each (default: 1)")
     parser.add_argument("--splits", nargs="+", choices=SPLITS, default=list(SPLITS),
                         help="generate only these splits (default: all); run again with more to complete")
     parser.add_argument("--shard", metavar="i/N", help="generate only shard i of N of the scenes (see vmn/shards.py); "
@@ -26,8 +27,6 @@ def run(args: argparse.Namespace, config: dict) -> int:
     from sim.config import data_config
     from sim.dataset import generate_dataset, scene_plan
 
-    if args.workers < 1:
-        raise ValueError(f"--workers: need at least 1, got {args.workers}")
     shard = parse_shard(args.shard)
     plan = [item for item in scene_plan(data_config(config)) if item[0] in args.splits]
     total = len(shard_items(plan, shard))

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import torch
 
+from eval.commands import positive_int
+
 NAME = "predict-map"
 HELP = "predict vectorized maps with a VectorMapNet checkpoint; writes JSON Lines for `vmnbench evaluate`"
 
@@ -19,9 +21,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--kind", "--dataset", dest="kind", default="synthetic",
                         help="dataset kind: synthetic (default), av2 (one sensor log) or nuscenes "
                              "(--dataset is the same option)")
-    parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
-    parser.add_argument("--workers", type=int, default=1,
+    parser.add_argument("--batch-size", type=positive_int, default=4, help="frames a batch (default: 4)")
+    parser.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--workers", type=positive_int, default=1,
                         help="processes of one torch thread each, one batch at a time (default: 1); on a "
                              "small CPU model more processes beat more threads")
     parser.add_argument("--shard", metavar="i/N", help="predict only shard i of N of the frames (see vmn/shards.py); "
@@ -36,9 +38,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
     from vmn.model.config import inference_source
     from vmn.shards import ShardView, parse_shard
 
-    if args.workers < 1:
-        raise ValueError(f"--workers: expected at least 1, got {args.workers}")
-    if args.threads:
+    if args.threads is not None:
         torch.set_num_threads(args.threads)
     # The inference settings that --config and --set name (vmn.model.config.INFERENCE_FIELDS: score
     # threshold, element cap, decoding, top-p, vertex window, extent rescoring) replace the

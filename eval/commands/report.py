@@ -15,6 +15,8 @@ from eval.report import render_report
 from vmn.io import atomic_output
 
 NAME = "report"
+#: The top-level sections of metrics.json that the report renders (DESIGN.md's schema).
+REPORTED = {"map", "forecasting", "gap_closure", "paired", "sensitivity", "closed_loop", "real_data"}
 HELP = "render report.md (tables in percent, figures) from a run directory's metrics.json, or the real-data section"
 
 
@@ -38,10 +40,16 @@ def run(args: argparse.Namespace, config: dict) -> int:
         raise FileNotFoundError(f"{path}: no such file (is --run a vmnbench run directory?)")
     try:
         metrics = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: invalid JSON ({err.msg})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: invalid JSON ({err})") from None
+    if not isinstance(metrics, dict) or not set(metrics) & REPORTED:
+        raise ValueError(f"{path}: not a vmnbench metrics file (it has none of {', '.join(sorted(REPORTED))})")
+    try:
+        text = render_report(metrics, args.run)
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as err:
+        raise ValueError(f"{path}: does not follow the metrics schema ({type(err).__name__}: {err})") from None
     with atomic_output(args.run / "report.md") as handle:
-        handle.write(render_report(metrics, args.run))
+        handle.write(text)
     print(f"wrote {args.run / 'report.md'}")
     return 0
 

@@ -6,6 +6,8 @@ import shlex
 import sys
 from pathlib import Path
 
+from eval.commands import positive_int
+
 NAME = "run"
 HELP = ("the whole benchmark: data, VectorMapNet, forecasters with no / ground-truth / predicted maps, "
         "sensitivity sweep, closed loop; writes metrics.json, report.md and figures/")
@@ -19,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="score these predicted maps (JSON Lines covering the train, val and test frames; "
                              "several files, e.g. the shards of `predict-map --shard`, are merged) "
                              "instead of the built-in VectorMapNet")
-    parser.add_argument("--workers", type=int,
+    parser.add_argument("--workers", type=positive_int,
                         help="parallel processes for data generation, map prediction, the sensitivity sweep and "
                              "the closed loop (sets benchmark.workers; the default config has 2)")
     parser.add_argument("--real-data", type=Path, metavar="AV2_ROOT",

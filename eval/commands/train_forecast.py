@@ -74,7 +74,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="map the test split is scored with (default: the training one)")
     parser.add_argument("--pred-maps", type=Path, help="predicted maps, JSON Lines by frame id, covering every split used (for 'pred')")
     parser.add_argument("--perturbation", choices=PERTURBATIONS, help="degradation for 'perturbed'")
-    parser.add_argument("--strength", type=float, default=1.0, help="perturbation strength (default: 1.0)")
+    parser.add_argument("--strength", type=float, default=None, help="perturbation strength (default: 1.0)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt if it exists (a finished run is only re-scored, "
                              "e.g. with another --eval-map-source)")
     parser.add_argument("--init-from", type=Path, metavar="MODEL_PT",
@@ -93,6 +93,13 @@ def run(args: argparse.Namespace, config: dict) -> int:
                          f"{args.map_source!r} cannot be scored with {eval_source_name!r}")
     if args.test_kind and not args.test_data:
         raise ValueError("--test-kind goes with --test-data")
+    sources = {args.map_source, eval_source_name}
+    for option, value, source in (("--pred-maps", args.pred_maps, "pred"), ("--perturbation", args.perturbation,
+                                  "perturbed"), ("--strength", args.strength, "perturbed")):
+        if value is not None and source not in sources:
+            raise ValueError(f"{option} goes with --map-source {source} (or --eval-map-source {source}); "
+                             f"this run uses {' and '.join(sorted(sources))}")
+    args.strength = 1.0 if args.strength is None else args.strength
     train_source = _source(args.map_source, args)
     eval_source = _source(eval_source_name, args)
     test_root, test_kind = args.test_data or args.data, args.test_kind or args.kind

@@ -9,6 +9,8 @@ from pathlib import Path
 import torch
 from torch.utils.data import ConcatDataset
 
+from eval.commands import positive_int
+
 NAME = "train-map"
 HELP = "train VectorMapNet ([map_model], [map_train]) on DATA's train split, validating on its val split"
 
@@ -26,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--init-from", type=Path, default=None, metavar="MAP_PT",
                         help="start from the weights of a finished map.pt with the same [map_model] "
                              "(a warm restart: fresh optimizer and schedule; recorded in the cards)")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -36,7 +38,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
     from vmn.model.config import model_config, train_config
     from vmn.model.train import train
 
-    if args.threads:
+    if args.threads is not None:
         torch.set_num_threads(args.threads)
     model_cfg, train_cfg = model_config(config.get("map_model")), train_config(config.get("map_train"))
     roots = [args.data, *args.extra_data]

@@ -84,6 +84,13 @@ def test_unknown_config_key_is_reported(tmp_path, capsys):
     bad.write_text("[x\n")
     assert main(["evaluate", "--config", str(bad), "--pred", "p", "--gt", "g", "--out", str(tmp_path)]) == 2
     assert "invalid TOML" in capsys.readouterr().err
+    # a misspelled table is refused by every command, not only by those that read its real name
+    for argv in (["--config", "configs/quick.toml", "--set", "map_trian.epochs=3"], ["--set", "nosuch=3"]):
+        assert main(["evaluate", *argv, "--pred", "p", "--gt", "g", "--out", str(tmp_path)]) == 2
+        assert "not a config table (a typo?)" in capsys.readouterr().err
+    bad.write_bytes(b"\xff\xfe[data]\n")
+    assert main(["evaluate", "--config", str(bad), "--pred", "p", "--gt", "g", "--out", str(tmp_path)]) == 2
+    assert "not a UTF-8 text file" in capsys.readouterr().err
 
 
 def test_gt_may_be_a_dataset_folder_and_its_split(tmp_path, capsys):
@@ -106,3 +113,19 @@ def test_gt_may_be_a_dataset_folder_and_its_split(tmp_path, capsys):
     # The test split (the default) has other frame ids: the same predictions match nothing there.
     assert main(["evaluate", "--pred", pred, "--gt", str(root), "--out", str(tmp_path / "out2")]) == 2
     assert "error" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [
+    ["predict-map", "--checkpoint", "m.pt", "--data", "d", "--out", "p.jsonl", "--batch-size", "0"],
+    ["predict-map", "--checkpoint", "m.pt", "--data", "d", "--out", "p.jsonl", "--threads", "-1"],
+    ["train-map", "--data", "d", "--out", "o", "--threads", "0"],
+    ["closed-loop", "--out", "o", "--workers", "0"],
+    ["run", "--out", "o", "--workers", "-2"],
+    ["generate", "--out", "o", "--workers", "two"],
+])
+def test_counts_below_one_are_refused_before_any_work(argv, capsys):
+    with pytest.raises(SystemExit) as exit_status:   # argparse's usage error, status 2
+        main(argv)
+    assert exit_status.value.code == 2
+    err = capsys.readouterr().err
+    assert "expected at least 1" in err or "expected an integer, got 'two'" in err

@@ -53,3 +53,8 @@ def test_report_command(tmp_path, capsys):
     assert "![bev](figures/bev.png)" in report
     assert main(["report", "--run", str(tmp_path / "missing")]) == 2
     assert "no such file" in capsys.readouterr().err
+    for text, message in [("{}", "not a vmnbench metrics file"), ("[1]", "not a vmnbench metrics file"),
+                          (json.dumps({"map": {"chamfer": {"mAP": "high"}}}), "does not follow the metrics schema")]:
+        (tmp_path / "metrics.json").write_text(text)
+        assert main(["report", "--run", str(tmp_path)]) == 2
+        assert message in capsys.readouterr().err

@@ -71,6 +71,16 @@ def test_the_headline_says_whether_the_predicted_map_helps(mean_diff, p_value, f
     assert finding in text and "recovers none of" in text and "gap closure -0.10" in text
 
 
+def test_a_nan_metric_decides_nothing():
+    metrics = copy.deepcopy(GOOD)
+    metrics["forecasting"]["gt"]["minFDE"] = float("nan")
+    assert headline(metrics) is None
+    assert {c.name for c in check_targets(metrics)} == {"gap_closure", "spearman"}
+    metrics = copy.deepcopy(GOOD)
+    metrics["sensitivity"]["curves"]["dropout"][0]["minFDE"] = float("nan")
+    assert next(c for c in check_targets(metrics) if c.name == "monotone").met is False
+
+
 def test_a_run_without_the_metrics_has_no_verdict():
     assert render_verdict({"map": GOOD["map"]}) == []
     partial = {"forecasting": {"none": GOOD["forecasting"]["none"]}, "gap_closure": GOOD["gap_closure"]}

@@ -60,6 +60,9 @@ def test_bad_input_exits_2_with_one_line(dataset, tmp_path, capsys):
         (["--map-source", "none", "--eval-map-source", "gt"], "cannot be scored"),
         (["--map-source", "gt", "--set", "forecast_train.epoch=3"], "unknown key 'epoch'"),
         (["--map-source", "gt", "--init-from", str(tmp_path / "missing.pt")], "missing.pt"),
+        # options of another map source would be silently ignored
+        (["--map-source", "gt", "--pred-maps", str(tmp_path / "p.jsonl")], "--pred-maps goes with --map-source pred"),
+        (["--map-source", "gt", "--strength", "2"], "--strength goes with --map-source perturbed"),
     ]
     for extra, message in cases:
         code = main(["train-forecast", "--data", str(dataset), "--out", str(tmp_path / "x"), *extra])

@@ -1,5 +1,7 @@
 import json
 
+import pytest
+
 from eval.cli import main
 from sim.dataset import REPO_ROOT
 
@@ -33,8 +35,9 @@ def test_generate_only_some_splits(tmp_path, capsys):
 
 
 def test_bad_input_is_one_line_and_status_2(tmp_path, capsys):
-    assert main(["generate", "--config", QUICK, "--out", str(tmp_path), "--workers", "0"]) == 2
-    assert "--workers" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="2"):   # argparse's usage error
+        main(["generate", "--config", QUICK, "--out", str(tmp_path), "--workers", "0"])
+    assert "--workers: expected at least 1" in capsys.readouterr().err
     assert main(["generate", "--out", str(tmp_path / "x"), "--set", "data.bogus=1"]) == 2
     assert "unknown key" in capsys.readouterr().err
     assert main(["viz", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "a.png")]) == 2

@@ -107,3 +107,22 @@ def test_clear_errors(tiny, tmp_path):
     (broken / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(ValueError, match="missing"):
         open_dataset(broken, "train")[0]
+
+
+def test_a_damaged_shard_or_manifest_is_named_in_the_error(tiny, tmp_path):
+    """A shard cut short (an interrupted copy) or a manifest that is not JSON: a clear error
+    naming the file, not a zipfile or JSON traceback."""
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny, copy)
+    shard = sorted((copy / "train").glob("*.npz"))[0]
+    shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
+    with pytest.raises(ValueError, match=f"{shard.name}: damaged shard"):
+        open_dataset(copy, "train")[0]
+    (copy / "manifest.json").write_text((tiny / "manifest.json").read_text()[:100])
+    with pytest.raises(ValueError, match="manifest.json: not a readable manifest"):
+        open_dataset(copy, "train")
+    (copy / "manifest.json").write_text("[]")
+    with pytest.raises(ValueError, match="expected a JSON object"):
+        open_dataset(copy, "train")

@@ -50,6 +50,7 @@ def good_line(**element_changes):
     (good_line(label="lane"), "label: unknown label 'lane'"),
     (good_line(points=[[1.0, float("nan")], [2.0, 3.0]]), "non-finite"),
     (good_line(points=[[1.0, 2.0]]), "at least 2 points"),
+    (good_line(points=[[1e308, 0.0], [-1e308, 0.0]]), "coordinate beyond 1e+07 m at point 0"),
     (good_line(points=[[1.0, 2.0, 3.0], [1.0, 2.0, 3.0]]), "shape (N, 2)"),
     (good_line(score=1.5), "score"),
     (good_line(point_scores=[1.0]), "point_scores"),

@@ -27,10 +27,12 @@ frame loads without its neighbours' sensors:
 """
 from __future__ import annotations
 
-import os
-
 import json
+import os
+import zipfile
+import zlib
 from collections import OrderedDict
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Sequence
 
@@ -64,7 +66,13 @@ class SyntheticDataset(Sequence):
         manifest_path = self.root / "manifest.json"
         if not manifest_path.is_file():
             raise ValueError(f"{self.root}: no manifest.json (not a finished `vmnbench generate` output)")
-        self.manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+        try:
+            self.manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise ValueError(f"{manifest_path}: not a readable manifest ({err}); regenerate the dataset "
+                             "with `vmnbench generate`") from None
+        if not isinstance(self.manifest, dict):
+            raise ValueError(f"{manifest_path}: expected a JSON object, got {type(self.manifest).__name__}")
         if self.manifest.get("format_version") != FORMAT_VERSION:
             raise ValueError(f"{manifest_path}: format_version {self.manifest.get('format_version')!r}, "
                              f"expected {FORMAT_VERSION}")
@@ -116,10 +124,11 @@ class SyntheticDataset(Sequence):
         path = self.root / self.scenes[s]["file"]
         if not path.is_file():
             raise ValueError(f"{path}: shard listed in the manifest is missing")
-        shard = np.load(path, allow_pickle=False)
-        meta = meta_of(shard)
-        tracks = {name: shard[name] for name in shard.files if name.startswith("tracks_")}
-        tracks["timestamps"], tracks["ego_pose"] = shard["timestamps"], shard["ego_pose"]
+        with _reading(path):
+            shard = np.load(path, allow_pickle=False)
+            meta = meta_of(shard)
+            tracks = {name: shard[name] for name in shard.files if name.startswith("tracks_")}
+            tracks["timestamps"], tracks["ego_pose"] = shard["timestamps"], shard["ego_pose"]
         self._open[s] = (shard, meta, tracks)
         if len(self._open) > OPEN_SHARDS:
             _, (old, _, _) = self._open.popitem(last=False)
@@ -128,6 +137,10 @@ class SyntheticDataset(Sequence):
 
     def _frame(self, s: int, k: int) -> Frame:
         shard, meta, tracks = self._shard(s)
+        with _reading(self.root / self.scenes[s]["file"]):
+            return self._read_frame(shard, meta, tracks, k)
+
+    def _read_frame(self, shard, meta: dict, tracks: dict, k: int) -> Frame:
         step = meta["keyframe_steps"][k]
         past, future = meta["track_past_steps"], meta["track_future_steps"]
         agents = _tracks(meta, tracks, max(step - past, 0), min(step + future + 1, len(tracks["tracks_t"])))
@@ -144,6 +157,16 @@ class SyntheticDataset(Sequence):
                 lidar = np.concatenate([xyz, intensity[:, None]], axis=1)
         return Frame(meta["frame_ids"][k], float(tracks["timestamps"][k]), cameras, lidar,
                      tracks["ego_pose"][k], VectorMap.from_dict(meta["gt_maps"][k]), agents)
+
+
+@contextmanager
+def _reading(path: Path):
+    """Turn the errors of a damaged shard file (cut short, overwritten) into one that names it."""
+    try:
+        yield
+    except (zipfile.BadZipFile, zlib.error, EOFError, KeyError, OSError, ValueError) as err:
+        raise ValueError(f"{path}: damaged shard ({type(err).__name__}: {err}); regenerate the dataset "
+                         "with `vmnbench generate`") from None
 
 
 def _tracks(meta: dict, tracks: dict, start: int, stop: int) -> list[AgentTrack]:
