@@ -4,7 +4,7 @@ uncached parallel decoding, and per-frame inference latency by stage.
     .venv/bin/python benchmarks/bench_map_model.py [--threads 2] [--repeats 3] [--seed 0]
 
 The model is the CPU preset (``configs/default.toml``, fusion). Training batches are 4
-synthetic frames with 24 polylines of 30 vertices each (61 tokens, as in DESIGN.md's
+synthetic frames with 24 polylines of 30 vertices each (61 tokens, as in the design's
 cost notes); ``memory = "full"`` cross-attends the whole 25 x 50 BEV map per polyline,
 ``memory = "box"`` 8 x 8 features sampled in the element's keypoint box. Decoding
 times 35 polylines x 64 vertices with and without the key/value cache, checks the

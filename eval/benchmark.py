@@ -51,10 +51,24 @@ class BenchmarkConfig:
     closed_loop_perturbation: str = "lateral_shift"
     closed_loop_strengths: tuple[float, ...] = (0.5, 1.0, 1.5)
     real_data: str = ""                              # Argoverse 2 logs: adds the real-data section
+    # Where the models train and VectorMapNet predicts: cpu, cuda, cuda:N or auto (vmn.device).
+    # On a GPU the map model predicts in the main process; the sweep and the closed loop stay on
+    # the CPU's workers.
+    device: str = "cpu"
 
     def __post_init__(self):
         if self.workers < 1:
             raise ConfigError(f"benchmark.workers: expected at least 1 process, got {self.workers}")
+        try:
+            self.torch_device
+        except ValueError as err:
+            raise ConfigError(f"benchmark.{err}") from None
+
+    @property
+    def torch_device(self):
+        from vmn.device import resolve_device
+
+        return resolve_device(self.device)
 
 
 PRED_INITS = ("scratch", "gt")
@@ -243,10 +257,11 @@ def _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, p
         from vmn.model.checkpoint import load_model
         from vmn.model.predict import predict_frames
 
-        model = load_model(map_pt, inference=inference)
+        model = load_model(map_pt, inference=inference).to(bench.torch_device)
+        workers = bench.workers if bench.torch_device.type == "cpu" else 1
         for split in needed:
             write_maps(paths[split], predict_frames(model, open_dataset(data_dir, split), progress=True,
-                                                    workers=bench.workers, seed=seed))
+                                                    workers=workers, seed=seed))
 
     key = {"checkpoint": file_hash(map_pt), "data": data_hash, "splits": list(needed),
            "inference": _map_inference(config)}
@@ -287,7 +302,7 @@ def _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, l
     stages.run("train-map", {**tables, "data": data_hash, "seed": seed}, [run_dir / "map.pt"],
                lambda: train(model_config(tables["map_model"]), train_config(tables["map_train"]),
                              open_dataset(data_dir, "train"), open_dataset(data_dir, "val"), run_dir, seed=seed,
-                             resume=True), work_dir=run_dir)
+                             resume=True, device=bench.torch_device), work_dir=run_dir)
     return run_dir / "map.pt"
 
 
@@ -366,7 +381,8 @@ def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, s
               extract_samples(frames["val"], val_source, data_config),
               from_dict(ForecastModelConfig, tables["forecast_model"], "forecast_model"),
               from_dict(ForecastTrainConfig, tables["forecast_train"], "forecast_train"),
-              data_config, run_dir, source, seed=seed, resume=True, init_from=init_from)
+              data_config, run_dir, source, seed=seed, resume=True, init_from=init_from,
+              device=bench.torch_device)
 
     stages.run(f"train-forecast-{source}", key, [run_dir / "model.pt"], work, work_dir=run_dir)
     return run_dir / "model.pt"

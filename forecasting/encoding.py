@@ -179,7 +179,7 @@ def mirrored(batch: dict[str, torch.Tensor], flip: torch.Tensor) -> dict[str, to
     for key, columns in MIRRORED_COLUMNS.items():
         if key not in batch:
             continue
-        sign = torch.ones(batch[key].shape[-1], dtype=batch[key].dtype)
+        sign = torch.ones(batch[key].shape[-1], dtype=batch[key].dtype, device=batch[key].device)
         sign[list(columns)] = -1.0
         where = flip.view(-1, *[1] * (batch[key].dim() - 1))
         out[key] = torch.where(where, batch[key] * sign, batch[key])

@@ -127,7 +127,8 @@ class Forecaster(nn.Module):
             map_tokens = _tokens_of_valid(self.subgraph, self._scaled(polylines), polylines_valid)
             empty = self.empty_map_token.expand(b, -1, -1)
             keys = torch.cat([empty, map_tokens], dim=1)
-            key_valid = torch.cat([torch.ones(b, 1, dtype=torch.bool), polylines_valid], dim=1)
+            key_valid = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=polylines_valid.device),
+                                   polylines_valid], dim=1)
             proposals = self.map_decoder(proposals, keys, memory_key_padding_mask=~key_valid)
 
         # The agent itself is token 0 of the social graph, its neighbours follow.
@@ -173,13 +174,13 @@ def constant_velocity_rollout(history: torch.Tensor, valid: torch.Tensor, steps:
     step before it, per step; an agent with one observed step stands still.
     """
     h = history.shape[1]
-    index = torch.arange(h)
+    index = torch.arange(h, device=history.device)
     earlier = valid & (index < h - 1)
     previous = torch.where(earlier, index, torch.full_like(index, -1)).max(dim=1).values        # [B]
     previous = torch.where(previous < 0, torch.full_like(previous, h - 1), previous)
-    displacement = history[:, -1, :2] - history[torch.arange(history.shape[0]), previous, :2]
+    displacement = history[:, -1, :2] - history[torch.arange(history.shape[0], device=history.device), previous, :2]
     per_step = displacement / (h - 1 - previous).clamp(min=1)[:, None].float()
-    return per_step[:, None] * torch.arange(1, steps + 1, dtype=history.dtype)[None, :, None]
+    return per_step[:, None] * torch.arange(1, steps + 1, dtype=history.dtype, device=history.device)[None, :, None]
 
 
 def _tokens_of_valid(subgraph: PolylineSubgraph, polylines: torch.Tensor, valid: torch.Tensor,

@@ -45,7 +45,7 @@ def rts_loss(trajectories: torch.Tensor, logits: torch.Tensor, future: torch.Ten
     ade = (trajectories - future[:, None]).norm(dim=-1).mean(dim=-1)                      # [B, P]
     in_region = torch.arange(p, device=logits.device)[None] // proposals_per_region == regions[:, None]
     best = ade.masked_fill(~in_region, float("inf")).argmin(dim=1)                        # [B]
-    chosen = trajectories[torch.arange(b), best]                                          # [B, T, 2]
+    chosen = trajectories[torch.arange(b, device=best.device), best]                      # [B, T, 2]
     regression = F.smooth_l1_loss(chosen, future)
     confidence = F.cross_entropy(logits, best)
     loss = regression + confidence_weight * confidence

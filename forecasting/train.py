@@ -31,6 +31,7 @@ from forecasting.metrics import forecast_metrics
 from forecasting.model import ForecastModelConfig, Forecaster, build
 from forecasting.rts import assign_regions, fit_region_centers, rts_loss, select_modes
 from forecasting.samples import ForecastDataConfig, ForecastSample
+from vmn.device import resolve_device, to_cpu
 from vmn.distributed import deal, rank_and_world
 from vmn.io import file_hash
 
@@ -90,14 +91,14 @@ def predict_batch(model: Forecaster, batch: dict[str, torch.Tensor], batch_size:
     for start in range(0, count, batch_size):
         part = {key: value[start:start + batch_size] for key, value in batch.items()}
         t, p = select_modes(*model(part), model.config.num_modes)
-        trajs.append(t.numpy())
-        probs.append(p.numpy())
+        trajs.append(t.cpu().numpy())
+        probs.append(p.cpu().numpy())
     return np.concatenate(trajs).astype(np.float64), np.concatenate(probs).astype(np.float64)
 
 
 def evaluate(model: Forecaster, batch: dict[str, torch.Tensor]) -> dict[str, float]:
     trajs, probs = predict_batch(model, batch)
-    return forecast_metrics(trajs, probs, batch["future"].numpy())
+    return forecast_metrics(trajs, probs, batch["future"].cpu().numpy())
 
 
 def _meta(model: Forecaster, data_config: ForecastDataConfig, map_source: str, init_from: str | None) -> dict:
@@ -121,20 +122,26 @@ def _initial_weights(path: str | Path, model: Forecaster) -> dict:
 def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[ForecastSample],
           model_config: ForecastModelConfig, train_config: ForecastTrainConfig, data_config: ForecastDataConfig,
           out_dir: str | Path, map_source: str, seed: int = 0, resume: bool = False,
-          progress: bool = True, init_from: str | Path | None = None) -> dict:
+          progress: bool = True, init_from: str | Path | None = None, device: torch.device | str = "cpu") -> dict:
     """Train (or resume) and return ``{"epochs": n, "best": {...val metrics...}, "last": {...}}``.
 
     ``init_from`` starts a fresh run from another forecaster's weights and RTS regions (a
     ``model.pt`` with the same model config and steps, e.g. a GT-map model for a predicted-map
-    one); a resumed run continues from its own checkpoint instead.
+    one); a resumed run continues from its own checkpoint instead. ``device`` is where the
+    model trains (``vmn.device``): the encoded samples move there once, whole; the batch order
+    and mirror draws stay on the CPU's generator, so they are the same on any device.
     """
     if not train_samples or not val_samples:
         raise ValueError(f"training needs samples: got {len(train_samples)} train and {len(val_samples)} val")
     out_dir = Path(out_dir)
     rank, world = rank_and_world()
+    device = resolve_device(device) if isinstance(device, str) else device
+    if world > 1 and device.type != "cpu":
+        raise ValueError(f"device {device}: training under torchrun runs on the CPU (gloo); on a GPU, train "
+                         "in one process")
     torch.set_num_threads(train_config.num_threads)
     torch.manual_seed(seed)
-    model = build(model_config, data_config.history_steps, data_config.future_steps, map_source != "none")
+    model = build(model_config, data_config.history_steps, data_config.future_steps, map_source != "none").to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=train_config.lr, weight_decay=train_config.weight_decay)
     batches_per_epoch = math.ceil(len(train_samples) / train_config.batch_size)
     total_steps = train_config.epochs * len(deal(range(batches_per_epoch), rank, world))   # this rank's steps
@@ -166,8 +173,8 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
         centers = fit_region_centers(endpoints, model_config.num_regions, seed)
         model.region_centers.copy_(torch.from_numpy(centers).float())
 
-    train_batch = collate_for(model, train_samples, data_config)
-    val_batch = collate_for(model, val_samples, data_config)
+    train_batch = {key: value.to(device) for key, value in collate_for(model, train_samples, data_config).items()}
+    val_batch = {key: value.to(device) for key, value in collate_for(model, val_samples, data_config).items()}
     regions = assign_regions(train_batch["future"][:, -1], model.region_centers)
     meta = _meta(model, data_config, map_source, started_from)
     log_path = out_dir / "log.jsonl"
@@ -185,11 +192,13 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
         bar = tqdm(batches, desc=f"epoch {epoch + 1}/{train_config.epochs}", disable=not progress or rank != 0,
                    leave=False)
         for index in bar:
+            index = index.to(device)
             batch, batch_regions = index_batch(train_batch, index), regions[index]
             # Each rank draws its batches' flips from the same stream: a flip is still independent
             # of the sample it lands on, which is all that mirroring needs.
             if train_config.mirror_prob > 0:
-                batch = mirrored(batch, torch.rand(len(index), generator=draws) < train_config.mirror_prob)
+                flips = torch.rand(len(index), generator=draws) < train_config.mirror_prob
+                batch = mirrored(batch, flips.to(device))
                 batch_regions = assign_regions(batch["future"][:, -1], model.region_centers)
             trajectories, logits = wrapped(batch)
             loss, parts = rts_loss(trajectories, logits, batch["future"], batch_regions,
@@ -211,9 +220,10 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
         if improved:
             best = dict(last)
         if improved if train_config.keep == "best_val" else epoch + 1 == train_config.epochs:
-            checkpoint.save(out_dir / "model.pt", {"meta": meta, "model": model.state_dict(), "metrics": dict(last)})
+            checkpoint.save(out_dir / "model.pt", {"meta": meta, "model": to_cpu(model.state_dict()),
+                                                   "metrics": dict(last)})
         checkpoint.save(resume_path, {
-            "meta": meta, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            "meta": meta, "model": to_cpu(model.state_dict()), "optimizer": to_cpu(optimizer.state_dict()),
             "scheduler": scheduler.state_dict(), "epoch": epoch + 1, "best": best, "last": last,
             "torch_rng": torch.get_rng_state(), "train_config": asdict(train_config),
         })

@@ -1,4 +1,5 @@
-"""File I/O: JSON Lines map files (one ``VectorMap`` per line, format in DESIGN.md) and atomic writes."""
+"""File I/O: JSON Lines map files (one ``VectorMap`` per line; the format is in README.md,
+"Map files") and atomic writes."""
 from __future__ import annotations
 
 import json

@@ -1,6 +1,6 @@
 """Map AP with Chamfer and Fréchet distances, by the HDMapNet -> VectorMapNet -> MapTR protocol.
 
-Protocol (DESIGN.md, "Map metrics"):
+Protocol (README.md, "Map AP protocol"):
 - every polyline is resampled to 100 points evenly spaced along its length;
 - Chamfer = mean of the two directed mean nearest-point distances; Fréchet =
   discrete Fréchet distance (the paper's Algorithm 1), minimum over the two

@@ -3,7 +3,7 @@
 Slow on purpose: a Python loop over prediction/ground-truth pairs, scipy ``cdist``
 per pair, a Python-loop Fréchet, shapely ``interpolate`` per resampled point. It
 is the baseline of ``benchmarks/bench_map_ap.py`` and the oracle that tests hold
-``vmn.metrics.map_ap`` to; it follows the same protocol (DESIGN.md), including
+``vmn.metrics.map_ap`` to; it follows the same protocol (README.md, "Map AP protocol"), including
 counting predictions in frames without ground truth as false positives.
 """
 from __future__ import annotations

@@ -4,7 +4,7 @@ Plain dataclasses with numpy arrays inside. Every constructor validates its inpu
 and raises ``ValueError`` naming the offending field, so bad data fails where it
 enters rather than deep inside a model or a metric.
 
-Frames and units (see DESIGN.md): ego frame x forward, y left, metres; times in
+Frames and units: ego frame x forward, y left, metres; times in
 seconds.
 """
 from __future__ import annotations

@@ -7,6 +7,7 @@ from pathlib import Path
 import torch
 
 from eval.commands import positive_int
+from vmn.device import add_device_argument
 
 NAME = "predict-map"
 HELP = "predict vectorized maps with a VectorMapNet checkpoint; writes JSON Lines for `vmnbench evaluate`"
@@ -22,6 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="dataset kind: synthetic (default), av2 (one sensor log) or nuscenes "
                              "(--dataset is the same option)")
     parser.add_argument("--batch-size", type=positive_int, default=4, help="frames a batch (default: 4)")
+    add_device_argument(parser)
     parser.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--workers", type=positive_int, default=1,
                         help="processes of one torch thread each, one batch at a time (default: 1); on a "
@@ -43,7 +45,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
     # The inference settings that --config and --set name (vmn.model.config.INFERENCE_FIELDS: score
     # threshold, element cap, decoding, top-p, vertex window, extent rescoring) replace the
     # checkpoint's own; the others keep the checkpoint's.
-    model = load_model(args.checkpoint, inference=inference_source(config))
+    model = load_model(args.checkpoint, inference=inference_source(config)).to(args.device)
     shard = parse_shard(args.shard)
     frames = open_dataset(args.data, split=args.split, kind=args.kind)
     if len(frames) == 0:

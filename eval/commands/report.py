@@ -15,7 +15,7 @@ from eval.report import render_report
 from vmn.io import atomic_output
 
 NAME = "report"
-#: The top-level sections of metrics.json that the report renders (DESIGN.md's schema).
+#: The top-level sections of metrics.json that the report renders (what eval/benchmark.py writes).
 REPORTED = {"map", "forecasting", "gap_closure", "paired", "sensitivity", "closed_loop", "real_data"}
 HELP = "render report.md (tables in percent, figures) from a run directory's metrics.json, or the real-data section"
 

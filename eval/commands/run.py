@@ -24,6 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=positive_int,
                         help="parallel processes for data generation, map prediction, the sensitivity sweep and "
                              "the closed loop (sets benchmark.workers; the default config has 2)")
+    parser.add_argument("--device", help="where the models train and VectorMapNet predicts: cpu (default), cuda, "
+                        "cuda:N or auto (sets benchmark.device); the sweep and closed loop stay on the CPU")
     parser.add_argument("--real-data", type=Path, metavar="AV2_ROOT",
                         help="a folder of Argoverse 2 sensor logs: add the real-data section to the report "
                              "(sets benchmark.real_data)")
@@ -36,6 +38,8 @@ def run(args: argparse.Namespace, config: dict) -> int:
         raise ValueError("--config: a benchmark needs a config, e.g. configs/default.toml")
     if args.workers is not None:
         config.setdefault("benchmark", {})["workers"] = args.workers
+    if args.device is not None:
+        config.setdefault("benchmark", {})["device"] = args.device
     if args.real_data is not None:
         if not args.real_data.is_dir():
             raise FileNotFoundError(f"--real-data {args.real_data}: no such folder")

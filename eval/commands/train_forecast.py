@@ -41,6 +41,7 @@ from forecasting.perturb import PERTURBATIONS
 from forecasting.samples import ForecastDataConfig, extract_samples, extract_training_samples
 from forecasting.train import ForecastTrainConfig, train
 from vmn.config import from_dict
+from vmn.device import add_device_argument
 from vmn.io import write_json
 from vmn.types import Frame
 
@@ -80,6 +81,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--init-from", type=Path, metavar="MODEL_PT",
                         help="start from this forecaster's weights and RTS regions (same [forecast_model]; e.g. "
                              "a GT-map model.pt for a predicted-map run); ignored when --resume finds a checkpoint")
+    add_device_argument(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -130,7 +132,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
 
     result = train(train_samples, val_samples, model_config, train_config, data_config, args.out,
                    args.map_source, seed=args.seed, resume=args.resume, progress=not args.no_progress,
-                   init_from=args.init_from)
+                   init_from=args.init_from, device=args.device)
     train_seconds = time.time() - started
     if rank != 0:   # rank 0 scores the model and writes the files
         return 0

@@ -10,6 +10,7 @@ import torch
 from torch.utils.data import ConcatDataset
 
 from eval.commands import positive_int
+from vmn.device import add_device_argument
 
 NAME = "train-map"
 HELP = "train VectorMapNet ([map_model], [map_train]) on DATA's train split, validating on its val split"
@@ -28,6 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--init-from", type=Path, default=None, metavar="MAP_PT",
                         help="start from the weights of a finished map.pt with the same [map_model] "
                              "(a warm restart: fresh optimizer and schedule; recorded in the cards)")
+    add_device_argument(parser)
     parser.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -56,7 +58,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
                                "train_frames": len(frames)} for root, frames in zip(args.extra_data, splits[1:])]
     summary = train(model_cfg, train_cfg, train_frames, val_frames, args.out, seed=args.seed, resume=args.resume,
                     progress=not args.no_progress, stop_after_epochs=args.stop_after, card=card,
-                    init_from=args.init_from)
+                    init_from=args.init_from, device=args.device)
     if summary["complete"]:
         print(f"wrote {args.out / 'map.pt'} ({len(summary['history'])} epochs)")
     else:

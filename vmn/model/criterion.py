@@ -30,9 +30,8 @@ def sigmoid_focal_loss(logits: torch.Tensor, targets: torch.Tensor, alpha: float
 class SetCriterion:
     def __init__(self, config: MapModelConfig):
         self.config = config.detector
-        window_size = (config.window[1] - config.window[0], config.window[3] - config.window[2])
-        self.scale = torch.tensor(window_size, dtype=torch.float32)
-        self.matcher = HungarianMatcher(config.detector, window_size)
+        self.window_size = (config.window[1] - config.window[0], config.window[3] - config.window[2])
+        self.matcher = HungarianMatcher(config.detector, self.window_size)
 
     def detection(self, outputs: list[dict], targets: list[Targets]):
         """outputs: per layer {"logits" [B, N, C], "keypoints" [B, N, k, 2]}.
@@ -53,7 +52,7 @@ class SetCriterion:
                 gt_kps.append(t.keypoints[cols])
             pred_kps, gt_kps = torch.cat(pred_kps), torch.cat(gt_kps)
             cls = sigmoid_focal_loss(logits, onehot, c.focal_alpha, c.focal_gamma).sum() / num_gt
-            reg = smooth_l1_metres(pred_kps, gt_kps, self.scale).sum() / num_gt
+            reg = smooth_l1_metres(pred_kps, gt_kps, pred_kps.new_tensor(self.window_size)).sum() / num_gt
             giou = pairwise_giou(keypoint_boxes(pred_kps), keypoint_boxes(gt_kps)).diagonal()
             iou = (1 - giou).sum() / num_gt
             total = total + c.cls_weight * cls + c.reg_weight * reg + c.iou_weight * iou
@@ -64,7 +63,7 @@ class SetCriterion:
     def generation(logits: torch.Tensor, tokens: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
         """logits [n, T, vocab], target tokens [n, T], lengths [n] -> mean per-line NLL."""
         T = tokens.shape[1]
-        valid = torch.arange(T)[None] < lengths[:, None]
+        valid = torch.arange(T, device=tokens.device)[None] < lengths[:, None]
         targets = tokens.masked_fill(~valid, IGNORE)
         nll = F.cross_entropy(logits.transpose(1, 2), targets, ignore_index=IGNORE, reduction="none")  # [n, T]
         return (nll.sum(dim=1) / lengths.clamp(min=1)).mean()

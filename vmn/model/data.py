@@ -35,6 +35,10 @@ class Targets:
     tokens: torch.Tensor
     lengths: torch.Tensor
 
+    def to(self, device: torch.device) -> "Targets":
+        return Targets(self.labels.to(device), self.keypoints.to(device), self.tokens.to(device),
+                       self.lengths.to(device))
+
 
 @dataclass
 class Batch:
@@ -51,6 +55,14 @@ class Batch:
 
     def __len__(self) -> int:
         return len(self.frame_ids)
+
+    def to(self, device: torch.device) -> "Batch":
+        """The same batch on ``device`` (the same tensors where they are already there)."""
+        def move(tensor):
+            return None if tensor is None else tensor.to(device)
+
+        return Batch(self.frame_ids, move(self.images), move(self.intrinsics), move(self.cam_to_ego),
+                     move(self.points), move(self.point_batch), [t.to(device) for t in self.targets])
 
 
 class FrameEncoder:

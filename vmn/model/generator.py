@@ -50,7 +50,7 @@ def sine_position(height: int, width: int, channels: int) -> torch.Tensor:
 def sine_encoding(points: torch.Tensor, channels: int) -> torch.Tensor:
     """[..., 2] coordinates in [0, 1] -> [..., 2 * channels] sine/cosine features (channels per axis)."""
     half = channels // 2
-    freqs = 10000.0 ** (-torch.arange(half, dtype=points.dtype) / half) * 2 * math.pi
+    freqs = 10000.0 ** (-torch.arange(half, dtype=points.dtype, device=points.device) / half) * 2 * math.pi
     angles = points[..., None] * freqs                                        # [..., 2, half]
     return torch.cat([angles.sin(), angles.cos()], dim=-1).flatten(-2)
 
@@ -68,12 +68,12 @@ def augment_vertices(tokens: torch.Tensor, lengths: torch.Tensor, prob: float, s
     """Paper augmentation: with probability ``prob`` a vertex gets i.i.d. Gaussian noise (``std`` cells)
     on x and y. tokens [n, T], lengths [n] (incl. EOS) -> noisy copy; EOS and padding untouched."""
     n, T = tokens.shape
-    positions = torch.arange(T)
+    positions = torch.arange(T, device=tokens.device)
     is_vertex = positions[None] < (lengths[:, None] - 1)
-    chosen = torch.rand(n, T // 2) < prob
+    chosen = torch.rand(n, T // 2, device=tokens.device) < prob
     chosen = chosen.repeat_interleave(2, dim=1)
     chosen = torch.cat([chosen, chosen.new_zeros(n, T - chosen.shape[1])], dim=1) & is_vertex
-    noisy = tokens + (torch.randn(n, T) * std).round().long() * chosen
+    noisy = tokens + (torch.randn(n, T, device=tokens.device) * std).round().long() * chosen
     upper = torch.where(positions % 2 == 0, grid[0], grid[1])[None]
     return torch.where(is_vertex, noisy.clamp(min=1).minimum(upper), tokens)
 
@@ -218,7 +218,7 @@ class PolylineGenerator(nn.Module):
         margin = keypoints.new_tensor([self.config.box_margin / s for s in self.window_size])
         low = keypoints.min(dim=1).values - margin
         high = keypoints.max(dim=1).values + margin
-        steps = (torch.arange(S, dtype=keypoints.dtype) + 0.5) / S
+        steps = (torch.arange(S, dtype=keypoints.dtype, device=keypoints.device) + 0.5) / S
         gy, gx = torch.meshgrid(steps, steps, indexing="ij")
         unit = torch.stack([gx, gy], dim=-1).reshape(1, S * S, 2)
         points = low[:, None] + (high - low)[:, None] * unit                    # [n, S*S, 2] in [0, 1]
@@ -237,7 +237,7 @@ class PolylineGenerator(nn.Module):
 
     def embed_tokens(self, tokens: torch.Tensor, start: int) -> torch.Tensor:
         """tokens [n, t] at sequence positions start .. start + t - 1 -> [n, t, d]."""
-        positions = torch.arange(start, start + tokens.shape[1])
+        positions = torch.arange(start, start + tokens.shape[1], device=tokens.device)
         return self.value_embed(tokens) + self.coord_embed(positions % 2) + self.vertex_embed(positions // 2)
 
     def _decode(self, x, memory, caches=None) -> torch.Tensor:
@@ -265,15 +265,15 @@ class PolylineGenerator(nn.Module):
         token) and coordinates [n, T] float64 (each chosen token refined by ``local_mean``; 0 at EOS).
         """
         n, T = len(labels), self.max_tokens
-        tokens = torch.full((n, T), EOS, dtype=torch.int64)
-        probs = torch.ones(n, T)
-        coordinates = torch.zeros(n, T, dtype=torch.float64)
+        tokens = torch.full((n, T), EOS, dtype=torch.int64, device=bev.device)
+        probs = torch.ones(n, T, device=bev.device)
+        coordinates = torch.zeros(n, T, dtype=torch.float64, device=bev.device)
         if n == 0:
             return tokens, probs, coordinates
         memory = self.memory(bev, batch_index, keypoints)
         prefix = self.embed_prefix(labels, keypoints)
         caches = [{"capacity": prefix.shape[1] + T} for _ in self.layers] if use_cache else None
-        active = torch.arange(n)
+        active = torch.arange(n, device=bev.device)
         x = prefix
         for t in range(T):
             logits = self.head(self._decode(x, memory, caches)[:, -1])
@@ -304,7 +304,7 @@ def local_mean(p: torch.Tensor, choice: torch.Tensor, window: int) -> torch.Tens
     of each choice (the choice itself for window 0; 0 where the choice is EOS)."""
     if window == 0:
         return choice.double()
-    ids = torch.arange(p.shape[1])
+    ids = torch.arange(p.shape[1], device=p.device)
     near = ((ids[None] - choice[:, None]).abs() <= window) & (ids[None] != EOS)
     mass = p.double() * near
     mean = (mass * ids).sum(dim=-1) / mass.sum(dim=-1).clamp(min=torch.finfo(torch.float64).tiny)
@@ -325,7 +325,7 @@ def polyline_from_tokens(tokens: torch.Tensor, probs: torch.Tensor, coordinates:
 
     The vertices are the tokens themselves (int64), or their refined ``coordinates`` (float64) if given.
     """
-    x_steps = torch.arange(0, len(tokens), 2)
+    x_steps = torch.arange(0, len(tokens), 2, device=tokens.device)
     ends = x_steps[tokens[x_steps] == EOS]
     end = int(ends[0]) if len(ends) else len(tokens) - len(tokens) % 2
     pairs = (tokens if coordinates is None else coordinates)[:end].view(-1, 2)

@@ -47,7 +47,7 @@ class HungarianMatcher:
 
     def __init__(self, config: DetectorConfig, window_size: tuple[float, float]):
         self.config = config
-        self.scale = torch.tensor(window_size, dtype=torch.float32)
+        self.window_size = window_size
 
     def cost(self, logits, keypoints, labels, gt_keypoints) -> torch.Tensor:
         """[N, E] matching cost."""
@@ -56,15 +56,16 @@ class HungarianMatcher:
         positive = c.focal_alpha * (1 - prob) ** c.focal_gamma * -(prob + 1e-8).log()
         negative = (1 - c.focal_alpha) * prob ** c.focal_gamma * -(1 - prob + 1e-8).log()
         cls_cost = positive - negative
-        reg_cost = smooth_l1_metres(keypoints[:, None], gt_keypoints[None], self.scale)
+        reg_cost = smooth_l1_metres(keypoints[:, None], gt_keypoints[None], keypoints.new_tensor(self.window_size))
         iou_cost = -pairwise_giou(keypoint_boxes(keypoints), keypoint_boxes(gt_keypoints))
         return c.cls_weight * cls_cost + c.reg_weight * reg_cost + c.iou_weight * iou_cost
 
     @torch.no_grad()
     def match(self, logits, keypoints, labels, gt_keypoints) -> tuple[torch.Tensor, torch.Tensor]:
         if len(labels) == 0:
-            empty = torch.zeros(0, dtype=torch.int64)
+            empty = torch.zeros(0, dtype=torch.int64, device=logits.device)
             return empty, empty
         cost = self.cost(logits.float(), keypoints.float(), labels, gt_keypoints.float())
-        rows, cols = linear_sum_assignment(cost.cpu().numpy())
-        return torch.as_tensor(rows, dtype=torch.int64), torch.as_tensor(cols, dtype=torch.int64)
+        rows, cols = linear_sum_assignment(cost.cpu().numpy())   # scipy's solver runs on the CPU
+        return (torch.as_tensor(rows, dtype=torch.int64, device=logits.device),
+                torch.as_tensor(cols, dtype=torch.int64, device=logits.device))

@@ -43,8 +43,8 @@ class PillarEncoder(nn.Module):
         iy = ((points[:, 1] - ymin) / cell_y).floor().long().clamp(0, self.ny - 1)
         cell = (point_batch * self.ny + iy) * self.nx + ix
         pillars, inverse = torch.unique(cell, return_inverse=True)
-        counts = torch.zeros(len(pillars)).index_add_(0, inverse, torch.ones(len(points)))
-        mean = torch.zeros(len(pillars), 3).index_add_(0, inverse, points[:, :3]) / counts[:, None]
+        counts = points.new_zeros(len(pillars)).index_add_(0, inverse, points.new_ones(len(points)))
+        mean = points.new_zeros(len(pillars), 3).index_add_(0, inverse, points[:, :3]) / counts[:, None]
         centre = torch.stack([xmin + (ix.float() + 0.5) * cell_x, ymin + (iy.float() + 0.5) * cell_y], dim=1)
         scale = points.new_tensor([xmax - xmin, ymax - ymin, 1.0]) / 2
         features = torch.cat([points[:, :3] / scale, points[:, 3:4], points[:, :3] - mean[inverse],

@@ -23,6 +23,9 @@ def predict_frames(model: VectorMapNet, frames: Sequence[Frame], batch_size: int
     """
     from vmn.parallel import forked_imap
 
+    if workers > 1 and model.device.type != "cpu":
+        raise ValueError(f"workers: a model on {model.device} predicts in this process alone (forked "
+                         f"processes cannot share its CUDA context), got workers={workers}")
     model.eval()
     starts = range(0, len(frames), batch_size)
     maps = []
@@ -38,9 +41,9 @@ def _predict_batch(state: tuple, start: int) -> list[VectorMap]:
     rng = None
     if model.config.generator.decoding == "top_p":
         entropy = np.random.SeedSequence([seed, start]).generate_state(2, np.uint64)[0]
-        rng = torch.Generator().manual_seed(int(entropy) % 2**63)
+        rng = torch.Generator(device=model.device).manual_seed(int(entropy) % 2**63)
     batch = model.encoder([frames[i] for i in range(start, min(start + batch_size, len(frames)))])
-    return model.predict_batch(batch, rng=rng)
+    return model.predict_batch(batch.to(model.device), rng=rng)
 
 
 @torch.no_grad()
@@ -50,7 +53,7 @@ def evaluate_model(model: VectorMapNet, frames: Sequence[Frame], batch_size: int
     sums, count = {}, 0
     for start in range(0, len(frames), batch_size):
         batch = model.encoder([frames[i] for i in range(start, min(start + batch_size, len(frames)))])
-        loss, terms = model(batch, 1)
+        loss, terms = model(batch.to(model.device), 1)
         terms["loss"] = loss.item()
         for k, v in terms.items():
             sums[k] = sums.get(k, 0.0) + v

@@ -22,6 +22,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from vmn.device import resolve_device, to_cpu
 from vmn.distributed import deal, rank_and_world
 from vmn.model.checkpoint import load_checkpoint, model_from_state, save_checkpoint
 from vmn.model.config import MapModelConfig, MapTrainConfig, to_dict, without_inference
@@ -57,7 +58,7 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
           val_frames: Sequence[Frame], out_dir: str | os.PathLike, seed: int = 0, resume: bool = False,
           progress: bool = True, log: Callable[[str], None] = print,
           stop_after_epochs: int | None = None, card: dict | None = None,
-          init_from: str | os.PathLike | None = None) -> dict:
+          init_from: str | os.PathLike | None = None, device: torch.device | str = "cpu") -> dict:
     """Train and return the summary written to ``out_dir/map.json`` (config, history, final metrics).
 
     Writes ``out_dir/last.pt`` (full training state, after every ``checkpoint_every`` epochs)
@@ -67,14 +68,20 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
     ``card`` adds entries (e.g. the data manifest hash) to the JSON cards. ``init_from`` starts
     a fresh schedule (new optimizer, warm-up, decays) from a finished ``map.pt`` of the same
     ``[map_model]``: a warm restart, recorded in the cards as ``init_from`` with that model's history.
+    ``device`` is where the model trains (``vmn.device``); frames are encoded on the CPU and each
+    batch is moved there. Checkpoints hold CPU tensors whatever the device.
     """
     if len(train_frames) == 0:
         raise ValueError("train_frames: the training split is empty")
     out_dir = Path(out_dir)
     rank, world = rank_and_world()
+    device = resolve_device(device) if isinstance(device, str) else device
+    if world > 1 and device.type != "cpu":
+        raise ValueError(f"device {device}: training under torchrun runs on the CPU (gloo); on a GPU, train "
+                         "in one process")
     config = {"map_model": to_dict(model_config), "map_train": to_dict(train_config)}
     torch.manual_seed(seed)
-    model = VectorMapNet(model_config)
+    model = VectorMapNet(model_config).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=train_config.lr, weight_decay=train_config.weight_decay)
     start_epoch, step, history, schedule_changes, warm_start = 0, 0, [], [], None
     last_path = out_dir / "last.pt"
@@ -88,13 +95,15 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
                 f"those the new schedule takes")
         else:
             schedule_changes = list(state.get("schedule_changes", []))
-        model = model_from_state(state, str(last_path))
+        model = model_from_state(state, str(last_path)).to(device)
         optimizer = torch.optim.AdamW(model.parameters(), lr=train_config.lr,
                                       weight_decay=train_config.weight_decay)
         optimizer.load_state_dict(state["optimizer"])
         start_epoch, step, history = state["epoch"], state["step"], list(state["history"])
         warm_start = state.get("init_from")
         torch.set_rng_state(state["rng"])
+        if device.type == "cuda" and "cuda_rng" in state:   # the vertex-noise draws of a GPU run
+            torch.cuda.set_rng_state(state["cuda_rng"], device)
         log(f"resumed from {last_path} at epoch {start_epoch}")
     else:
         if resume:
@@ -122,7 +131,7 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
         for batch in bar:
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate(train_config, step, steps_per_epoch)
-            loss, terms = wrapped(batch, stage)
+            loss, terms = wrapped(batch.to(device), stage)
             if not math.isfinite(loss.item()):
                 raise FloatingPointError(f"epoch {epoch + 1} step {step}: loss is {loss.item()} ({terms})")
             optimizer.zero_grad(set_to_none=True)
@@ -145,17 +154,20 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
         if rank == 0:
             log(_summary_line(record))
             if (epoch + 1) % train_config.checkpoint_every == 0 or last_epoch:
-                state = {"config": config, "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                state = {"config": config, "model": to_cpu(model.state_dict()),
+                         "optimizer": to_cpu(optimizer.state_dict()),
                          "epoch": epoch + 1, "step": step, "rng": torch.get_rng_state(), "history": history,
                          "schedule_changes": schedule_changes, "init_from": warm_start}
+                if device.type == "cuda":
+                    state["cuda_rng"] = torch.cuda.get_rng_state(device)
                 save_checkpoint(last_path, state, {**(card or {}), "config": config, "seed": seed,
                                                    "history": history, "schedule_changes": schedule_changes})
     summary = {**(card or {}), "config": config, "seed": seed, "history": history,
                "schedule_changes": schedule_changes,
-               "final": history[-1] if history else None, "world_size": world,
+               "final": history[-1] if history else None, "world_size": world, "device": device.type,
                "complete": len(history) == total_epochs}
     if rank == 0 and summary["complete"]:
-        save_checkpoint(out_dir / "map.pt", {"config": config, "model": model.state_dict()}, summary)
+        save_checkpoint(out_dir / "map.pt", {"config": config, "model": to_cpu(model.state_dict())}, summary)
     if world > 1:
         dist.barrier()
     return summary

@@ -30,6 +30,11 @@ class VectorMapNet(nn.Module):
         self.generator = PolylineGenerator(config)
         self.criterion = SetCriterion(config)
 
+    @property
+    def device(self) -> torch.device:
+        """Where the weights are (``model.to(device)`` moves them); batches must be there too."""
+        return next(self.parameters()).device
+
     def forward(self, batch: Batch, stage: int = 1) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss. Stage 1: detector + generator teacher-forced on GT keypoints.
         Stage 2: the generator alone, conditioned on the matched predicted keypoints."""
@@ -49,8 +54,8 @@ class VectorMapNet(nn.Module):
                 order = cols
             else:
                 keypoints.append(target.keypoints)
-                order = torch.arange(len(target.labels))
-            batch_index.append(torch.full((len(order),), b, dtype=torch.int64))
+                order = torch.arange(len(target.labels), device=target.labels.device)
+            batch_index.append(torch.full((len(order),), b, dtype=torch.int64, device=order.device))
             labels.append(target.labels[order])
             tokens.append(target.tokens[order])
             lengths.append(target.lengths[order])
@@ -84,7 +89,7 @@ class VectorMapNet(nn.Module):
             order = scores[b].argsort(descending=True)[: det.max_elements]
             order = order[scores[b, order] > det.score_threshold]
             keep_index.append(order)
-            batch_index.append(torch.full((len(order),), b, dtype=torch.int64))
+            batch_index.append(torch.full((len(order),), b, dtype=torch.int64, device=order.device))
         batch_index = torch.cat(batch_index)
         queries = torch.cat(keep_index)
         keypoints = last["keypoints"][batch_index, queries]
@@ -92,6 +97,9 @@ class VectorMapNet(nn.Module):
         tokens, probs, coordinates = self.generator.generate(
             levels[0], batch_index, line_labels, keypoints, greedy=gen.decoding == "greedy", top_p=gen.top_p,
             rng=rng, use_cache=use_cache)
+        # Post-processing is numpy's: the decoded lines come back to the CPU once, all together.
+        tokens, probs, coordinates, keypoints = tokens.cpu(), probs.cpu(), coordinates.cpu(), keypoints.cpu()
+        batch_index, line_labels, line_scores = batch_index.cpu(), line_labels.cpu(), line_scores.cpu()
         elements = [[] for _ in range(len(batch))]
         for i in range(len(queries)):
             pairs, vertex_scores = polyline_from_tokens(tokens[i], probs[i], coordinates[i])
@@ -108,7 +116,7 @@ class VectorMapNet(nn.Module):
     def predict(self, frame: Frame) -> VectorMap:
         """One frame -> its predicted map (switches the model to eval mode)."""
         self.eval()
-        return self.predict_batch(self.encoder([frame]))[0]
+        return self.predict_batch(self.encoder([frame]).to(self.device))[0]
 
 
 def extent_score(score: float, points, keypoints, tau: float) -> float:
