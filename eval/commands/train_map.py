@@ -27,7 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stop-after", type=int, default=None, metavar="EPOCHS",
                         help="stop after this many epochs in this call (resume later with --resume)")
     parser.add_argument("--init-from", type=Path, default=None, metavar="MAP_PT",
-                        help="start from the weights of a finished map.pt with the same [map_model] "
+                        help="start from the weights of a finished map.pt with the same [map_model], where only "
+                             "inference settings, dropout, vertex noise and the generator's box sampling may differ "
                              "(a warm restart: fresh optimizer and schedule; recorded in the cards)")
     add_device_argument(parser)
     parser.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads (default: torch's choice)")

@@ -123,9 +123,16 @@ def test_init_from_is_a_recorded_warm_restart(frames, tmp_path):
     lower = dataclasses.replace(config, detector=dataclasses.replace(config.detector, score_threshold=0.01))
     train(lower, tiny_train_config(1), frames, [], tmp_path / "lower", init_from=tmp_path / "first" / "map.pt",
           **QUIET)   # inference settings are not what a model learnt: a warm restart may change them
+    finer = dataclasses.replace(config, generator=dataclasses.replace(config.generator, box_samples=12))
+    train(finer, tiny_train_config(1), frames, [], tmp_path / "finer", init_from=tmp_path / "first" / "map.pt",
+          **QUIET)   # nor is the generator's memory grid: no weight depends on it
     with pytest.raises(ValueError, match="same \\[map_model\\]"):
         train(tiny_model_config("camera"), tiny_train_config(1), frames, [], tmp_path / "other",
               init_from=tmp_path / "first" / "map.pt", **QUIET)
+    wider = dataclasses.replace(config, generator=dataclasses.replace(config.generator, max_vertices=20))
+    with pytest.raises(ValueError, match="same \\[map_model\\]"):
+        train(wider, tiny_train_config(1), frames, [], tmp_path / "wider", init_from=tmp_path / "first" / "map.pt",
+              **QUIET)
 
 
 def test_second_stage_trains_only_the_generator(frames, tmp_path):

@@ -163,6 +163,21 @@ def without_inference(table: dict) -> dict:
     return out
 
 
+# Fields that shape no weight and only change how a model trains or reads its memory: a warm
+# restart (``train-map --init-from``) may change them, e.g. a finer generator memory grid.
+WARM_START_FIELDS = {"detector": ("dropout",),
+                     "generator": ("dropout", "box_samples", "box_margin", "noise_prob", "noise_std")}
+
+
+def without_warm_start_fields(table: dict) -> dict:
+    """A resolved [map_model] table less its inference settings and ``WARM_START_FIELDS``: two
+    models whose tables agree here may start one from the other."""
+    out = without_inference(table)
+    for section, names in WARM_START_FIELDS.items():
+        out[section] = {k: v for k, v in out.get(section, {}).items() if k not in names}
+    return out
+
+
 def inference_settings(config: MapModelConfig) -> dict:
     """{"detector": {...}, "generator": {...}}: the inference settings alone (e.g. for a stage key)."""
     return {section: {name: getattr(getattr(config, section), name) for name in names}

@@ -25,7 +25,8 @@ from tqdm import tqdm
 from vmn.device import resolve_device, to_cpu
 from vmn.distributed import deal, rank_and_world
 from vmn.model.checkpoint import load_checkpoint, model_from_state, save_checkpoint
-from vmn.model.config import MapModelConfig, MapTrainConfig, to_dict, without_inference
+from vmn.model.config import MapModelConfig, MapTrainConfig, to_dict, without_warm_start_fields
+from vmn.model.config import model_config as parse_model_config
 from vmn.model.predict import evaluate_model
 from vmn.model.vectormapnet import VectorMapNet
 from vmn.types import Frame
@@ -176,8 +177,11 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
 def _load_init(model: VectorMapNet, path: str | os.PathLike, model_table: dict) -> dict:
     """Load a finished model's weights into ``model``; return its provenance for the cards."""
     state = load_checkpoint(path)
-    if without_inference(state["config"].get("map_model", {})) != without_inference(model_table):
-        raise ValueError(f"{path}: --init-from needs a model trained with the same [map_model] as this run")
+    earlier = to_dict(parse_model_config(state["config"].get("map_model")))   # a field it predates: its default
+    if without_warm_start_fields(earlier) != without_warm_start_fields(model_table):
+        raise ValueError(f"{path}: --init-from needs a model trained with the same [map_model] as this run "
+                         f"(only inference settings, dropout, vertex noise and the generator's box sampling "
+                         f"may differ)")
     model.load_state_dict(model_from_state(state, str(path)).state_dict())
     card_path = Path(path).with_suffix(".json")
     earlier = json.loads(card_path.read_text()) if card_path.is_file() else {}
