@@ -59,10 +59,13 @@ class BenchmarkConfig:
     def __post_init__(self):
         if self.workers < 1:
             raise ConfigError(f"benchmark.workers: expected at least 1 process, got {self.workers}")
+        if not all(strength > 0 for strength in self.closed_loop_strengths):
+            raise ConfigError(f"benchmark.closed_loop_strengths: expected strengths above 0 (0 is the ground-truth "
+                              f"map, which the closed loop drives anyway), got {self.closed_loop_strengths}")
         try:
             self.torch_device
         except ValueError as err:
-            raise ConfigError(f"benchmark.{err}") from None
+            raise ConfigError(f"benchmark.device: {err}") from None
 
     @property
     def torch_device(self):

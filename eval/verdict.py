@@ -5,7 +5,7 @@ Like the rest of the report it is computed from ``metrics.json`` alone, so ``vmn
 gives the same verdict for any finished run. A target whose metrics the run lacks is left out
 rather than called met or missed.
 
-The targets (issue 6, from the paper's Table 4):
+The targets (README, "Reading the result"; the first two from the paper's Table 4):
 
 - the paper's ordering on minFDE, trajectories only > predicted map > ground-truth map, with
   95% intervals that do not overlap;
@@ -48,11 +48,13 @@ def headline(metrics: dict) -> str | None:
     if not _finite(none, gt, pred):
         return None
     chamfer = metrics.get("map", {}).get("chamfer", {}).get("mAP")
-    quality = f" (Chamfer mAP {100 * chamfer:.1f})" if chamfer is not None else ""
+    quality = f" (Chamfer mAP {100 * chamfer:.1f})" if _finite(chamfer) else ""
     text = (f"With the predicted map{quality} the forecaster's minFDE is {pred:.3f} m, against {none:.3f} m "
             f"with trajectories only and {gt:.3f} m with the ground-truth map.")
     closure = metrics.get("gap_closure", {}).get("minFDE")
-    if _finite(closure):
+    if gt >= none:
+        text += " The ground-truth map does not help here, so there is no gain for the predicted map to recover."
+    elif _finite(closure):
         share = f"{100 * closure:.0f}%" if closure > 0 else "none"
         text += (f" It recovers {share} of the ground-truth map's gain (minFDE gap closure {closure:.2f}; "
                  f"the paper: {PAPER_GAP_CLOSURE['minFDE']:.2f}).")
@@ -110,8 +112,17 @@ def _gap_closure(metrics: dict) -> Check | None:
     if not closure:
         return None
     names = [name for name in PAPER_GAP_CLOSURE if name in closure]
-    met = all(_finite(closure[name]) and closure[name] >= PAPER_GAP_CLOSURE[name] for name in names)
+    if not names:
+        return None
+    # A closure is a share of the ground-truth map's gain: where that map makes forecasts worse,
+    # a large ratio means both maps hurt, not that the predicted one recovered anything.
+    settings = metrics.get("forecasting", {})
+    hurts = [name for name in names if _finite(settings.get("none", {}).get(name), settings.get("gt", {}).get(name))
+             and settings["gt"][name] >= settings["none"][name]]
+    met = not hurts and all(_finite(closure[name]) and closure[name] >= PAPER_GAP_CLOSURE[name] for name in names)
     measured = ", ".join(f"{name} {_number(closure[name])} (paper {PAPER_GAP_CLOSURE[name]:.2f})" for name in names)
+    if hurts:
+        measured += f"; the ground-truth map does not lower {', '.join(hurts)}"
     return Check("gap_closure", "gap closure at least the paper's", met, measured)
 
 
@@ -136,10 +147,10 @@ def _spearman(metrics: dict) -> Check | None:
     if "spearman_map_vs_minFDE" not in sweep:
         return None
     rho = sweep["spearman_map_vs_minFDE"]
-    met = _finite(rho) and abs(rho) >= SPEARMAN_TARGET
+    met = _finite(rho) and abs(rho) >= SPEARMAN_TARGET   # None: undefined, e.g. a constant minFDE
     # The bars are escaped: a bare | would split the Markdown table's cell.
     return Check("spearman", f"\\|Spearman rho\\| of map mAP and minFDE over the sweep >= {SPEARMAN_TARGET}",
-                 met, f"rho = {_number(rho, 3)}")
+                 met, f"rho = {_number(rho, 3)}" if _finite(rho) else "rho undefined (a constant input)")
 
 
 def _finite(*values) -> bool:

@@ -31,7 +31,7 @@ from forecasting.metrics import forecast_metrics
 from forecasting.model import ForecastModelConfig, Forecaster, build
 from forecasting.rts import assign_regions, fit_region_centers, rts_loss, select_modes
 from forecasting.samples import ForecastDataConfig, ForecastSample
-from vmn.device import resolve_device, to_cpu
+from vmn.device import cuda_rng_state, restore_cuda_rng, to_cpu, training_device
 from vmn.distributed import deal, rank_and_world
 from vmn.io import file_hash
 
@@ -135,10 +135,7 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
         raise ValueError(f"training needs samples: got {len(train_samples)} train and {len(val_samples)} val")
     out_dir = Path(out_dir)
     rank, world = rank_and_world()
-    device = resolve_device(device) if isinstance(device, str) else device
-    if world > 1 and device.type != "cpu":
-        raise ValueError(f"device {device}: training under torchrun runs on the CPU (gloo); on a GPU, train "
-                         "in one process")
+    device = training_device(device, world)
     torch.set_num_threads(train_config.num_threads)
     torch.manual_seed(seed)
     model = build(model_config, data_config.history_steps, data_config.future_steps, map_source != "none").to(device)
@@ -161,6 +158,7 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["torch_rng"])
+        restore_cuda_rng(state, device)
         start_epoch, best, last = state["epoch"], dict(state["best"]), dict(state["last"])
         started_from = state["meta"].get("init_from")
     elif init_from is not None:
@@ -225,7 +223,7 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
         checkpoint.save(resume_path, {
             "meta": meta, "model": to_cpu(model.state_dict()), "optimizer": to_cpu(optimizer.state_dict()),
             "scheduler": scheduler.state_dict(), "epoch": epoch + 1, "best": best, "last": last,
-            "torch_rng": torch.get_rng_state(), "train_config": asdict(train_config),
+            "torch_rng": torch.get_rng_state(), "train_config": asdict(train_config), **cuda_rng_state(device),
         })
         with log_path.open("a", encoding="utf-8") as handle:
             handle.write(json.dumps(last) + "\n")

@@ -21,16 +21,37 @@ def resolve_device(name: str) -> torch.device:
     try:
         device = torch.device(name)
     except RuntimeError:
-        raise ValueError(f"device: expected cpu, cuda, cuda:N or auto, got {name!r}") from None
+        raise ValueError(f"expected cpu, cuda, cuda:N or auto, got {name!r}") from None
     if device.type not in ("cpu", "cuda"):
-        raise ValueError(f"device: expected cpu, cuda, cuda:N or auto, got {name!r}")
+        raise ValueError(f"expected cpu, cuda, cuda:N or auto, got {name!r}")
     if device.type == "cuda":
         if not torch.cuda.is_available():
-            raise ValueError(f"device {name!r}: torch sees no CUDA GPU here (this torch build: "
+            raise ValueError(f"{name!r}: torch sees no CUDA GPU here (this torch build: "
                              f"{torch.__version__}; scripts/setup.sh installs the CPU build)")
         if device.index is not None and device.index >= torch.cuda.device_count():
-            raise ValueError(f"device {name!r}: there are {torch.cuda.device_count()} CUDA GPUs")
+            raise ValueError(f"{name!r}: there are {torch.cuda.device_count()} CUDA GPUs")
     return device
+
+
+def training_device(device: torch.device | str, world_size: int) -> torch.device:
+    """The device a trainer runs on; training under ``torchrun`` (world size > 1) stays on the CPU,
+    whose gloo process group is the one ``vmn.distributed`` joins."""
+    device = resolve_device(device) if isinstance(device, str) else device
+    if world_size > 1 and device.type != "cpu":
+        raise ValueError(f"device {device}: training under torchrun runs on the CPU (gloo); on a GPU, train "
+                         "in one process")
+    return device
+
+
+def cuda_rng_state(device: torch.device) -> dict:
+    """The entry a resumable checkpoint adds for a GPU run: CUDA's generator drives dropout and
+    noise draws there, the CPU's elsewhere (torch.get_rng_state, saved in any case)."""
+    return {"cuda_rng": torch.cuda.get_rng_state(device)} if device.type == "cuda" else {}
+
+
+def restore_cuda_rng(state: dict, device: torch.device) -> None:
+    if device.type == "cuda" and "cuda_rng" in state:
+        torch.cuda.set_rng_state(state["cuda_rng"], device)
 
 
 def to_cpu(state):
@@ -45,14 +66,14 @@ def to_cpu(state):
     return state
 
 
-def add_device_argument(parser: argparse.ArgumentParser) -> None:
-    """The ``--device`` option of the commands that run a model."""
+def add_device_argument(parser: argparse.ArgumentParser, default: str | None = "cpu", help: str | None = None) -> None:
+    """The ``--device`` option of the commands that run a model (``default`` None: the config's)."""
     def parse(text: str) -> torch.device:
         try:
             return resolve_device(text)
         except ValueError as err:   # argparse shows the message of this type only
             raise argparse.ArgumentTypeError(str(err))
 
-    parser.add_argument("--device", default=torch.device("cpu"), type=parse,
-                        help="where the model runs: cpu (default), cuda, cuda:N, or auto (a GPU if "
-                             "torch sees one); data loading stays on the CPU")
+    parser.add_argument("--device", default=None if default is None else torch.device(default), type=parse,
+                        help=help or "where the model runs: cpu (default), cuda, cuda:N, or auto (a GPU if "
+                                     "torch sees one); data loading stays on the CPU")

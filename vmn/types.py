@@ -66,8 +66,9 @@ class Window:
 
 DEFAULT_WINDOW = Window()
 
-#: Metres. Coordinates beyond this are no map frame's (10,000 km); squared in the map metrics
-#: they would overflow float64 and silently zero a class's AP, so they are refused.
+#: Metres. A coordinate beyond this (10,000 km) is in no map frame: garbage or the wrong unit.
+#: Far larger ones (above ~1e154) overflow float64 when the map metrics square distances, and
+#: silently zero a class's AP.
 MAX_COORDINATE = 1e7
 
 

@@ -15,7 +15,8 @@ HELP = "simulate scenes and write a sharded, resumable dataset of camera, LiDAR,
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, help="output directory (re-run to resume)")
-    parser.add_argument("--workers", type=positive_int, default=1, help="parallel processes, one scene each (default: 1)")
+    parser.add_argument("--workers", type=positive_int, default=1,
+                        help="parallel processes, one scene each (default: 1)")
     parser.add_argument("--splits", nargs="+", choices=SPLITS, default=list(SPLITS),
                         help="generate only these splits (default: all); run again with more to complete")
     parser.add_argument("--shard", metavar="i/N", help="generate only shard i of N of the scenes (see vmn/shards.py); "

@@ -24,7 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(--dataset is the same option)")
     parser.add_argument("--batch-size", type=positive_int, default=4, help="frames a batch (default: 4)")
     add_device_argument(parser)
-    parser.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--threads", type=positive_int, default=None,
+                        help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--workers", type=positive_int, default=1,
                         help="processes of one torch thread each, one batch at a time (default: 1); on a "
                              "small CPU model more processes beat more threads")

@@ -15,10 +15,10 @@ from eval.report import render_report
 from vmn.io import atomic_output
 
 NAME = "report"
-#: The top-level sections of metrics.json that the report renders (what eval/benchmark.py writes).
-REPORTED = {"map", "forecasting", "gap_closure", "paired", "sensitivity", "closed_loop", "real_data"}
 HELP = "render report.md (tables in percent, figures) from a run directory's metrics.json, or the real-data section"
 
+#: The top-level sections of metrics.json that the report renders (what eval/benchmark.py writes).
+REPORTED = {"map", "forecasting", "gap_closure", "paired", "sensitivity", "closed_loop", "real_data"}
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     source = parser.add_mutually_exclusive_group(required=True)
@@ -47,7 +47,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
     try:
         text = render_report(metrics, args.run)
     except (KeyError, TypeError, ValueError, AttributeError, IndexError) as err:
-        raise ValueError(f"{path}: does not follow the metrics schema ({type(err).__name__}: {err})") from None
+        raise ValueError(f"{path}: does not follow the metrics schema ({type(err).__name__}: {err})") from err
     with atomic_output(args.run / "report.md") as handle:
         handle.write(text)
     print(f"wrote {args.run / 'report.md'}")

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from eval.commands import positive_int
+from vmn.device import add_device_argument
 
 NAME = "run"
 HELP = ("the whole benchmark: data, VectorMapNet, forecasters with no / ground-truth / predicted maps, "
@@ -24,8 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=positive_int,
                         help="parallel processes for data generation, map prediction, the sensitivity sweep and "
                              "the closed loop (sets benchmark.workers; the default config has 2)")
-    parser.add_argument("--device", help="where the models train and VectorMapNet predicts: cpu (default), cuda, "
-                        "cuda:N or auto (sets benchmark.device); the sweep and closed loop stay on the CPU")
+    add_device_argument(parser, default=None, help="where the models train and VectorMapNet predicts: cpu (the "
+                        "default config's), cuda, cuda:N or auto (sets benchmark.device); the sweep and closed "
+                        "loop stay on the CPU")
     parser.add_argument("--real-data", type=Path, metavar="AV2_ROOT",
                         help="a folder of Argoverse 2 sensor logs: add the real-data section to the report "
                              "(sets benchmark.real_data)")
@@ -39,7 +41,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
     if args.workers is not None:
         config.setdefault("benchmark", {})["workers"] = args.workers
     if args.device is not None:
-        config.setdefault("benchmark", {})["device"] = args.device
+        config.setdefault("benchmark", {})["device"] = str(args.device)
     if args.real_data is not None:
         if not args.real_data.is_dir():
             raise FileNotFoundError(f"--real-data {args.real_data}: no such folder")

@@ -102,6 +102,9 @@ def run(args: argparse.Namespace, config: dict) -> int:
             raise ValueError(f"{option} goes with --map-source {source} (or --eval-map-source {source}); "
                              f"this run uses {' and '.join(sorted(sources))}")
     args.strength = 1.0 if args.strength is None else args.strength
+    if "perturbed" in sources and not args.strength > 0:
+        raise ValueError(f"--strength: a perturbed map needs a strength above 0 (at 0 it is the ground-truth "
+                         f"map), got {args.strength}")
     train_source = _source(args.map_source, args)
     eval_source = _source(eval_source_name, args)
     test_root, test_kind = args.test_data or args.data, args.test_kind or args.kind

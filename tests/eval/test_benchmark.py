@@ -338,3 +338,16 @@ def test_a_bad_number_of_workers_is_refused(workers):
 
     with pytest.raises(ConfigError, match="benchmark.workers"):
         from_dict(BenchmarkConfig, {"workers": workers}, "benchmark")
+
+
+@pytest.mark.parametrize("table, message", [
+    ({"closed_loop_strengths": [0.5, 0.0]}, "closed_loop_strengths: expected strengths above 0"),
+    ({"device": "tpu"}, "benchmark.device: expected cpu, cuda"),
+])
+def test_bad_benchmark_settings_are_refused_when_the_config_is_read(table, message):
+    """Before any stage runs: a closed-loop strength of 0 used to fail only after all the training."""
+    from eval.benchmark import BenchmarkConfig
+    from vmn.config import ConfigError, from_dict
+
+    with pytest.raises(ConfigError, match=message):
+        from_dict(BenchmarkConfig, table, "benchmark")

@@ -71,6 +71,18 @@ def test_the_headline_says_whether_the_predicted_map_helps(mean_diff, p_value, f
     assert finding in text and "recovers none of" in text and "gap closure -0.10" in text
 
 
+def test_a_ground_truth_map_that_hurts_meets_no_gap_closure_target():
+    """none 1.5, GT 1.6, pred 1.7: the closure ratio is 2.0, yet neither map recovered anything."""
+    metrics = copy.deepcopy(GOOD)
+    metrics["forecasting"]["none"]["minFDE"], metrics["forecasting"]["gt"]["minFDE"] = 1.5, 1.6
+    metrics["forecasting"]["pred"]["minFDE"], metrics["gap_closure"]["minFDE"] = 1.7, 2.0
+    check = next(c for c in check_targets(metrics) if c.name == "gap_closure")
+    assert not check.met and "the ground-truth map does not lower minFDE" in check.measured
+    text = headline(metrics)
+    assert "does not help here" in text and "recovers" not in text
+    assert _judged({"gap_closure": {}}) == {}
+
+
 def test_a_nan_metric_decides_nothing():
     metrics = copy.deepcopy(GOOD)
     metrics["forecasting"]["gt"]["minFDE"] = float("nan")

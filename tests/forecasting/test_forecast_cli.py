@@ -63,6 +63,7 @@ def test_bad_input_exits_2_with_one_line(dataset, tmp_path, capsys):
         # options of another map source would be silently ignored
         (["--map-source", "gt", "--pred-maps", str(tmp_path / "p.jsonl")], "--pred-maps goes with --map-source pred"),
         (["--map-source", "gt", "--strength", "2"], "--strength goes with --map-source perturbed"),
+        (["--map-source", "perturbed", "--perturbation", "dropout", "--strength", "0"], "needs a strength above 0"),
     ]
     for extra, message in cases:
         code = main(["train-forecast", "--data", str(dataset), "--out", str(tmp_path / "x"), *extra])

@@ -1,10 +1,12 @@
 """Device placement: the models create every tensor on their input's device.
 
 CI has no GPU, so the check runs on the CPU with torch's *default* device set to ``meta``:
-a tensor made without ``device=`` then lands on ``meta``, and the first operation that mixes
-it with the model's CPU tensors fails. Code that passes this puts nothing on the wrong device
-on a GPU either.
+a tensor made without ``device=`` then lands on ``meta``, and arithmetic, ``cat`` or
+``index_add`` that mixes it with the model's CPU tensors fails. Plain indexing with a ``meta``
+index does not fail, so the check is strong, not complete; the training loops around the models
+are checked by reading, and on the CPU by the rest of the suite.
 """
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -16,6 +18,7 @@ from test_model_helpers import tiny_model_config  # noqa: E402
 from vmn.device import resolve_device  # noqa: E402
 from vmn.model.synthetic import toy_frames  # noqa: E402
 from vmn.model.vectormapnet import VectorMapNet  # noqa: E402
+from vmn.types import VectorMap  # noqa: E402
 
 
 @pytest.fixture
@@ -31,7 +34,9 @@ def test_the_map_model_makes_no_tensor_off_its_device(modality, memory, default_
     torch.manual_seed(0)
     model = VectorMapNet(tiny_model_config(modality, memory=memory))
     model.config.detector.score_threshold = 0.0   # decode every query, so the decoder runs
-    batch = model.encoder(toy_frames(2, seed=0, n_ground=2000))
+    frames = toy_frames(3, seed=0, n_ground=2000)
+    empty = dataclasses.replace(frames[2], gt_map=VectorMap(frames[2].frame_id, [], frames[2].gt_map.window))
+    batch = model.encoder([frames[0], frames[1], empty])   # the matcher's frame with nothing to match too
     torch.set_default_device("meta")
     for stage in (1, 2):
         model.train()
@@ -43,7 +48,7 @@ def test_the_map_model_makes_no_tensor_off_its_device(modality, memory, default_
     assert sum(len(m.elements) for m in maps) > 0
     model.config.generator.decoding, model.config.generator.vertex_window = "top_p", 4
     sampled = model.predict_batch(batch, rng=torch.Generator(device=model.device).manual_seed(0), use_cache=False)
-    assert len(sampled) == 2
+    assert len(sampled) == 3
 
 
 def test_a_batch_moves_whole_and_stays_put_on_its_own_device():

@@ -124,7 +124,7 @@ class SyntheticDataset(Sequence):
         path = self.root / self.scenes[s]["file"]
         if not path.is_file():
             raise ValueError(f"{path}: shard listed in the manifest is missing")
-        with _reading(path):
+        with _reading(path, opening=True):
             shard = np.load(path, allow_pickle=False)
             meta = meta_of(shard)
             tracks = {name: shard[name] for name in shard.files if name.startswith("tracks_")}
@@ -159,14 +159,20 @@ class SyntheticDataset(Sequence):
                      tracks["ego_pose"][k], VectorMap.from_dict(meta["gt_maps"][k]), agents)
 
 
+#: What reading a damaged shard (cut short, overwritten) raises: from its zip members' data
+#: anywhere, and on opening also a missing member (KeyError) or a file that is no zip (ValueError).
+DAMAGED_MEMBER = (zipfile.BadZipFile, zlib.error, EOFError)
+DAMAGED_ON_OPENING = DAMAGED_MEMBER + (KeyError, ValueError)
+
+
 @contextmanager
-def _reading(path: Path):
-    """Turn the errors of a damaged shard file (cut short, overwritten) into one that names it."""
+def _reading(path: Path, opening: bool = False):
+    """Turn the errors of a damaged shard file into one that names it."""
     try:
         yield
-    except (zipfile.BadZipFile, zlib.error, EOFError, KeyError, OSError, ValueError) as err:
+    except DAMAGED_ON_OPENING if opening else DAMAGED_MEMBER as err:
         raise ValueError(f"{path}: damaged shard ({type(err).__name__}: {err}); regenerate the dataset "
-                         "with `vmnbench generate`") from None
+                         "with `vmnbench generate`") from err
 
 
 def _tracks(meta: dict, tracks: dict, start: int, stop: int) -> list[AgentTrack]:

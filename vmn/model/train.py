@@ -22,7 +22,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from vmn.device import resolve_device, to_cpu
+from vmn.device import cuda_rng_state, restore_cuda_rng, to_cpu, training_device
 from vmn.distributed import deal, rank_and_world
 from vmn.model.checkpoint import load_checkpoint, model_from_state, save_checkpoint
 from vmn.model.config import MapModelConfig, MapTrainConfig, to_dict, without_warm_start_fields
@@ -76,10 +76,7 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
         raise ValueError("train_frames: the training split is empty")
     out_dir = Path(out_dir)
     rank, world = rank_and_world()
-    device = resolve_device(device) if isinstance(device, str) else device
-    if world > 1 and device.type != "cpu":
-        raise ValueError(f"device {device}: training under torchrun runs on the CPU (gloo); on a GPU, train "
-                         "in one process")
+    device = training_device(device, world)
     config = {"map_model": to_dict(model_config), "map_train": to_dict(train_config)}
     torch.manual_seed(seed)
     model = VectorMapNet(model_config).to(device)
@@ -103,8 +100,7 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
         start_epoch, step, history = state["epoch"], state["step"], list(state["history"])
         warm_start = state.get("init_from")
         torch.set_rng_state(state["rng"])
-        if device.type == "cuda" and "cuda_rng" in state:   # the vertex-noise draws of a GPU run
-            torch.cuda.set_rng_state(state["cuda_rng"], device)
+        restore_cuda_rng(state, device)
         log(f"resumed from {last_path} at epoch {start_epoch}")
     else:
         if resume:
@@ -158,9 +154,8 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
                 state = {"config": config, "model": to_cpu(model.state_dict()),
                          "optimizer": to_cpu(optimizer.state_dict()),
                          "epoch": epoch + 1, "step": step, "rng": torch.get_rng_state(), "history": history,
-                         "schedule_changes": schedule_changes, "init_from": warm_start}
-                if device.type == "cuda":
-                    state["cuda_rng"] = torch.cuda.get_rng_state(device)
+                         "schedule_changes": schedule_changes, "init_from": warm_start,
+                         **cuda_rng_state(device)}
                 save_checkpoint(last_path, state, {**(card or {}), "config": config, "seed": seed,
                                                    "history": history, "schedule_changes": schedule_changes})
     summary = {**(card or {}), "config": config, "seed": seed, "history": history,
@@ -177,8 +172,8 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
 def _load_init(model: VectorMapNet, path: str | os.PathLike, model_table: dict) -> dict:
     """Load a finished model's weights into ``model``; return its provenance for the cards."""
     state = load_checkpoint(path)
-    earlier = to_dict(parse_model_config(state["config"].get("map_model")))   # a field it predates: its default
-    if without_warm_start_fields(earlier) != without_warm_start_fields(model_table):
+    its_table = to_dict(parse_model_config(state["config"].get("map_model")))   # a field it predates: its default
+    if without_warm_start_fields(its_table) != without_warm_start_fields(model_table):
         raise ValueError(f"{path}: --init-from needs a model trained with the same [map_model] as this run "
                          f"(only inference settings, dropout, vertex noise and the generator's box sampling "
                          f"may differ)")
