@@ -31,7 +31,8 @@ PERTURBATIONS = ("vertex_jitter", "lateral_shift", "dropout", "false_positive", 
 FALSE_POSITIVE_LENGTH = (5.0, 20.0)
 
 
-def perturb(vector_map: VectorMap, name: str, strength: float, rng: np.random.Generator) -> VectorMap:
+def check_perturbation(name: str, strength: float) -> float:
+    """``strength`` as a float if ``name`` takes it, else a ValueError (before any map is touched)."""
     if name not in PERTURBATIONS:
         raise ValueError(f"perturbation: unknown {name!r}; expected one of {', '.join(PERTURBATIONS)}")
     strength = float(strength)
@@ -39,6 +40,11 @@ def perturb(vector_map: VectorMap, name: str, strength: float, rng: np.random.Ge
         raise ValueError(f"perturbation strength: must be a finite number >= 0, got {strength}")
     if name in ("dropout", "class_flip", "truncation") and strength > 1:
         raise ValueError(f"perturbation strength: {name} takes a fraction in [0, 1], got {strength}")
+    return strength
+
+
+def perturb(vector_map: VectorMap, name: str, strength: float, rng: np.random.Generator) -> VectorMap:
+    strength = check_perturbation(name, strength)
     elements = globals()[f"_{name}"](list(vector_map.elements), strength, rng, vector_map)
     return VectorMap(vector_map.frame_id, elements, vector_map.window)
 

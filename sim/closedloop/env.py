@@ -103,11 +103,9 @@ class MapClosedLoopEnv(gym.Env):
         if config.map_source == "pred" and (map_model is None or sensors is None):
             raise ValueError("map_source 'pred' needs a map model and a sensor config")
         if config.map_source == "perturbed":
-            from forecasting.perturb import PERTURBATIONS
+            from forecasting.perturb import check_perturbation
 
-            if config.perturbation not in PERTURBATIONS:
-                raise ValueError(f"perturbation: unknown {config.perturbation!r}; "
-                                 f"expected one of {', '.join(PERTURBATIONS)}")
+            check_perturbation(config.perturbation, config.strength)
             if not config.strength > 0:
                 raise ValueError(f"map_source 'perturbed' needs a strength above 0 (closed_loop.strength, or "
                                  f"closed-loop --strength), got {config.strength}: at 0 it is the ground-truth map")

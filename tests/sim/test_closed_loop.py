@@ -87,6 +87,8 @@ def test_registered_environment_and_bad_config():
         MapClosedLoopEnv(ClosedLoopConfig(map_source="perturbed"))
     with pytest.raises(ValueError, match="unknown 'shift'"):
         MapClosedLoopEnv(ClosedLoopConfig(map_source="perturbed", perturbation="shift", strength=1.0))
+    with pytest.raises(ValueError, match="dropout takes a fraction"):
+        MapClosedLoopEnv(ClosedLoopConfig(map_source="perturbed", perturbation="dropout", strength=1.5))
 
 
 class OracleMapper:
