@@ -103,8 +103,29 @@ def _ordering(metrics: dict) -> Check | None:
     met = none_lo > pred_hi and pred_lo > gt_hi
     measured = "; ".join(f"{name} {settings[name]['minFDE']:.3f} [{lo:.3f}, {hi:.3f}]"
                          for name in names for lo, hi in [settings[name]["ci95"]["minFDE"]])
+    if not met:
+        measured += "; " + _samples_needed(settings["none"]["minFDE"], none_lo, pred_hi - pred_lo,
+                                           settings["gt"]["minFDE"], gt_hi, settings["none"].get("num_samples"))
     return Check("ordering", "minFDE: trajectories only > predicted map > ground-truth map, 95% intervals apart",
                  met, measured)
+
+
+def _samples_needed(none: float, none_lo: float, pred_width: float, gt: float, gt_hi: float,
+                    samples: int | None) -> str:
+    """How far the run is from the ordering, whatever the predicted map: even midway between the
+    other two, its interval fits between theirs only if the no-map-to-GT gap holds no map's lower
+    half-interval, the predicted map's whole interval and the GT map's upper half. Intervals
+    narrow as 1 / sqrt(samples), so the gap's shortfall, squared, is the factor of samples needed."""
+    gap = none - gt
+    if gap <= 0:
+        return "the ground-truth map does not lower minFDE, so no test split gives this ordering"
+    needed = (none - none_lo) + pred_width + (gt_hi - gt)
+    if needed <= gap:
+        return f"the intervals would fit in the {gap:.3f} m gap: the predicted map's place decides"
+    factor = (needed / gap) ** 2
+    more = f" (~{factor * samples:,.0f} samples)" if _finite(samples) else ""
+    return (f"at these widths the intervals fit only in a gap of {needed:.3f} m, against {gap:.3f} m: "
+            f"about {factor:.1f}x the samples{more} if the gap holds, even with the predicted map midway")
 
 
 def _gap_closure(metrics: dict) -> Check | None:

@@ -71,6 +71,21 @@ def test_the_headline_says_whether_the_predicted_map_helps(mean_diff, p_value, f
     assert finding in text and "recovers none of" in text and "gap closure -0.10" in text
 
 
+def test_a_missed_ordering_says_how_many_samples_it_would_take():
+    """none 2.0 [1.9, 2.1], GT 1.8 [1.7, 1.9], pred [1.8, 2.0]: the intervals need a gap of
+    0.1 + 0.2 + 0.1 = 0.4 m and have 0.2 m, so 4x the samples."""
+    metrics = copy.deepcopy(GOOD)
+    metrics["forecasting"]["none"]["num_samples"] = 1000
+    metrics["forecasting"]["gt"].update(minFDE=1.8, ci95={"minFDE": [1.7, 1.9]})
+    metrics["forecasting"]["pred"].update(minFDE=1.9, ci95={"minFDE": [1.8, 2.0]})
+    check = next(c for c in check_targets(metrics) if c.name == "ordering")
+    assert not check.met
+    assert "a gap of 0.400 m, against 0.200 m: about 4.0x the samples (~4,000 samples) if the gap holds" in check.measured
+    metrics["forecasting"]["gt"].update(minFDE=2.05, ci95={"minFDE": [1.95, 2.15]})
+    check = next(c for c in check_targets(metrics) if c.name == "ordering")
+    assert "no test split gives this ordering" in check.measured
+
+
 def test_a_ground_truth_map_that_hurts_meets_no_gap_closure_target():
     """none 1.5, GT 1.6, pred 1.7: the closure ratio is 2.0, yet neither map recovered anything."""
     metrics = copy.deepcopy(GOOD)
