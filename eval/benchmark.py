@@ -62,8 +62,10 @@ class BenchmarkConfig:
         if not all(strength > 0 for strength in self.closed_loop_strengths):
             raise ConfigError(f"benchmark.closed_loop_strengths: expected strengths above 0 (0 is the ground-truth "
                               f"map, which the closed loop drives anyway), got {self.closed_loop_strengths}")
+        from vmn.device import resolve_device
+
         try:
-            self.torch_device
+            resolve_device(self.device)
         except ValueError as err:
             raise ConfigError(f"benchmark.device: {err}") from None
 

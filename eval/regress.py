@@ -85,28 +85,12 @@ def flatten(metrics: dict, prefix: str = "") -> dict[str, float]:
 
 def read_run_metrics(path: str | Path) -> dict[str, float]:
     """Flattened metrics of a run directory (its ``metrics.json``) or of a metrics file."""
-    file = _run_file(path)
-    if not file.is_file():
-        raise BaselineError(f"{file}: no such metrics file")
-    try:
-        data = json.loads(file.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise BaselineError(f"{file}: invalid JSON ({getattr(err, 'msg', err.reason)})") from None
-    if not isinstance(data, dict):
-        raise BaselineError(f"{file}: expected a JSON object of metrics, got {type(data).__name__}")
-    return flatten(data)
+    return flatten(_read_object(_run_file(path), "metrics file", "a JSON object of metrics"))
 
 
 def read_baseline(path: str | Path) -> dict[str, dict]:
     path = Path(path)
-    if not path.is_file():
-        raise BaselineError(f"{path}: no such baseline file")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise BaselineError(f"{path}: invalid JSON ({getattr(err, 'msg', err.reason)})") from None
-    if not isinstance(data, dict):
-        raise BaselineError(f"{path}: expected a JSON object, got {type(data).__name__}")
+    data = _read_object(path, "baseline file", "a JSON object")
     if data.get("schema_version") != BASELINE_SCHEMA_VERSION:
         raise BaselineError(f"{path}: schema_version: expected {BASELINE_SCHEMA_VERSION}, "
                             f"got {data.get('schema_version')!r}")
@@ -123,6 +107,19 @@ def read_baseline(path: str | Path) -> dict[str, dict]:
         if unknown:
             raise BaselineError(f"{path}: metrics.{name}.{sorted(unknown)[0]}: unknown field")
     return metrics
+
+
+def _read_object(path: Path, what: str, expected: str) -> dict:
+    """The JSON object in ``path``, or a BaselineError naming the file and what is wrong."""
+    if not path.is_file():
+        raise BaselineError(f"{path}: no such {what}")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise BaselineError(f"{path}: invalid JSON ({getattr(err, 'msg', err.reason)})") from None
+    if not isinstance(data, dict):
+        raise BaselineError(f"{path}: expected {expected}, got {type(data).__name__}")
+    return data
 
 
 def resolve_baseline(path: str | Path, run_path: str | Path, for_update: bool = False) -> Path:
@@ -194,7 +191,8 @@ def format_table(rows: list[Comparison]) -> str:
 def new_baseline(current: dict[str, float], previous: dict[str, dict] | None = None,
                  test_data: str | None = None) -> dict:
     """A baseline holding the current values: the previous file's metrics and tolerances
-    where there is one (all of which the run must have), else the ``DEFAULT_TRACKED`` metrics found in the run; ``test_data``
+    where there is one (all of which the run must have), else the ``DEFAULT_TRACKED`` metrics
+    found in the run; ``test_data``
     is the run's test-split fingerprint."""
     metrics = {}
     if previous:

@@ -129,9 +129,7 @@ def _samples_needed(none: float, none_lo: float, pred_width: float, gt: float, g
 
 
 def _gap_closure(metrics: dict) -> Check | None:
-    closure = metrics.get("gap_closure")
-    if not closure:
-        return None
+    closure = metrics.get("gap_closure") or {}
     names = [name for name in PAPER_GAP_CLOSURE if name in closure]
     if not names:
         return None

@@ -157,8 +157,13 @@ INFERENCE_FIELDS = {"detector": ("score_threshold", "max_elements", "extent_tau"
 
 def without_inference(table: dict) -> dict:
     """A resolved [map_model] table (``to_dict`` of a ``MapModelConfig``) less its inference settings."""
+    return _without(table, INFERENCE_FIELDS)
+
+
+def _without(table: dict, fields: dict[str, tuple[str, ...]]) -> dict:
+    """``table`` less the ``fields`` of each of its sections."""
     out = dict(table)
-    for section, names in INFERENCE_FIELDS.items():
+    for section, names in fields.items():
         out[section] = {k: v for k, v in table.get(section, {}).items() if k not in names}
     return out
 
@@ -172,10 +177,7 @@ WARM_START_FIELDS = {"detector": ("dropout",),
 def without_warm_start_fields(table: dict) -> dict:
     """A resolved [map_model] table less its inference settings and ``WARM_START_FIELDS``: two
     models whose tables agree here may start one from the other."""
-    out = without_inference(table)
-    for section, names in WARM_START_FIELDS.items():
-        out[section] = {k: v for k, v in out.get(section, {}).items() if k not in names}
-    return out
+    return _without(without_inference(table), WARM_START_FIELDS)
 
 
 def inference_settings(config: MapModelConfig) -> dict:
