@@ -10,6 +10,9 @@ Every map source is cut to the class protocol's classes, as in ``vmnbench run``
 (``benchmark.map_classes``; by default the classes ``map_model`` predicts), and the
 model records them (``forecast_model.map_classes``).
 
+``--extra-data ROOT`` (repeatable) adds another dataset's train split to the training
+scenes; validation and test stay on ``--data``'s.
+
 ``--kind av2`` reads a folder of Argoverse 2 sensor logs instead: tracks from each
 log's ``annotations.feather`` at its 10 Hz annotation frames, with the log's map as
 the ``gt`` source; the last log (by id) is the test split, the others train, the
@@ -74,6 +77,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "--set forecast_data.future_steps=6 --set forecast_data.train_offsets_steps=[0] "
                              "(1 s of history, 3 s of future); the devkit's val (mini_val) scenes test, its train "
                              "(mini_train) scenes train, every 10th of them by name is val")
+    parser.add_argument("--extra-data", action="append", type=Path, default=[], metavar="ROOT",
+                        help="another dataset of the same kind whose train split joins DATA's (repeatable): more "
+                             "scenes to learn from, e.g. `vmnbench generate --seed 19 --splits train --set "
+                             "sensors.cameras=false --set sensors.lidar=false` (the forecaster reads tracks and "
+                             "maps only, so scenes without sensors are cheap); validation and test stay DATA's")
     parser.add_argument("--test-data", type=Path, metavar="ROOT2",
                         help="score on the test split of this dataset instead of ROOT's, e.g. forecasting "
                              "scenarios for a model trained on sensor logs (a folder of loose scenarios is "
@@ -111,6 +119,9 @@ def run(args: argparse.Namespace, config: dict) -> int:
     if (args.map_source == "none") != (eval_source_name == "none"):
         raise ValueError(f"--eval-map-source {eval_source_name}: a model trained with map source "
                          f"{args.map_source!r} cannot be scored with {eval_source_name!r}")
+    if args.extra_data and args.map_source == "pred":
+        raise ValueError("--extra-data: predicted maps (--pred-maps) cover DATA's frames only; train a pred-map "
+                         "forecaster on DATA alone")
     if args.test_kind and not args.test_data:
         raise ValueError("--test-kind goes with --test-data")
     sources = {args.map_source, eval_source_name}
@@ -140,6 +151,11 @@ def run(args: argparse.Namespace, config: dict) -> int:
                          f"val (found {len(frames['train'])} and {len(frames['val'])}); a scenario's split is the "
                          f"nearest folder named train, val or test below the root, and loose scenarios are test "
                          f"only (score them with --test-data)")
+    for root in args.extra_data:
+        extra = _train_frames(root, args.kind, data_config)
+        if not extra:
+            raise ValueError(f"--extra-data {root}: the train split has no frames")
+        frames["train"] = frames["train"] + extra
     if args.test_data:
         frames["test"] = _split_frames(test_root, test_kind, data_config)["test"]
     train_samples = extract_training_samples(frames["train"], train_source, data_config)
@@ -201,6 +217,13 @@ def _split_frames(data: Path, kind: str, data_config: ForecastDataConfig) -> dic
 
         return nuscenes_splits(data, dt=data_config.dt, train_offsets_steps=data_config.train_offsets_steps)
     return {split: load_split(data, split) for split in ("train", "val", "test")}
+
+
+def _train_frames(data: Path, kind: str, data_config: ForecastDataConfig) -> list[Frame]:
+    """The train split's frames of ``data`` (a generated dataset's other splits are not read)."""
+    if kind == "synthetic":
+        return load_split(data, "train")
+    return _split_frames(data, kind, data_config)["train"]
 
 
 def _source(name: str, args: argparse.Namespace, model_config: ForecastModelConfig):

@@ -54,6 +54,32 @@ def test_train_forecast_gt_then_perturbed(dataset, tmp_path, capsys):
     assert json.loads((warm / "metrics.json").read_text())["init_from"] == str(out / "model.pt")
 
 
+def test_extra_data_joins_the_training_scenes_only(dataset, tmp_path, capsys):
+    extra = tmp_path / "extra"
+    write_frames(extra / "train" / "frames.jsonl", make_frames(2, 4, "train"))
+    assert main(["train-forecast", "--map-source", "none", "--data", str(dataset), "--out", str(tmp_path / "a"),
+                 "--no-progress", *QUICK]) == 0
+    alone = capsys.readouterr().out
+    assert main(["train-forecast", "--map-source", "none", "--data", str(dataset), "--extra-data", str(extra),
+                 "--out", str(tmp_path / "b"), "--no-progress", *QUICK]) == 0
+    joined = capsys.readouterr().out
+
+    def counts(out):   # "samples: T train, V val, S test ..."
+        line = next(line for line in out.splitlines() if line.startswith("samples:"))
+        return [int(word) for word in line.replace(",", " ").split() if word.isdigit()]
+
+    assert counts(joined)[0] > counts(alone)[0]
+    assert counts(joined)[1:] == counts(alone)[1:]      # validation and test are DATA's
+    empty = tmp_path / "empty"
+    write_frames(empty / "train" / "frames.jsonl", [])
+    assert main(["train-forecast", "--map-source", "none", "--data", str(dataset), "--extra-data", str(empty),
+                 "--out", str(tmp_path / "c"), *QUICK]) == 2
+    assert "the train split has no frames" in capsys.readouterr().err
+    assert main(["train-forecast", "--map-source", "pred", "--pred-maps", str(tmp_path / "p.jsonl"),
+                 "--data", str(dataset), "--extra-data", str(extra), "--out", str(tmp_path / "d")]) == 2
+    assert "cover DATA's frames only" in capsys.readouterr().err
+
+
 def test_bad_input_exits_2_with_one_line(dataset, tmp_path, capsys):
     cases = [
         (["--map-source", "pred"], "needs a predicted-map file"),
