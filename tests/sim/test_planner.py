@@ -5,7 +5,8 @@ import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sim.closedloop.planner import AgentForecast, PlannerConfig, lane_centerlines, plan
+from sim.closedloop.lane_corridors import lane_centerlines
+from sim.closedloop.planner import AgentForecast, PlannerConfig, plan
 from vmn.types import MapElement, VectorMap
 
 LANE = 3.5
@@ -85,7 +86,7 @@ def test_steering_drives_highway_envs_bicycle_on_the_asked_arc(radius):
     from highway_env.road.road import Road, RoadNetwork
     from highway_env.vehicle.kinematics import Vehicle
 
-    from sim.closedloop.planner import steering_for_curvature
+    from sim.closedloop.pure_pursuit import steering_for_curvature
 
     vehicle = Vehicle(Road(RoadNetwork.straight_road_network(1, length=1000)), [0.0, 0.0], 0.0, 10.0)
     vehicle.act({"steering": steering_for_curvature(1 / radius, vehicle.LENGTH), "acceleration": 0.0})
@@ -168,18 +169,19 @@ def test_braking_stops_at_standstill_and_never_reverses():
 @settings(max_examples=60, deadline=None)
 @given(st.floats(-12, 12), st.floats(-6, 6), st.floats(-np.pi, np.pi), st.floats(0.0, 0.5), st.floats(1.0, 4.0))
 def test_leaving_the_drivable_area_is_the_largest_corner_distance_beyond_the_margin(x, y, heading, margin, half):
-    """``_leaves_drivable`` measures only the corners outside the (prepared) area: the same
+    """``leaves_drivable`` measures only the corners outside the (prepared) area: the same
     answer as the largest distance of all the footprint's corners, whichever side of the edge."""
+    from sim.closedloop.lane_corridors import drivable_area
     from sim.closedloop.metrics import Trace
-    from sim.closedloop.planner import _drivable_area, _leaves_drivable
+    from sim.closedloop.scoring import leaves_drivable
 
     times = np.arange(3) * 0.1
     ego = Trace(times, x + times * 5, np.full(3, y), np.full(3, heading), np.full(3, 5.0), 5.0, 2.0)
     centre = np.array([[-20.0, 0.0], [0.0, 1.0], [20.0, -2.0]])
-    area = _drivable_area([(centre, half)], PlannerConfig())
+    area = drivable_area([(centre, half)], PlannerConfig())
     every_corner = float(np.max(shapely.distance(shapely.points(ego.corners().reshape(-1, 2)), area)))
-    assert _leaves_drivable(ego, area, margin) == (every_corner > margin)
-    assert not _leaves_drivable(ego, None, margin)
+    assert leaves_drivable(ego, area, margin) == (every_corner > margin)
+    assert not leaves_drivable(ego, None, margin)
     # No drivable area at all (an empty union): every corner leaves it, as the full distance
     # (NaN against an empty geometry) also said.
-    assert _leaves_drivable(ego, shapely.union_all([]), margin)
+    assert leaves_drivable(ego, shapely.union_all([]), margin)
