@@ -100,11 +100,13 @@ def _resample(flat: dict[str, np.ndarray], chosen: np.ndarray, n: int) -> tuple[
     return xy, scores
 
 
-def encode_maps(maps: Sequence[VectorMap], max_polylines: int,
-                points_per_polyline: int) -> tuple[np.ndarray, np.ndarray]:
+def encode_maps(maps: Sequence[VectorMap], max_polylines: int, points_per_polyline: int,
+                forward_classes: Sequence[str] = ()) -> tuple[np.ndarray, np.ndarray]:
     """Maps (each already in its agent's frame) -> ([B, P, V, MAP_FEATURES], valid [B, P]).
 
     Each map keeps its P elements nearest to the origin (ties in element order), nearest first.
+    Elements of ``forward_classes`` whose last vertex lies behind their first (smaller x, the
+    agent's heading being +x) are reversed, so that they run the way the agent drives.
     """
     b, p, v = len(maps), max_polylines, points_per_polyline
     features = np.zeros((b, p, v, MAP_FEATURES), dtype=np.float32)
@@ -118,7 +120,11 @@ def encode_maps(maps: Sequence[VectorMap], max_polylines: int,
     rank = np.arange(len(order)) - np.searchsorted(owner, owner)    # position within its map
     keep = rank < p
     chosen, owner, rank = order[keep], owner[keep], rank[keep]
-    xy, vertex_scores = _resample(flat, chosen, v)
+    xy, vertex_scores = _resample(flat, chosen, v)                  # [C, V, 2], [C, V]
+    if len(forward_classes):
+        turned = np.isin(flat["label"][chosen], [LABELS.index(label) for label in forward_classes])
+        backward = turned & (xy[:, -1, 0] < xy[:, 0, 0])             # [C]
+        xy[backward], vertex_scores[backward] = xy[backward, ::-1], vertex_scores[backward, ::-1]
     step = np.concatenate([np.diff(xy, axis=1), xy[:, -1:] - xy[:, -2:-1]], axis=1)
     direction = step / np.maximum(np.linalg.norm(step, axis=-1, keepdims=True), 1e-9)
     # The chosen elements' features side by side, then into their slots in one scatter.
@@ -135,8 +141,9 @@ def encode_maps(maps: Sequence[VectorMap], max_polylines: int,
 
 
 def collate(samples: Sequence[ForecastSample], max_neighbors: int, max_polylines: int,
-            points_per_polyline: int, with_future: bool = True) -> dict[str, torch.Tensor]:
-    """Stack samples into one batch (see the module docstring)."""
+            points_per_polyline: int, with_future: bool = True,
+            forward_classes: Sequence[str] = ()) -> dict[str, torch.Tensor]:
+    """Stack samples into one batch (see the module docstring; ``forward_classes`` as in ``encode_maps``)."""
     if len(samples) == 0:
         raise ValueError("collate: no samples")
     has_map = {s.map is not None for s in samples}
@@ -158,7 +165,8 @@ def collate(samples: Sequence[ForecastSample], max_neighbors: int, max_polylines
         "neighbors_valid": torch.from_numpy(neighbors_valid),
     }
     if has_map == {True}:
-        features, valid = encode_maps([s.map for s in samples], max_polylines, points_per_polyline)
+        features, valid = encode_maps([s.map for s in samples], max_polylines, points_per_polyline,
+                                      forward_classes)
         batch["map"], batch["map_valid"] = torch.from_numpy(features), torch.from_numpy(valid)
     if with_future:
         batch["future"] = torch.from_numpy(np.stack([s.future for s in samples]).astype(np.float32))

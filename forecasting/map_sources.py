@@ -160,7 +160,7 @@ def forecaster_view(vector_map: VectorMap | None, model_config) -> VectorMap | N
     centres derived from the map's own lines when its ``lane_centres`` is "derived" and the map
     has no centerline of its own."""
     vector_map = keep_classes(vector_map, model_config.map_classes)
-    if model_config.lane_centres != "derived" or vector_map is None or vector_map.of_class("centerline"):
+    if not model_config.derives_lane_centres or vector_map is None or vector_map.of_class("centerline"):
         return vector_map
     return with_lane_centres(vector_map)
 
@@ -169,7 +169,7 @@ def check_classes(vector_map: VectorMap | None, model_config) -> None:
     """A ValueError when ``vector_map`` holds a class the forecaster was not trained on."""
     if vector_map is None:
         return
-    allowed = set(model_config.map_classes) | ({"centerline"} if model_config.lane_centres == "derived" else set())
+    allowed = set(model_config.map_classes) | ({"centerline"} if model_config.derives_lane_centres else set())
     extra = sorted({e.label for e in vector_map.elements} - allowed)
     if extra:
         raise ValueError(f"a map with class {extra[0]!r} reached a forecaster of the class set "

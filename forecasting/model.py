@@ -42,7 +42,7 @@ MIN_GEMM_ROWS = 12
 
 # Fields only the map aggregator reads: a no-map forecaster is the same model whatever they are.
 MAP_BRANCH_FIELDS = ("map_layers", "max_polylines", "polyline_points", "map_classes", "lane_centres")
-LANE_CENTRES = ("none", "derived")
+LANE_CENTRES = ("none", "derived", "derived_forward")
 
 
 @dataclass
@@ -74,14 +74,29 @@ class ForecastModelConfig:
     # "derived": lane centres found between the map's own dividers and boundaries (vmn/lanes.py)
     # join its elements when it has no centerline of its own, since such a map still bounds its
     # lanes; "none": the map's elements alone. The default is the behaviour of models before the
-    # option; the CPU preset derives them.
+    # option; the CPU preset derives them. "derived_forward": derived, and each drawn in the
+    # direction of the agent's heading (reversed where its end lies behind its start in the agent
+    # frame), since a centre derived from undirected lines has no travel direction of its own.
     lane_centres: str = "none"
+
+    @property
+    def derives_lane_centres(self) -> bool:
+        return self.lane_centres != "none"
+
+    @property
+    def forward_classes(self) -> tuple[str, ...]:
+        """The classes whose elements the encoding turns along the agent's heading."""
+        return ("centerline",) if self.lane_centres == "derived_forward" else ()
 
     def __post_init__(self):
         self.map_classes = class_set(self.map_classes, "forecast_model.map_classes")
         if self.lane_centres not in LANE_CENTRES:
             raise ValueError(f"forecast_model.lane_centres: expected one of {', '.join(LANE_CENTRES)}, "
                              f"got {self.lane_centres!r}")
+        if self.lane_centres == "derived_forward" and "centerline" in self.map_classes:
+            raise ValueError("forecast_model.lane_centres: derived_forward turns lane centres along each agent's "
+                             "heading, which would reverse a map's own directed centerlines; use it with a class "
+                             "set without centerline")
         if self.d_model % self.num_heads or self.d_model % 2:
             raise ValueError("forecast_model: d_model must be even and divisible by num_heads")
         if self.num_modes > self.num_regions * self.proposals_per_region:

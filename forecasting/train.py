@@ -81,7 +81,8 @@ def collate_for(model: Forecaster, samples: Sequence[ForecastSample], data_confi
     if model.use_map:
         for sample in samples:
             check_classes(sample.map, c)
-    batch = collate(samples, data_config.max_neighbors, c.max_polylines, c.polyline_points, with_future)
+    batch = collate(samples, data_config.max_neighbors, c.max_polylines, c.polyline_points, with_future,
+                    forward_classes=c.forward_classes)
     if not model.use_map:
         batch.pop("map", None)
         batch.pop("map_valid", None)

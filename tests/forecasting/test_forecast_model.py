@@ -47,6 +47,30 @@ def test_map_encoding_features():
     assert valid.tolist() == [True] and features[0, 0, 0] == 0.0             # only the nearest kept
 
 
+def test_forward_classes_run_the_way_the_agent_drives():
+    vector_map = VectorMap("s/1", [
+        MapElement("centerline", [[10.0, 2.0], [0.0, 2.0]], point_scores=[1.0, 0.0]),   # drawn backwards
+        MapElement("centerline", [[0.0, -2.0], [10.0, -2.0]]),                           # drawn forwards
+        MapElement("divider", [[10.0, 5.0], [0.0, 5.0]]),                                # not a forward class
+    ])
+    drawn, _ = encode_maps([vector_map], 3, 3)
+    turned, _ = encode_maps([vector_map], 3, 3, forward_classes=("centerline",))
+    backwards, forwards, divider = turned[0]
+    np.testing.assert_allclose(backwards[:, :2], [[0, 2], [5, 2], [10, 2]])
+    np.testing.assert_allclose(backwards[:, 2:4], [[1, 0]] * 3)
+    np.testing.assert_allclose(backwards[:, 4], [0.0, 0.5, 1.0])      # the vertex scores turn with it
+    np.testing.assert_array_equal(forwards, drawn[0, 1])
+    np.testing.assert_array_equal(divider, drawn[0, 2])
+    assert not np.array_equal(backwards, drawn[0, 0])
+
+
+def test_derived_forward_refuses_a_class_set_with_centerlines():
+    assert ForecastModelConfig(map_classes="paper", lane_centres="derived_forward").forward_classes == ("centerline",)
+    assert ForecastModelConfig(map_classes="paper", lane_centres="derived").forward_classes == ()
+    with pytest.raises(ValueError, match="derived_forward"):
+        ForecastModelConfig(map_classes="lanes", lane_centres="derived_forward")
+
+
 def test_nearest_elements_by_distance_to_their_segments():
     # A long two-point lane passing 1 m beside the agent is nearer than a short one 5 m ahead,
     # although both of the lane's vertices are 40 m away.
