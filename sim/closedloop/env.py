@@ -15,6 +15,11 @@ turns positive); it is converted once to highway-env's normalized, y-down
 closed-loop score and all its terms (``sim.closedloop.metrics``), with the
 progress of an IDM driver in the same scenario as the reference.
 
+This module owns the environment's config, its observations, stepping, and the history of
+every road user's states (``AgentState``) that tracks and the score are read from; the
+scenes it drives in (roads, traffic, pedestrians, the ego's route and the IDM reference) are
+built by ``sim.closedloop.scenes``.
+
 ``observation_space`` declares all five keys (the suite's types through
 ``sim.closedloop.spaces``), and the environment passes gymnasium's ``check_env``.
 ``import sim`` registers it (``sim/__init__.py``), as ``import highway_env`` does its own.
@@ -29,25 +34,24 @@ import gymnasium as gym
 import numpy as np
 
 from sim.closedloop.metrics import Trace, closed_loop_score
+from sim.closedloop.scenes import (
+    PROCEDURAL_SCENARIOS,
+    SCENARIOS,
+    Walkers,
+    ego_route,
+    idm_reference_progress,
+    make_highway,
+    place_stopped_car,
+)
 from sim.closedloop.spaces import ForecastsSpace, MapSpace, TracksSpace
 from sim.gt_map import MapExtractor
-from sim.roads import RoadScene
 from sim.static_map import build_static_map
 from vmn.protocol import keep_classes
 from vmn.types import MAX_COORDINATE, AgentTrack, Forecast, VectorMap, Window
 
-#: highway-env's stock tasks the loop drives in, with their speed limits (m/s).
-STOCK_SCENARIOS = {"highway": ("highway-v0", 30.0), "merge": ("merge-v0", 30.0), "racetrack": ("racetrack-v0", 10.0)}
-#: The suite's procedural layouts (``sim/roads.py``; each generated road brings its speed limit),
-#: with mid-block crossings and pedestrians walking over them.
-PROCEDURAL_SCENARIOS = ("proc_road",)
-SCENARIOS = (*STOCK_SCENARIOS, *PROCEDURAL_SCENARIOS)
-PROCEDURAL_TRAFFIC_RADIUS = 250.0   # m around the ego's start where procedural roads get traffic
-PROCEDURAL_GAP = (25.0, 60.0)       # m between vehicles placed on a procedural lane
-HISTORY_STEPS = 11
+HISTORY_STEPS = 11   # observed steps in a track, the current one included
 #: Stages whose seconds an episode accumulates in ``env.timings`` (the planner is the client's).
 TIMED_STAGES = ("simulation", "map", "sensors", "map_model", "forecast")
-ROUTE_LENGTH = 1500.0        # m of the ego's lane chain kept as its route
 # m/s: highway-env holds a vehicle's speed to 40 m/s (Vehicle.MAX_SPEED), overshooting by at most
 # one step of the action's 5 m/s^2.
 MAX_EGO_SPEED = 50.0
@@ -77,6 +81,25 @@ class ClosedLoopConfig:
     # Procedural roads: mid-block crossings and how often a walker steps onto each.
     crossings_per_km: float = 10.0
     pedestrians_per_crossing_min: float = 4.0
+
+
+@dataclass(frozen=True)
+class AgentState:
+    """One road user at one step of an episode, as the environment records it (world frame, y up)."""
+
+    time: float        # s since the episode's start
+    x: float           # m
+    y: float           # m
+    heading: float     # rad, counterclockwise from +x
+    speed: float       # m/s
+    length: float      # m
+    width: float       # m
+    is_ego: bool
+    kind: str          # vehicle | pedestrian
+
+    def kinematics(self) -> tuple[float, float, float, float, float]:
+        """``(time, x, y, heading, speed)``: one row of a track's or a trace's table."""
+        return self.time, self.x, self.y, self.heading, self.speed
 
 
 def observation_space(config: ClosedLoopConfig) -> gym.spaces.Dict:
@@ -116,10 +139,11 @@ class ConstantVelocity:
 class MapClosedLoopEnv(gym.Env):
     metadata = {"render_modes": []}
 
-    def __init__(self, config: ClosedLoopConfig = ClosedLoopConfig(), forecaster=None, map_model=None,
-                 sensors=None):
-        """``map_model`` (a VectorMapNet) and ``sensors`` (a ``sim.config.SensorConfig``) are needed
-        for ``map_source = "pred"``: the model then maps the live sensor frames."""
+    def __init__(self, config: ClosedLoopConfig | None = None, forecaster=None, map_model=None, sensors=None):
+        """``config`` defaults to ``ClosedLoopConfig()``. ``map_model`` (a VectorMapNet) and
+        ``sensors`` (a ``sim.config.SensorConfig``) are needed for ``map_source = "pred"``: the
+        model then maps the live sensor frames."""
+        config = ClosedLoopConfig() if config is None else config
         self.config = config
         self.fallback = ConstantVelocity()
         self.forecaster = forecaster or self.fallback
@@ -147,13 +171,13 @@ class MapClosedLoopEnv(gym.Env):
         super().reset(seed=seed)
         seed = int(self.np_random.integers(0, 2**31 - 1)) if seed is None else seed
         self.scenario = self.config.scenarios[seed % len(self.config.scenarios)]
-        self.highway, scene = _make_highway(self.scenario, self.config, seed)
+        self.highway, scene = make_highway(self.scenario, self.config, seed)
         self.speed_limit = scene.speed_limit
         self.episode_seed = seed
         self.timings = dict.fromkeys(TIMED_STAGES, 0.0)
         env = self.highway.unwrapped
         if options and options.get("stopped_car_ahead"):
-            _place_stopped_car(env, float(options["stopped_car_ahead"]))
+            place_stopped_car(env, float(options["stopped_car_ahead"]))
         crossings = self.config.crossings_per_km if self.scenario in PROCEDURAL_SCENARIOS else 0.0
         self.static = build_static_map(scene, np.random.default_rng(seed), crossings, 0.0, 0.0)
         self.walkers = Walkers(self.static, self.config, seed)
@@ -164,10 +188,11 @@ class MapClosedLoopEnv(gym.Env):
 
             self.perception = LivePerception(self.static, self.extractor, self.sensors, seed)
         self.drivable = self.static.drivable()
-        self.route = _route(env)
-        self.reference_progress = _idm_reference_progress(self.scenario, self.config, seed, self.route)
+        self.route = ego_route(env)
+        self.reference_progress = idm_reference_progress(self.scenario, self.config, seed, self.route)
         self.step_index, self.time = 0, 0.0
-        self.records: dict[int, list] = {}
+        # Each road user's states, keyed by id() in order of first appearance.
+        self.history: dict[int, list[AgentState]] = {}
         self._record()
         return self._observation(), {"scenario": self.scenario, "speed_limit": self.speed_limit}
 
@@ -266,12 +291,13 @@ class MapClosedLoopEnv(gym.Env):
         return np.array(rows, dtype=np.float64).reshape(-1, 5)
 
     def _record(self) -> None:
+        """Every road user's state now, added to its history (highway-env's y down turned up)."""
         env = self.highway.unwrapped
         agents = [(v, "vehicle") for v in env.road.vehicles] + [(p, "pedestrian") for p in self.walkers.walking]
         for agent, kind in agents:
-            self.records.setdefault(id(agent), []).append(
-                (self.time, agent.position[0], -agent.position[1], -agent.heading, agent.speed,
-                 agent.LENGTH, agent.WIDTH, agent is env.vehicle, kind))
+            self.history.setdefault(id(agent), []).append(AgentState(
+                time=self.time, x=agent.position[0], y=-agent.position[1], heading=-agent.heading,
+                speed=agent.speed, length=agent.LENGTH, width=agent.WIDTH, is_ego=agent is env.vehicle, kind=kind))
 
     def _tracks(self, pose: np.ndarray) -> list[AgentTrack]:
         """Observed histories (last ``HISTORY_STEPS``) of the ego (track ``ego``) and of the agents
@@ -279,38 +305,39 @@ class MapClosedLoopEnv(gym.Env):
         tracks = []
         ego_xy = pose[:2, 3]
         # Numbered in order of first appearance, not by id(), so that a seed gives the same ids.
-        for number, rows in enumerate(self.records.values()):
-            last = rows[-1]
-            is_ego = last[7]
-            if last[0] < self.time - 1e-9 or len(rows) < 2 or (not is_ego and np.hypot(
-                    last[1] - ego_xy[0], last[2] - ego_xy[1]) > self.config.perception_radius):
+        for number, states in enumerate(self.history.values()):
+            last = states[-1]
+            gone = last.time < self.time - 1e-9
+            far = not last.is_ego and np.hypot(last.x - ego_xy[0], last.y - ego_xy[1]) > self.config.perception_radius
+            if gone or len(states) < 2 or far:
                 continue
-            recent = np.array([r[:5] for r in rows[-HISTORY_STEPS:]])
-            kind = "ego" if is_ego else "pedestrian" if last[8] == "pedestrian" else "car"
+            recent = np.array([state.kinematics() for state in states[-HISTORY_STEPS:]])
+            kind = "ego" if last.is_ego else "pedestrian" if last.kind == "pedestrian" else "car"
             prefix = "ped" if kind == "pedestrian" else "veh"
-            tracks.append(AgentTrack("ego" if is_ego else f"{prefix}-{number}", kind, recent[:, 0],
-                                     recent[:, 1], recent[:, 2], recent[:, 3], recent[:, 4], last[5], last[6],
+            tracks.append(AgentTrack("ego" if last.is_ego else f"{prefix}-{number}", kind, recent[:, 0],
+                                     recent[:, 1], recent[:, 2], recent[:, 3], recent[:, 4], last.length, last.width,
                                      np.ones(len(recent), dtype=bool)))
         return tracks
 
     def _yaw_rate(self) -> float:
-        rows = next(r for r in self.records.values() if r[-1][7])
-        if len(rows) < 2:
+        states = next(states for states in self.history.values() if states[-1].is_ego)
+        if len(states) < 2:
             return 0.0
-        return float(np.angle(np.exp(1j * (rows[-1][3] - rows[-2][3]))) * self.config.hz)
+        return float(np.angle(np.exp(1j * (states[-1].heading - states[-2].heading))) * self.config.hz)
 
     def _traces(self) -> tuple[Trace, list[Trace]]:
         times = np.arange(self.step_index + 1) / self.config.hz
         ego, agents = None, []
-        for rows in self.records.values():
-            table = np.full((len(times), 5), np.nan)
-            for row in rows:
-                table[int(round(row[0] * self.config.hz))] = row[:5]
+        for states in self.history.values():
+            table = np.full((len(times), 5), np.nan)   # the columns of AgentState.kinematics
+            for state in states:
+                table[int(round(state.time * self.config.hz))] = state.kinematics()
             valid = ~np.isnan(table[:, 0])
             table = np.nan_to_num(table)
-            trace = Trace(times, table[:, 1], table[:, 2], table[:, 3], table[:, 4], rows[0][5], rows[0][6], valid,
-                          kind=rows[0][8])
-            if rows[0][7]:
+            first = states[0]
+            trace = Trace(times, table[:, 1], table[:, 2], table[:, 3], table[:, 4], first.length, first.width, valid,
+                          kind=first.kind)
+            if first.is_ego:
                 ego = trace
             else:
                 agents.append(trace)
@@ -319,173 +346,6 @@ class MapClosedLoopEnv(gym.Env):
     def close(self):
         if self.highway is not None:
             self.highway.close()
-
-
-def _make_highway(scenario: str, config: ClosedLoopConfig, seed: int):
-    """The scenario after its own reset, with the ego swapped for a plain kinematic vehicle
-    driven by ``ContinuousAction`` (some stock tasks cannot reset with continuous actions);
-    returns ``(env, RoadScene)``. A procedural scenario is highway-v0 with its road replaced."""
-    import highway_env  # noqa: F401  (registers the environments)
-    from highway_env.envs.common.action import ContinuousAction
-    from highway_env.vehicle.kinematics import Vehicle
-
-    procedural = scenario in PROCEDURAL_SCENARIOS
-    env_id = "highway-v0" if procedural else STOCK_SCENARIOS[scenario][0]
-    settings = {"simulation_frequency": int(config.hz), "policy_frequency": int(config.hz),
-                "duration": config.duration_s + 1.0, "offscreen_rendering": True}
-    if scenario == "highway":
-        settings.update(lanes_count=config.lanes, vehicles_count=config.vehicles_count,
-                        vehicles_density=config.vehicles_density)
-    if procedural:
-        settings.update(lanes_count=1, vehicles_count=1)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        env = gym.make(env_id, config=settings)
-        env.reset(seed=seed)
-    inner = env.unwrapped
-    if procedural:
-        scene = _procedural_road(inner, scenario, config, np.random.default_rng(seed))
-    else:
-        scene = RoadScene(scenario, inner.road.network, STOCK_SCENARIOS[scenario][1])
-    old = inner.vehicle
-    ego = Vehicle(inner.road, old.position, old.heading, old.speed)
-    inner.road.vehicles[inner.road.vehicles.index(old)] = ego
-    inner.controlled_vehicles = [ego]
-    inner.action_type = ContinuousAction(inner, longitudinal=True, lateral=True)
-    inner.action_type.controlled_vehicle = ego
-    return env, scene
-
-
-def _procedural_road(inner, layout: str, config: ClosedLoopConfig, rng: np.random.Generator) -> RoadScene:
-    """Replace highway-v0's road with a generated one: the ego on a through lane of its first piece,
-    up to ``vehicles_count`` IDM/MOBIL vehicles on the lanes around it, routed like the
-    dataset's traffic."""
-    from highway_env.vehicle.behavior import IDMVehicle
-
-    from sim.roads import build_road
-    from sim.traffic import FastRoad
-
-    scene = build_road(layout, rng)
-    network = scene.network
-    road = FastRoad(network=network, np_random=inner.np_random, record_history=False)
-    inner.road = road
-    lanes = [(a, b, i) for a, targets in network.graph.items() for b, ls in targets.items() for i in range(len(ls))]
-    lane = network.get_lane(("f0", "f1", int(rng.integers(_through_lanes(network)))))
-    start = 10.0
-    ego = IDMVehicle(road, lane.position(start, 0.0), lane.heading_at(start), 0.8 * scene.speed_limit)
-    road.vehicles.append(ego)
-    inner.controlled_vehicles = [ego]
-    places = []
-    for index in lanes:
-        other = network.get_lane(index)
-        s = float(rng.uniform(0.0, PROCEDURAL_GAP[1]))
-        while s < other.length - 5.0:
-            distance = float(np.linalg.norm(other.position(s, 0.0) - ego.position))
-            if 15.0 < distance < PROCEDURAL_TRAFFIC_RADIUS:
-                places.append((index, s))
-            s += float(rng.uniform(*PROCEDURAL_GAP))
-    for k in rng.permutation(len(places))[:config.vehicles_count]:
-        index, s = places[k]
-        other = network.get_lane(index)
-        vehicle = IDMVehicle(road, other.position(s, 0.0), other.heading_at(s),
-                             scene.speed_limit * float(rng.uniform(0.6, 0.9)))
-        vehicle.randomize_behavior()
-        if scene.destinations:
-            vehicle.plan_route_to(scene.destinations[int(rng.integers(len(scene.destinations)))])
-        road.vehicles.append(vehicle)
-    return scene
-
-
-def _through_lanes(network) -> int:
-    """How many of the road's forward lanes (numbered from the left, ``f0 -> f1 -> ...``) run
-    to its end. The ego starts on one of them: like PDM-Closed, the planner follows its lane
-    and does not change lanes when that lane ends at a lane drop or an on-ramp's merge."""
-    counts, k = [], 0
-    while f"f{k + 1}" in network.graph.get(f"f{k}", {}):
-        counts.append(len(network.graph[f"f{k}"][f"f{k + 1}"]))
-        k += 1
-    return min(counts)
-
-
-class Walkers:
-    """Pedestrians crossing the static map's crosswalks (none on stock scenarios), as road
-    objects the ego can hit; their own seeded draws, so they do not change the traffic."""
-
-    def __init__(self, static, config: ClosedLoopConfig, seed: int):
-        from sim.traffic import crossing_axis
-
-        self.crossings = [crossing_axis(ring) for ring in static.crossings]
-        self.probability = config.pedestrians_per_crossing_min / 60.0 / config.hz
-        self.rng = np.random.default_rng([seed, 1])
-        self.walking: list = []
-        self.counter = {"ped": 0}
-
-    def step(self, road, ego, dt: float) -> None:
-        from sim.traffic import new_pedestrians, walk
-
-        if not self.crossings:
-            return
-        self.walking = walk(road, self.walking, dt)
-        for pedestrian in new_pedestrians(road, self.crossings, ego, self.rng, self.probability, self.counter):
-            self.walking.append(pedestrian)
-            road.objects.append(pedestrian)
-
-
-def _place_stopped_car(env, distance: float) -> None:
-    """A stopped car ``distance`` metres ahead in the ego's lane (a test scenario)."""
-    from highway_env.vehicle.kinematics import Vehicle
-
-    lane = env.road.network.get_lane(env.vehicle.lane_index)
-    s, _ = lane.local_coordinates(env.vehicle.position)
-    car = Vehicle(env.road, lane.position(s + distance, 0.0), lane.heading_at(s + distance), 0.0)
-    env.road.vehicles = [v for v in env.road.vehicles if v is env.vehicle
-                         or np.linalg.norm(v.position - car.position) > 15.0] + [car]
-
-
-def _route(env) -> np.ndarray:
-    """The ego's lane followed through its successors, world frame (y up)."""
-    network, lane_index = env.road.network, env.vehicle.lane_index
-    points, length = [], 0.0
-    while lane_index is not None and length < ROUTE_LENGTH:
-        lane = network.get_lane(lane_index)
-        s = np.arange(0.0, lane.length, 1.0)
-        points += [lane.position(v, 0.0) for v in s]
-        length += lane.length
-        try:
-            successor = network.next_lane(lane_index, position=lane.position(lane.length, 0.0))
-        except (KeyError, IndexError, ValueError):
-            break
-        if successor is None or successor == lane_index or successor[0] == lane_index[0] == successor[1]:
-            break
-        lane_index = successor
-        if len(points) > ROUTE_LENGTH * 2:
-            break
-    route = np.array(points)
-    return np.stack([route[:, 0], -route[:, 1]], axis=1)
-
-
-def _idm_reference_progress(scenario: str, config: ClosedLoopConfig, seed: int, route: np.ndarray) -> float:
-    """Metres along the route that an IDM ego makes in the same scenario and time."""
-    import shapely
-    from highway_env.vehicle.behavior import IDMVehicle
-
-    highway, scene = _make_highway(scenario, config, seed)
-    env = highway.unwrapped
-    road = env.road
-    ego = IDMVehicle(road, env.vehicle.position, env.vehicle.heading, env.vehicle.speed)
-    ego.target_speed = scene.speed_limit
-    road.vehicles[road.vehicles.index(env.vehicle)] = ego
-    line = shapely.LineString(route)
-    start = line.project(shapely.Point(ego.position[0], -ego.position[1]))
-    dt = 1.0 / config.hz
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for _ in range(int(round(config.duration_s * config.hz))):
-            road.act()
-            road.step(dt)
-    end = line.project(shapely.Point(ego.position[0], -ego.position[1]))
-    env.close()
-    return max(end - start, 1.0)
 
 
 def _moved(vector_map: VectorMap, pose_then: np.ndarray, pose_now: np.ndarray) -> VectorMap:

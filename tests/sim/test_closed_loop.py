@@ -159,7 +159,7 @@ def test_hitting_a_walker_is_an_at_fault_collision():
 def test_procedural_ego_starts_on_a_lane_that_runs_to_the_roads_end():
     """The planner follows its lane and does not change lanes, so a generated road puts the ego
     on a lane that survives every lane drop and on-ramp merge."""
-    from sim.closedloop.env import _through_lanes
+    from sim.closedloop.scenes import through_lanes
 
     env = MapClosedLoopEnv(ClosedLoopConfig(map_source="gt", **PROCEDURAL))
     narrowing = 0
@@ -168,7 +168,7 @@ def test_procedural_ego_starts_on_a_lane_that_runs_to_the_roads_end():
         network = env.highway.unwrapped.road.network
         ego = env.highway.unwrapped.vehicle
         first = len(network.graph["f0"]["f1"])
-        through = _through_lanes(network)
+        through = through_lanes(network)
         narrowing += through < first
         assert ego.lane_index[:2] == ("f0", "f1") and ego.lane_index[2] < through
     assert narrowing > 0  # some of these roads lose lanes, so the check means something
