@@ -1,4 +1,4 @@
-"""Score forecaster checkpoints on a dataset's test split, each with the map source it was trained on.
+"""Score forecaster checkpoints on a dataset's test (or val) split, each with the map source it was trained on.
 
     .venv/bin/python scripts/score_forecasters.py --data data/default \
         runs/exp-seed1-gt/model.pt runs/exp-seed1-gt/checkpoint.pt [--pred-maps maps/pred-test.jsonl]
@@ -37,6 +37,8 @@ def main(argv=None) -> int:
     parser.add_argument("--map-source", choices=("gt", "pred"),
                         help="score map models with this source instead of the one each was trained on "
                              "(e.g. a GT-map model on predicted maps)")
+    parser.add_argument("--split", default="test", choices=("val", "test"),
+                        help="the split to score on (default: test; choose settings on val)")
     parser.add_argument("--seed", type=int, default=0, help="bootstrap seed (default: 0)")
     parser.add_argument("--paired", action="store_true",
                         help="also compare each checkpoint with the first on the same agents")
@@ -44,9 +46,9 @@ def main(argv=None) -> int:
 
     models = [(path, load_model(path)) for path in args.checkpoints]
     if args.kind == "synthetic":   # a generated test split alone will do
-        test = load_split(args.data, "test")
+        test = load_split(args.data, args.split)
     else:
-        test = _split_frames(args.data, args.kind, models[0][1].data_config)["test"]
+        test = _split_frames(args.data, args.kind, models[0][1].data_config)[args.split]
     samples_by_source, first = {}, None
     for path, model in models:
         source = model.map_source
