@@ -54,8 +54,9 @@ def _probabilities(k: int, decay: float) -> np.ndarray:
 
 
 def constant_velocity(samples: Sequence[ForecastSample], k: int, dt: float,
-                      config: BaselineConfig = BaselineConfig()) -> tuple[np.ndarray, np.ndarray]:
+                      config: BaselineConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
     """-> (trajectories [M, k, F, 2], probabilities [M, k]) in each sample's agent frame."""
+    config = BaselineConfig() if config is None else config
     scales = _take(config.speed_scales, k, "speed_scales")
     out = []
     for s in samples:
@@ -66,7 +67,8 @@ def constant_velocity(samples: Sequence[ForecastSample], k: int, dt: float,
 
 
 def constant_turn_rate(samples: Sequence[ForecastSample], k: int, dt: float,
-                       config: BaselineConfig = BaselineConfig()) -> tuple[np.ndarray, np.ndarray]:
+                       config: BaselineConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    config = BaselineConfig() if config is None else config
     speed_scales = _take(config.ctrv_speed_scales, k, "ctrv_speed_scales")
     yaw_scales = _take(config.yaw_rate_scales, k, "yaw_rate_scales")
     out = []

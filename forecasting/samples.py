@@ -168,14 +168,16 @@ def build_sample(track: AgentTrack, others: Sequence[AgentTrack], now: float, fr
 
 
 def extract_samples(frames: Iterable[Frame], map_source: Callable[[Frame], VectorMap | None],
-                    config: ForecastDataConfig = ForecastDataConfig(),
+                    config: ForecastDataConfig | None = None,
                     time_offsets_steps: Sequence[int] = (0,)) -> list[ForecastSample]:
     """All samples of ``frames`` (see the module docstring); ``map_source(frame)`` gives the ego map.
 
     ``time_offsets_steps``: cut at ``frame.timestamp - k * config.dt`` for each k; the default
     (the frame time only) is what validation and test use. Training passes
-    ``config.train_offsets_steps`` (``extract_training_samples``).
+    ``config.train_offsets_steps`` (``extract_training_samples``). ``config`` defaults to
+    ``ForecastDataConfig()``.
     """
+    config = ForecastDataConfig() if config is None else config
     samples = []
     for frame in frames:
         world_from_ego = se2_from_pose(frame.ego_pose)
@@ -201,8 +203,9 @@ def extract_samples(frames: Iterable[Frame], map_source: Callable[[Frame], Vecto
 
 
 def extract_training_samples(frames: Iterable[Frame], map_source: Callable[[Frame], VectorMap | None],
-                             config: ForecastDataConfig = ForecastDataConfig()) -> list[ForecastSample]:
+                             config: ForecastDataConfig | None = None) -> list[ForecastSample]:
     """The training split's samples: ``extract_samples`` at every ``config.train_offsets_steps``."""
+    config = ForecastDataConfig() if config is None else config
     return extract_samples(frames, map_source, config, config.train_offsets_steps)
 
 

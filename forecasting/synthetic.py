@@ -57,7 +57,8 @@ def road_centre(rng: np.random.Generator, length: float, config: SceneConfig, st
     return arc, points, heading, normals
 
 
-def make_scene(scene_id: str, rng: np.random.Generator, config: SceneConfig = SceneConfig()) -> list[Frame]:
+def make_scene(scene_id: str, rng: np.random.Generator, config: SceneConfig | None = None) -> list[Frame]:
+    config = SceneConfig() if config is None else config
     times = np.round(np.arange(0.0, config.duration + 1e-9, config.dt), 6)
     margin = config.speed[1] * config.duration + 2 * abs(config.spawn_ahead[0]) + 100.0
     arc, centre, heading, normals = road_centre(rng, margin + 100.0, config)
@@ -110,7 +111,8 @@ def make_scene(scene_id: str, rng: np.random.Generator, config: SceneConfig = Sc
     return frames
 
 
-def make_frames(num_scenes: int, seed: int, prefix: str = "synth", config: SceneConfig = SceneConfig()) -> list[Frame]:
+def make_frames(num_scenes: int, seed: int, prefix: str = "synth", config: SceneConfig | None = None) -> list[Frame]:
+    config = SceneConfig() if config is None else config
     rng = np.random.default_rng(seed)
     frames = []
     for i in range(num_scenes):
