@@ -24,6 +24,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "degradation (overrides closed_loop.perturbation, default lateral_shift)")
     parser.add_argument("--strength", type=float, default=None,
                         help="with --map-source perturbed: its strength, above 0 (overrides closed_loop.strength)")
+    parser.add_argument("--draws", choices=("episode", "coherent", "flickering"), default=None,
+                        help="with --map-source perturbed: how the error is drawn over an episode (overrides "
+                        "closed_loop.perturbation_draws): episode (default: perturb's draws from the episode "
+                        "seed every step), coherent (the same world-tied error at every perception update) or "
+                        "flickering (that kind of error drawn anew at every perception update)")
     parser.add_argument("--map-model", type=Path, default=None,
                         help="VectorMapNet checkpoint (map.pt) for --map-source pred: it maps the live sensors")
     parser.add_argument("--episodes", type=int, default=None, help="number of episodes (default: closed_loop.episodes)")
@@ -44,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace, config: dict) -> int:
-    from sim.closedloop.env import ClosedLoopConfig
+    from sim.closedloop.env import ClosedLoopConfig, perturbed_setting_name
     from sim.closedloop.planner import PlannerConfig
     from sim.closedloop.plots import animate_trace, plot_trace
     from sim.closedloop.runner import drive_episodes, summarize
@@ -56,11 +61,12 @@ def run(args: argparse.Namespace, config: dict) -> int:
     loop_config = from_dict(ClosedLoopConfig, table, "closed_loop")
     if args.map_source:
         loop_config = replace(loop_config, map_source=args.map_source)
-    if args.perturbation is not None or args.strength is not None:
+    if args.perturbation is not None or args.strength is not None or args.draws is not None:
         if loop_config.map_source != "perturbed":
-            raise ValueError("--perturbation and --strength go with --map-source perturbed")
+            raise ValueError("--perturbation, --strength and --draws go with --map-source perturbed")
         loop_config = replace(loop_config, perturbation=args.perturbation or loop_config.perturbation,
-                              strength=loop_config.strength if args.strength is None else args.strength)
+                              strength=loop_config.strength if args.strength is None else args.strength,
+                              perturbation_draws=args.draws or loop_config.perturbation_draws)
     planner = from_dict(PlannerConfig, config.get("planner"), "planner")
     if episodes < 1:
         raise ValueError(f"--episodes: need at least 1, got {episodes}")
@@ -120,7 +126,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
     summary = summarize(results)
     setting = loop_config.map_source
     if setting == "perturbed":   # named as `vmnbench run` names its perturbed settings
-        setting = f"{loop_config.perturbation}@{loop_config.strength:g}"
+        setting = perturbed_setting_name(loop_config)
     write_json(args.out / "metrics.json", {"schema_version": 1, "closed_loop": {setting: summary}})
     print(" ".join(f"{key}={value:.3f}" if isinstance(value, float) else f"{key}={value}"
                    for key, value in summary.items()))

@@ -51,10 +51,12 @@ from vmn.types import MAX_COORDINATE, AgentTrack, Forecast, VectorMap, Window
 
 HISTORY_STEPS = 11   # observed steps in a track, the current one included
 #: Stages whose seconds an episode accumulates in ``env.timings`` (the planner is the client's).
-TIMED_STAGES = ("simulation", "map", "sensors", "map_model", "forecast")
+TIMED_STAGES = ("simulation", "map", "sensors", "map_model", "forecast", "consistency")
 # m/s: highway-env holds a vehicle's speed to 40 m/s (Vehicle.MAX_SPEED), overshooting by at most
 # one step of the action's 5 m/s^2.
 MAX_EGO_SPEED = 50.0
+#: ``ClosedLoopConfig.perturbation_draws``: how a perturbed map's error is drawn over an episode.
+PERTURBATION_DRAWS = ("episode", "coherent", "flickering")
 
 
 @dataclass
@@ -68,6 +70,14 @@ class ClosedLoopConfig:
     map_source: str = "gt"                   # gt | perturbed | pred | none
     perturbation: str = "lateral_shift"      # with map_source = perturbed (forecasting.perturb)
     strength: float = 0.0                    # with map_source = perturbed: must be set above 0
+    # With map_source = perturbed: how the error is drawn over an episode (PERTURBATION_DRAWS):
+    # "episode": ``perturb``'s draws from the episode seed, every step (a shift keeps its sign; an
+    #   element-wise error follows the element list, which changes as elements come into view);
+    # "coherent": ``perturb_coherent`` seeded by the episode, tied to the world: the same error at
+    #   every perception update (for lateral_shift, draw for draw the "episode" map);
+    # "flickering": the same kind of world-tied error drawn anew at every perception update
+    #   (seeded by the episode and the update), held still in the world in between.
+    perturbation_draws: str = "episode"
     window_x: tuple[float, float] = (-30.0, 30.0)
     window_y: tuple[float, float] = (-15.0, 15.0)
     simplify_tolerance: float = 0.1
@@ -77,6 +87,8 @@ class ClosedLoopConfig:
     map_classes: tuple[str, ...] = ("ped_crossing", "divider", "boundary")
     # With map_source = "pred": run the map model every N steps; in between, the last
     # predicted map is moved into the current ego frame (as a stack would do with odometry).
+    # Also the steps at which a flickering perturbation redraws its error, and at which the map the
+    # planner sees is sampled for the episode's map consistency.
     perception_every: int = 5
     # Procedural roads: mid-block crossings and how often a walker steps onto each.
     crossings_per_km: float = 10.0
@@ -151,10 +163,18 @@ class MapClosedLoopEnv(gym.Env):
             raise ValueError(f"map_source: expected gt, perturbed, pred or none, got {config.map_source!r}")
         if config.map_source == "pred" and (map_model is None or sensors is None):
             raise ValueError("map_source 'pred' needs a map model and a sensor config")
+        if config.perception_every < 1:
+            raise ValueError(f"perception_every: expected at least 1 step, got {config.perception_every}")
+        if config.perturbation_draws not in PERTURBATION_DRAWS:
+            raise ValueError(f"perturbation_draws: expected one of {', '.join(PERTURBATION_DRAWS)}, "
+                             f"got {config.perturbation_draws!r}")
         if config.map_source == "perturbed":
-            from forecasting.perturb import check_perturbation
+            from forecasting.perturb import COHERENT_PERTURBATIONS, check_perturbation
 
             check_perturbation(config.perturbation, config.strength)
+            if config.perturbation_draws != "episode" and config.perturbation not in COHERENT_PERTURBATIONS:
+                raise ValueError(f"perturbation_draws {config.perturbation_draws!r}: {config.perturbation!r} has "
+                                 f"no world-tied variant; expected one of {', '.join(COHERENT_PERTURBATIONS)}")
             if not config.strength > 0:
                 raise ValueError(f"map_source 'perturbed' needs a strength above 0 (closed_loop.strength, or "
                                  f"closed-loop --strength), got {config.strength}: at 0 it is the ground-truth map")
@@ -183,6 +203,8 @@ class MapClosedLoopEnv(gym.Env):
         self.walkers = Walkers(self.static, self.config, seed)
         self.extractor = MapExtractor(self.static, self.window, self.config.simplify_tolerance)
         self.perception, self.last_prediction = None, None
+        # (map given to the planner, ground-truth map, pose) at every perception update.
+        self.seen: list[tuple[VectorMap, VectorMap, np.ndarray]] = []
         if self.config.map_source == "pred":
             from sim.closedloop.perception import LivePerception
 
@@ -222,9 +244,15 @@ class MapClosedLoopEnv(gym.Env):
         return self._observation(), 0.0, bool(crashed), done and not crashed, info
 
     def metrics(self) -> dict:
+        """The closed-loop score and its terms, and ``consistency``: ``map_consistency`` of the maps
+        the planner saw."""
         ego, agents = self._traces()
-        return closed_loop_score(ego, agents, self.drivable, self.route, self.reference_progress,
-                                 self.speed_limit)
+        result = closed_loop_score(ego, agents, self.drivable, self.route, self.reference_progress,
+                                   self.speed_limit)
+        clock = time.perf_counter()
+        result["consistency"] = map_consistency(self.seen, self.config.map_classes)
+        self._lap("consistency", clock)
+        return result
 
     def ego_pose(self) -> np.ndarray:
         vehicle = self.highway.unwrapped.vehicle
@@ -236,16 +264,21 @@ class MapClosedLoopEnv(gym.Env):
     def _observation(self) -> dict:
         clock = time.perf_counter()
         pose = self.ego_pose()
+        update = self.step_index % self.config.perception_every == 0   # a perception update
         if self.perception is not None:
-            if self.step_index % self.config.perception_every == 0 or self.last_prediction is None:
+            if update or self.last_prediction is None:
                 frame_id = f"{self.scenario}/{self.step_index:06d}"
                 frame = self.perception.frame(pose, self._other_vehicles(), frame_id, self.time)
                 clock = self._lap("sensors", clock)
                 self.last_prediction = (self.map_model.predict(frame), pose)
                 clock = self._lap("map_model", clock)
+                truth = frame.gt_map
             vector_map = keep_classes(_moved(*self.last_prediction, pose), self.config.map_classes)
         else:
-            vector_map = self._map_under_test(self.ground_truth_map())
+            truth = self.ground_truth_map()
+            vector_map = self._map_under_test(truth)
+        if update and vector_map is not None:
+            self.seen.append((vector_map, keep_classes(truth, self.config.map_classes), pose))
         clock = self._lap("map", clock)
         tracks = self._tracks(pose)
         forecasts = {}
@@ -270,12 +303,7 @@ class MapClosedLoopEnv(gym.Env):
             return None
         gt = keep_classes(gt, self.config.map_classes)
         if self.config.map_source == "perturbed":
-            from forecasting.perturb import perturb
-
-            # The same draws every step: a perturbation is a systematic error of the episode's map
-            # (one shift, one set of dropped elements), not noise that flips sign at 10 Hz.
-            return perturb(gt, self.config.perturbation, self.config.strength,
-                           np.random.default_rng(self.episode_seed))
+            return perturbed_map(gt, self.config, self.episode_seed, self.step_index, self.ego_pose())
         return gt
 
     def _lap(self, stage: str, since: float) -> float:
@@ -346,6 +374,59 @@ class MapClosedLoopEnv(gym.Env):
     def close(self):
         if self.highway is not None:
             self.highway.close()
+
+
+#: The entries of ``map_consistency``, each None for an episode without a map.
+CONSISTENCY_KEYS = ("persistence", "displacement", "mAP", "C-mAP", "gt_persistence", "gt_displacement")
+
+
+def map_consistency(seen: list, classes) -> dict:
+    """The temporal consistency (``vmn.consistency``) of the maps a planner saw at an episode's
+    perception updates, ``seen`` = [(map, ground-truth map, world <- ego pose)], one scene:
+    ``persistence``, ``displacement`` (m), ``mAP`` and ``C-mAP`` of the maps against the ground
+    truth, the ground truth's own ``gt_persistence`` and ``gt_displacement`` (the floor of a map
+    re-extracted every update), and ``num_pairs``."""
+    from vmn.consistency import temporal_consistency
+
+    if len(seen) < 2:
+        return {**dict.fromkeys(CONSISTENCY_KEYS), "num_pairs": 0}
+    maps, gts, poses = [], [], {}
+    for index, (vector_map, truth, pose) in enumerate(seen):
+        frame_id = f"episode/{index:06d}"   # one scene; the maps' own ids need not be unique
+        maps.append(VectorMap(frame_id, vector_map.elements, vector_map.window))
+        gts.append(VectorMap(frame_id, truth.elements, truth.window))
+        poses[frame_id] = pose
+    result = temporal_consistency(maps, poses, gts, classes=tuple(classes))
+    floor = result["ground_truth"]
+    return {"persistence": result["persistence"], "displacement": result["displacement"], "mAP": result["mAP"],
+            "C-mAP": result["C-mAP"], "gt_persistence": floor["persistence"],
+            "gt_displacement": floor["displacement"], "num_pairs": result["num_pairs"]}
+
+
+def perturbed_setting_name(config: ClosedLoopConfig) -> str:
+    """``<perturbation>@<strength>``, and `` <draws>`` unless they are "episode"'s: a perturbed
+    setting's name in ``metrics.json`` (``vmnbench run`` and ``vmnbench closed-loop``)."""
+    name = f"{config.perturbation}@{config.strength:g}"
+    return name if config.perturbation_draws == "episode" else f"{name} {config.perturbation_draws}"
+
+
+def perturbed_map(gt: VectorMap, config: ClosedLoopConfig, episode_seed: int, step_index: int,
+                  pose: np.ndarray) -> VectorMap:
+    """The map under test of ``map_source = "perturbed"`` at ``step_index`` of the episode seeded
+    ``episode_seed``: ``gt`` (ego frame, at world <- ego ``pose``) with ``config.perturbation``
+    drawn as ``config.perturbation_draws`` says (``ClosedLoopConfig``)."""
+    from forecasting.perturb import perturb, perturb_coherent
+
+    if config.perturbation_draws == "episode":
+        # The same draws every step: a perturbation is a systematic error of the episode's map
+        # (one shift, one set of dropped elements), not noise that flips sign at 10 Hz.
+        return perturb(gt, config.perturbation, config.strength, np.random.default_rng(episode_seed))
+    if config.perturbation_draws == "coherent":
+        rng = np.random.default_rng(episode_seed)   # as "episode": the same shift, draw for draw
+    else:   # flickering: one draw per perception update
+        rng = np.random.default_rng([episode_seed, step_index // config.perception_every])
+    # A coherent class flip may take a class outside the map's set: cut again after.
+    return keep_classes(perturb_coherent(gt, config.perturbation, config.strength, rng, pose), config.map_classes)
 
 
 def _moved(vector_map: VectorMap, pose_then: np.ndarray, pose_now: np.ndarray) -> VectorMap:

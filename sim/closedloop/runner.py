@@ -6,7 +6,7 @@ import time
 import numpy as np
 from tqdm import tqdm
 
-from sim.closedloop.env import ClosedLoopConfig, MapClosedLoopEnv
+from sim.closedloop.env import CONSISTENCY_KEYS, ClosedLoopConfig, MapClosedLoopEnv
 from sim.closedloop.planner import AgentForecast, PlannerConfig, plan
 from vmn.geometry import world_to_ego_xy
 from vmn.parallel import forked_imap
@@ -172,12 +172,26 @@ class _Driver:
 
 
 def summarize(results: list[dict], seed: int = 0) -> dict:
-    """Means over episodes (collisions summed), with bootstrap intervals of the score and progress."""
+    """Means over episodes (collisions summed), with bootstrap intervals of the score and progress;
+    ``consistency``: the means of the episodes' map consistency (``summarize_consistency``)."""
     summary = {key: float(np.mean([r[key] for r in results])) for key in SUMMARY_KEYS}
     summary["at_fault_collisions"] = int(sum(r["at_fault_collisions"] for r in results))
     summary["episodes"] = len(results)
+    summary["consistency"] = summarize_consistency(results)
     rng = np.random.default_rng(seed)
     picks = rng.integers(0, len(results), size=(1000, len(results)))
     summary["ci95"] = {key: [float(v) for v in np.percentile(np.array([r[key] for r in results])[picks].mean(axis=1),
                                                             [2.5, 97.5])] for key in ("score", "progress")}
+    return summary
+
+
+def summarize_consistency(results: list[dict]) -> dict:
+    """Per entry of an episode's ``consistency`` (``sim.closedloop.env.map_consistency``): its mean
+    over the episodes that have it (None where none has), and ``num_pairs`` summed."""
+    found = [r["consistency"] for r in results if r.get("consistency")]
+    summary = {}
+    for key in CONSISTENCY_KEYS:
+        values = [c[key] for c in found if c.get(key) is not None]
+        summary[key] = float(np.mean(values)) if values else None
+    summary["num_pairs"] = int(sum(c.get("num_pairs", 0) for c in found))
     return summary
