@@ -25,6 +25,7 @@ import numpy as np
 from eval import figures
 from eval.benchmark_config import BenchmarkConfig, PredForecastConfig, pred_forecast_setup
 from eval.config import preset_config, write_run_info
+from eval.flicker import flicker_comparison, flicker_settings
 from eval.map_protocol import check_given_classes, protocol_classes, protocol_summary, with_protocol
 from eval.provenance import map_inference, model_tables, shipped_forecaster, shipped_map
 from eval.report import render_report
@@ -115,7 +116,9 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
     evaluate_seconds = time.perf_counter() - started
     if bench.closed_loop_episodes > 0:
         started = time.perf_counter()
-        metrics["closed_loop"] = _closed_loop(config, bench, seed, forecasters, map_pt, classes)
+        metrics["closed_loop"], flicker = _closed_loop(config, bench, seed, forecasters, map_pt, classes)
+        if flicker is not None:
+            metrics["closed_loop_flicker"] = flicker
         metrics["closed_loop_sensitivity"] = _closed_loop_sensitivity(metrics["closed_loop"], metrics["sensitivity"],
                                                                       bench, frames["test"], gt_test, seed, classes)
         stages.timings["closed-loop"] = time.perf_counter() - started
@@ -379,7 +382,8 @@ def _closed_loop_sensitivity(closed_loop: dict, sensitivity: dict, bench, test_f
 
 def _closed_loop(config, bench, seed, forecasters, map_pt, classes) -> dict:
     """gt, pred (VectorMapNet on live sensors), perturbed levels and none, on the same episodes,
-    every map cut to the protocol's ``classes``."""
+    every map cut to the protocol's ``classes``: their summaries, and the coherent-vs-flickering
+    comparison (``eval/flicker.py``; None when off)."""
     from dataclasses import replace
 
     from sim.closedloop.env import ClosedLoopConfig
@@ -401,6 +405,7 @@ def _closed_loop(config, bench, seed, forecasters, map_pt, classes) -> dict:
     for strength in bench.closed_loop_strengths:
         settings[f"{bench.closed_loop_perturbation}@{strength:g}"] = {
             "map_source": "perturbed", "perturbation": bench.closed_loop_perturbation, "strength": strength}
+    settings.update(flicker_settings(bench))   # the coherent-vs-flickering pair, when on
     map_model = None
     if map_pt is not None:
         from vmn.model.checkpoint import load_model
@@ -414,7 +419,7 @@ def _closed_loop(config, bench, seed, forecasters, map_pt, classes) -> dict:
                       forecasters.get(loop.map_source, forecasters["gt"]))
     results = run_closed_loop_settings(runs, bench.closed_loop_episodes, seed, planner, map_model=map_model,
                                        sensors=sensor_config(config.get("sensors")), workers=bench.workers)
-    return {name: result["summary"] for name, result in results.items()}
+    return {name: result["summary"] for name, result in results.items()}, flicker_comparison(bench, results, seed)
 
 
 def _paths_text(paths) -> str | None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Literal
 
 from vmn.config import ConfigError, from_dict
 
@@ -17,9 +18,19 @@ class BenchmarkConfig:
     strengths: tuple[float, ...] = (0.25, 0.5, 1.0)
     figure_frames: int = 3
     workers: int = 1                                 # processes: generation, map prediction, sweep, closed loop
+    # Where those stages' work runs (vmn/parallel.py): "local" (`workers` processes here) or "ray"
+    # (Ray tasks on the cluster at ray_address, else RAY_ADDRESS, else one started on this machine;
+    # pip install "vmnbench[ray]"). Both give the same files and metrics.
+    executor: Literal["local", "ray"] = "local"
+    ray_address: str = ""
     closed_loop_episodes: int = 0
     closed_loop_perturbation: str = "lateral_shift"
     closed_loop_strengths: tuple[float, ...] = (0.5, 1.0, 1.5)
+    # The coherent-vs-flickering pair (eval/flicker.py): closed_loop_perturbation drawn anew at every
+    # perception update beside the same error at every update, on the same episodes. It adds one
+    # closed-loop setting (two unless the perturbation is lateral_shift at one of the strengths).
+    closed_loop_flicker: bool = False
+    closed_loop_flicker_strength: float = 0.0        # 0: the middle of closed_loop_strengths
     real_data: str = ""                              # Argoverse 2 logs: adds the real-data section
     # The class protocol (vmn/protocol.py): the classes every map setting hands the forecasters and
     # the planner. "auto" takes the classes the map model under test predicts (the paper's three
@@ -36,9 +47,25 @@ class BenchmarkConfig:
         self.checkpoints = str(resolve_path(self.checkpoints))   # the installed copy when not in the cwd
         if self.workers < 1:
             raise ConfigError(f"benchmark.workers: expected at least 1 process, got {self.workers}")
+        if self.ray_address and self.executor != "ray":
+            raise ConfigError(f"benchmark.ray_address: a Ray cluster's address is for executor = \"ray\", "
+                              f"got executor = {self.executor!r}")
         if not all(strength > 0 for strength in self.closed_loop_strengths):
             raise ConfigError(f"benchmark.closed_loop_strengths: expected strengths above 0 (0 is the ground-truth "
                               f"map, which the closed loop drives anyway), got {self.closed_loop_strengths}")
+        if self.closed_loop_flicker_strength < 0:
+            raise ConfigError(f"benchmark.closed_loop_flicker_strength: expected a strength above 0, or 0 for the "
+                              f"middle of closed_loop_strengths, got {self.closed_loop_flicker_strength}")
+        if self.closed_loop_flicker:
+            from forecasting.perturb import COHERENT_PERTURBATIONS
+
+            if self.closed_loop_perturbation not in COHERENT_PERTURBATIONS:
+                raise ConfigError(f"benchmark.closed_loop_flicker: closed_loop_perturbation "
+                                  f"{self.closed_loop_perturbation!r} has no coherent variant; expected one of "
+                                  f"{', '.join(COHERENT_PERTURBATIONS)}")
+            if self.closed_loop_flicker_strength == 0 and not self.closed_loop_strengths:
+                raise ConfigError("benchmark.closed_loop_flicker_strength: 0 takes the middle of "
+                                  "closed_loop_strengths, which is empty; give a strength")
         from vmn.device import resolve_device
 
         try:
