@@ -16,7 +16,7 @@ SETTING_NAMES = {"cv": "constant velocity (no learning)", "ctrv": "constant turn
                  "none": "trajectories only", "gt": "+ ground-truth map", "pred": "+ predicted map"}
 FORECAST_COLUMNS = ("minADE", "minFDE", "MR", "MR_nuscenes", "brier_minFDE")
 CLOSED_LOOP_COLUMNS = ("episodes", "score", "at_fault_collisions", "drivable_area_compliance",
-                       "progress", "min_ttc")
+                       "progress", "min_ttc", "comfort")
 
 
 def render_report(metrics: dict, run_dir: Path | None = None) -> str:
@@ -159,10 +159,15 @@ def _closed_loop_section(metrics: dict) -> list[str]:
     if not settings:
         return []
     lines = ["## Closed loop (nuPlan-style score)", "",
-             "Settings from best to worst score (95% bootstrap intervals over episodes).", "",
-             "| map | " + " | ".join(CLOSED_LOOP_COLUMNS) + " |", "|---|" + "---|" * len(CLOSED_LOOP_COLUMNS)]
+             "Settings from best to worst score (95% bootstrap intervals over episodes). Map persistence "
+             "and displacement: the temporal consistency of the maps the planner saw at the perception "
+             "updates of each episode (`vmn/consistency.py`), averaged over the episodes.", "",
+             "| map | " + " | ".join(CLOSED_LOOP_COLUMNS) + " | map persistence % | map displacement m |",
+             "|---|" + "---|" * (len(CLOSED_LOOP_COLUMNS) + 2)]
     for name, values in sorted(settings.items(), key=lambda item: -item[1].get("score", 0.0)):
-        lines.append(f"| {name} | " + " | ".join(_value_with_ci(values, c) for c in CLOSED_LOOP_COLUMNS) + " |")
+        consistency = values.get("consistency") or {}
+        lines.append(f"| {name} | " + " | ".join(_value_with_ci(values, c) for c in CLOSED_LOOP_COLUMNS)
+                     + f" | {_pct(consistency.get('persistence'))} | {_num(consistency.get('displacement'), 2)} |")
     sweep = metrics.get("closed_loop_sensitivity")
     if sweep:
         lines += ["", f"Closed-loop score against map quality ({sweep['perturbation']}; Chamfer mAP of the "
@@ -171,6 +176,28 @@ def _closed_loop_section(metrics: dict) -> list[str]:
         lines += [f"| {p['setting']} | {_pct(p['mAP'])} | {_num(p['score'], 3)} |" for p in sweep["points"]]
         lines += ["", f"Spearman correlation between map mAP and closed-loop score: "
                       f"{_num(sweep.get('spearman_map_vs_score'), 3)}"]
+    lines += _flicker_lines(metrics.get("closed_loop_flicker"))
+    return lines
+
+
+def _flicker_lines(flicker: dict | None) -> list[str]:
+    """The coherent-vs-flickering pair (``eval/flicker.py``): both rows, their paired differences."""
+    if not flicker:
+        return []
+    from eval.flicker import flicker_sentence
+
+    lines = ["", f"Coherent against flickering maps ({flicker['perturbation']} at {flicker['strength']:g}): "
+                 f"`{flicker['coherent']}` carries the same error, tied to the world, at every perception update "
+                 f"of an episode; `{flicker['flickering']}` draws that kind of error anew at every update. Paired "
+                 f"over the same {flicker['episodes']} episodes, flickering minus coherent:", "",
+             "| metric | mean difference | 95% interval | p |", "|---|---|---|---|"]
+    for metric, result in flicker["paired"].items():
+        lo, hi = result["ci95"]
+        lines.append(f"| {metric} | {result['mean_diff']:+.3f} | [{lo:+.3f}, {hi:+.3f}] | {_p(result['p_value'])} |")
+    consistency = flicker.get("consistency") or {}
+    coherent, flickering = consistency.get("coherent") or {}, consistency.get("flickering") or {}
+    lines += ["", f"Map persistence {_pct(coherent.get('persistence'))}% coherent, "
+                  f"{_pct(flickering.get('persistence'))}% flickering. {flicker_sentence(flicker)}"]
     return lines
 
 

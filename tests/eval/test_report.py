@@ -26,6 +26,13 @@ METRICS = {
     "timings": {"generate": 12.5},
 }
 
+FLICKER = {"perturbation": "lateral_shift", "strength": 1.0, "coherent": "lateral_shift@1",
+           "flickering": "lateral_shift@1 flickering", "episodes": 12,
+           "paired": {"score": {"mean_diff": -0.12, "ci95": [-0.2, -0.04], "p_value": 0.01},
+                      "comfort": {"mean_diff": 0.0, "ci95": [0.0, 0.0], "p_value": 1.0},
+                      "progress": {"mean_diff": -0.01, "ci95": [-0.03, 0.01], "p_value": 0.4}},
+           "consistency": {"coherent": {"persistence": 0.99}, "flickering": {"persistence": 0.55}}}
+
 
 def test_report_shows_every_section_in_percent():
     text = render_report(METRICS)
@@ -58,3 +65,23 @@ def test_report_command(tmp_path, capsys):
         (tmp_path / "metrics.json").write_text(text)
         assert main(["report", "--run", str(tmp_path)]) == 2
         assert message in capsys.readouterr().err
+
+
+def test_the_closed_loop_table_shows_comfort_and_map_consistency_and_the_flicker_pair():
+    metrics = {**METRICS, "closed_loop": {**METRICS["closed_loop"],
+                                          "lateral_shift@1": {"episodes": 12, "score": 0.7, "comfort": 0.5,
+                                                              "consistency": {"persistence": 0.99,
+                                                                              "displacement": 0.03}}},
+               "closed_loop_flicker": FLICKER}
+    text = render_report(metrics)
+    assert "| lateral_shift@1 | 12 | 0.700 | - | - | - | - | 0.500 | 99.0 | 0.03 |" in text
+    assert "| none | 50 | 0.500 | 0 | - | - | - | - | - | - |" in text
+    for fragment in ["Coherent against flickering maps (lateral_shift at 1)", "same 12 episodes",
+                     "| score | -0.120 | [-0.200, -0.040] | 0.010 |",
+                     "Map persistence 99.0% coherent, 55.0% flickering",
+                     "Flicker alone lowers the closed-loop score"]:
+        assert fragment in text, fragment
+    still = {**FLICKER, "paired": {**FLICKER["paired"], "score": {"mean_diff": -0.01, "ci95": [-0.05, 0.03],
+                                                                   "p_value": 0.6}}}
+    assert "Flicker alone does not measurably move the closed-loop score" in \
+        render_report({**metrics, "closed_loop_flicker": still})
