@@ -17,7 +17,9 @@ Stages (each skipped when its inputs have not changed, see ``eval/stages.py``):
 from __future__ import annotations
 
 import dataclasses
+import json
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -28,14 +30,38 @@ from eval.config import preset_config, write_run_info
 from eval.flicker import flicker_comparison, flicker_settings
 from eval.map_protocol import check_given_classes, protocol_classes, protocol_summary, with_protocol
 from eval.provenance import map_inference, model_tables, shipped_forecaster, shipped_map
+from eval.realdata import real_data_report
 from eval.report import render_report
 from eval.stages import Stages, key_hash
 from eval.stats import gap_closure, paired_comparison, spearman
+from forecasting.baselines import BASELINES
+from forecasting.evaluate import score
+from forecasting.frames_io import load_split
+from forecasting.inference import load_model as load_forecaster
+from forecasting.map_sources import ForecasterMap, NoMap, build_map_source, forecaster_source
+from forecasting.metrics import forecast_errors
+from forecasting.model import ForecastModelConfig
+from forecasting.samples import ForecastDataConfig, extract_samples, extract_training_samples, with_maps
+from forecasting.train import ForecastTrainConfig
+from forecasting.train import train as train_forecaster
+from sim.closedloop.env import ClosedLoopConfig
+from sim.closedloop.planner import PlannerConfig
+from sim.closedloop.runner import run_closed_loop_settings
+from sim.config import sensor_config
+from sim.dataset import generate_dataset
+from sim.dispatch import kernels
 from vmn.config import ConfigError, from_dict
 from vmn.consistency import temporal_consistency
+from vmn.datasets import open_dataset
 from vmn.datasets.synthetic import split_fingerprint
 from vmn.io import atomic_output, file_hash, read_maps, write_json, write_maps
 from vmn.metrics import map_ap
+from vmn.model.checkpoint import load_model as load_map_model
+from vmn.model.config import model_config as map_model_config
+from vmn.model.config import train_config as map_train_config
+from vmn.model.predict import predict_frames
+from vmn.model.train import train as train_map_model
+from vmn.parallel import forked_imap
 from vmn.protocol import keep_classes
 
 METRICS_SCHEMA_VERSION = 1
@@ -51,8 +77,6 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
 
     ``command`` is the command line that asked for the run, for ``run.json`` (by default
     ``vmnbench run --config <config_path>``)."""
-    from forecasting.samples import ForecastDataConfig
-
     out_dir = Path(out_dir)
     bench = from_dict(BenchmarkConfig, config.get("benchmark"), "benchmark")
     classes = protocol_classes(config, bench, pred_maps)
@@ -66,17 +90,12 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
     data_hash = file_hash(data_dir / "manifest.json")
     pred_paths, map_pt = _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, pred_maps, log)
 
-    from forecasting.frames_io import load_split
-
     frames = {split: load_split(data_dir, split) for split in splits}
     gt_test = [keep_classes(f.gt_map, classes) for f in frames["test"]]
     given = read_maps(pred_paths["test"])   # a --pred-maps file holds every split: read it once
     if pred_maps is not None:
         check_given_classes(given, pred_paths["test"], classes)
     pred_test = [keep_classes(m, classes) for m in _maps_for(given, frames["test"], pred_paths["test"])]
-    import json
-    import time
-
     run_info = json.loads((out_dir / "run.json").read_text())
     metrics: dict = {"schema_version": METRICS_SCHEMA_VERSION,
                      "run": {"config_path": config_path, "seed": seed, "data": str(data_dir),
@@ -95,8 +114,6 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
     # Does the predicted map flicker from frame to frame? (the ground truth's own is the floor)
     metrics["consistency"] = temporal_consistency(pred_test, {f.frame_id: f.ego_pose for f in frames["test"]},
                                                   gt_test, classes=classes)
-
-    from forecasting.inference import load_model as load_forecaster
 
     forecaster_paths: dict[str, Path] = {}
     for source in ("none", "gt", "pred"):   # gt before pred: a warm-started pred begins from it
@@ -144,10 +161,6 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
 
 def _real_data(config, bench, seed, map_pt, out_dir, stages) -> dict:
     """The real-data section (``eval/realdata.py``) on ``bench.real_data``'s Argoverse 2 logs."""
-    import json
-
-    from eval.realdata import real_data_report
-
     key = {"root": str(Path(bench.real_data).resolve()), "seed": seed,
            "map": file_hash(map_pt) if map_pt is not None else None, **model_tables(config, "forecast")}
     stages.run("real-data", key, [out_dir / "real_data.json"],
@@ -174,9 +187,6 @@ def _needed_splits(config: dict, bench: BenchmarkConfig, stages: Stages, pred_ma
 def _generate(config: dict, bench: BenchmarkConfig, seed: int, stages: Stages, splits: tuple[str, ...]) -> Path:
     """The dataset's directory, cached by config and seed; only ``splits`` are generated (more are
     added to the same directory when a later run needs them)."""
-    from sim.dataset import generate_dataset
-    from sim.dispatch import kernels
-
     # The kernels: fixed and native ones make other scenes (sim/dispatch.py).
     key = {"data": config.get("data", {}), "sensors": config.get("sensors", {}), "seed": seed, "kernels": kernels()}
     data_dir = Path(bench.data_root) / f"synthetic-{key_hash(key)}"
@@ -198,21 +208,15 @@ def _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, p
         merged = out_dir / "maps" / "pred-given.jsonl"   # the shards of predict-map --shard, as one file
         write_maps(merged, read_maps(*given))
         return {split: merged for split in SPLITS}, None
-    from vmn.datasets import open_dataset
-    from vmn.model.config import model_config
-
     map_pt = _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, log)
     # Train and val maps only feed the training of the predicted-map forecaster: with a shipped
     # one, the test split is all there is to predict.
     needed = ("test",) if shipped_forecaster("pred", config, bench, stages, map_pt) else SPLITS
     paths = {split: out_dir / "maps" / f"pred-{split}.jsonl" for split in needed}
-    inference = model_config(config.get("map_model"))   # the run's score threshold and decoding
+    inference = map_model_config(config.get("map_model"))   # the run's score threshold and decoding
 
     def predict():
-        from vmn.model.checkpoint import load_model
-        from vmn.model.predict import predict_frames
-
-        model = load_model(map_pt, inference=inference).to(bench.torch_device)
+        model = load_map_model(map_pt, inference=inference).to(bench.torch_device)
         workers = bench.workers if bench.torch_device.type == "cpu" else 1
         for split in needed:
             write_maps(paths[split], predict_frames(model, open_dataset(data_dir, split), progress=True,
@@ -232,15 +236,11 @@ def _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, l
     if shipped is not None:
         log(f"[train-map] using the shipped checkpoint {shipped}")
         return shipped
-    from vmn.datasets import open_dataset
-    from vmn.model.config import model_config, train_config
-    from vmn.model.train import train
-
     run_dir = out_dir / "map"
     stages.run("train-map", {**tables, "data": data_hash, "seed": seed}, [run_dir / "map.pt"],
-               lambda: train(model_config(tables["map_model"]), train_config(tables["map_train"]),
-                             open_dataset(data_dir, "train"), open_dataset(data_dir, "val"), run_dir, seed=seed,
-                             resume=True, device=bench.torch_device), work_dir=run_dir)
+               lambda: train_map_model(map_model_config(tables["map_model"]), map_train_config(tables["map_train"]),
+                                       open_dataset(data_dir, "train"), open_dataset(data_dir, "val"), run_dir,
+                                       seed=seed, resume=True, device=bench.torch_device), work_dir=run_dir)
     return run_dir / "map.pt"
 
 
@@ -248,11 +248,6 @@ def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, s
                 map_pt, gt_model: Path | None) -> Path:
     """The ``source`` forecaster's checkpoint: the shipped one if it matches this run, else
     trained (``pred`` as ``[forecast_pred]`` says: from scratch or from ``gt_model``)."""
-    from forecasting.map_sources import forecaster_source
-    from forecasting.model import ForecastModelConfig
-    from forecasting.samples import extract_samples, extract_training_samples
-    from forecasting.train import ForecastTrainConfig, train
-
     shipped = shipped_forecaster(source, config, bench, stages, map_pt)
     if shipped is not None:
         return shipped
@@ -274,11 +269,11 @@ def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, s
         map_source = forecaster_source(model_config, source,
                                        pred_maps=pred_paths["train"] if source == "pred" else None)
         val_source = forecaster_source(model_config, source, pred_maps=pred_paths["val"] if source == "pred" else None)
-        train(extract_training_samples(frames["train"], map_source, data_config),
-              extract_samples(frames["val"], val_source, data_config), model_config,
-              from_dict(ForecastTrainConfig, tables["forecast_train"], "forecast_train"),
-              data_config, run_dir, source, seed=seed, resume=True, init_from=init_from,
-              device=bench.torch_device)
+        train_forecaster(extract_training_samples(frames["train"], map_source, data_config),
+                         extract_samples(frames["val"], val_source, data_config), model_config,
+                         from_dict(ForecastTrainConfig, tables["forecast_train"], "forecast_train"),
+                         data_config, run_dir, source, seed=seed, resume=True, init_from=init_from,
+                         device=bench.torch_device)
 
     stages.run(f"train-forecast-{source}", key, [run_dir / "model.pt"], work, work_dir=run_dir)
     return run_dir / "model.pt"
@@ -286,12 +281,6 @@ def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, s
 
 def _evaluate_forecasters(forecasters, test_frames, pred_test_path, data_config, config, seed):
     """Every model and baseline on the same test samples (same frames, same agents)."""
-    from forecasting.baselines import BASELINES
-    from forecasting.evaluate import score
-    from forecasting.map_sources import NoMap, forecaster_source
-    from forecasting.metrics import forecast_errors
-    from forecasting.samples import extract_samples, with_maps
-
     results, errors, samples_by_source = {}, {}, {}
     # Cut once: every setting scores the same agents, only their maps differ.
     without_map = extract_samples(test_frames, NoMap(), data_config)
@@ -304,8 +293,6 @@ def _evaluate_forecasters(forecasters, test_frames, pred_test_path, data_config,
         trajs, probs = model.predict_samples(samples)
         results[source] = score(trajs, probs, gt, seed)
         errors[source] = forecast_errors(trajs, probs, gt)
-    from forecasting.model import ForecastModelConfig
-
     num_modes = from_dict(ForecastModelConfig, config.get("forecast_model"), "forecast_model").num_modes
     baselines = {name: score(*baseline(without_map, num_modes, data_config.dt), gt, seed)
                  for name, baseline in BASELINES.items()}
@@ -319,8 +306,6 @@ def _sensitivity(gt_model, test_frames, test_samples, gt_test, bench, seed, clas
     """Map quality against downstream error: the GT-map forecaster fed perturbed maps
     (on ``test_samples``, the test split's samples, each setting's maps swapped in).
     The settings are independent, so ``bench.workers`` processes share them out."""
-    from vmn.parallel import forked_imap
-
     settings = [(family, strength) for family in bench.perturbations for strength in bench.strengths
                 if not (family in ("dropout", "class_flip", "truncation") and strength > 1)]
     state = (gt_model, test_frames, test_samples, gt_test, seed, classes)
@@ -337,10 +322,6 @@ def _sweep_point(state: tuple, setting: tuple[str, float]) -> dict:
     """One perturbation family at one strength: the perturbed maps' Chamfer mAP over the
     protocol's classes and the GT-map forecaster's errors on them (the same perturbed maps, with
     the lane centres that forecaster derives from them)."""
-    from forecasting.evaluate import score
-    from forecasting.map_sources import ForecasterMap, build_map_source
-    from forecasting.samples import with_maps
-
     gt_model, test_frames, test_samples, gt_test, seed, classes = state
     family, strength = setting
     source = build_map_source("perturbed", perturbation=family, strength=strength, seed=seed, classes=classes)
@@ -362,8 +343,6 @@ def _closed_loop_sensitivity(closed_loop: dict, sensitivity: dict, bench, test_f
     """Closed-loop score against map mAP over the perturbation levels (ground truth = level 0),
     with their Spearman correlation; a level's mAP is that of the same perturbation on the
     test split's maps (taken from the forecasting sweep when it has that level)."""
-    from forecasting.map_sources import build_map_source
-
     family = bench.closed_loop_perturbation
     swept = {point["strength"]: point["mAP"] for point in sensitivity["curves"].get(family, [])}
     points = [{"setting": "gt", "strength": 0.0, "mAP": 1.0, "score": closed_loop["gt"]["score"]}]
@@ -384,13 +363,6 @@ def _closed_loop(config, bench, seed, forecasters, map_pt, classes) -> dict:
     """gt, pred (VectorMapNet on live sensors), perturbed levels and none, on the same episodes,
     every map cut to the protocol's ``classes``: their summaries, and the coherent-vs-flickering
     comparison (``eval/flicker.py``; None when off)."""
-    from dataclasses import replace
-
-    from sim.closedloop.env import ClosedLoopConfig
-    from sim.closedloop.planner import PlannerConfig
-    from sim.closedloop.runner import run_closed_loop_settings
-    from sim.config import sensor_config
-
     table = dict(config.get("closed_loop", {}))
     table.pop("episodes", None)
     if "map_classes" in table and tuple(table["map_classes"]) != classes:
@@ -408,13 +380,10 @@ def _closed_loop(config, bench, seed, forecasters, map_pt, classes) -> dict:
     settings.update(flicker_settings(bench))   # the coherent-vs-flickering pair, when on
     map_model = None
     if map_pt is not None:
-        from vmn.model.checkpoint import load_model
-        from vmn.model.config import model_config
-
-        map_model = load_model(map_pt, inference=model_config(config.get("map_model")))
+        map_model = load_map_model(map_pt, inference=map_model_config(config.get("map_model")))
     runs = {}
     for name, overrides in settings.items():
-        loop = replace(base, **overrides)
+        loop = dataclasses.replace(base, **overrides)
         runs[name] = (loop, forecasters["none"] if loop.map_source == "none" else
                       forecasters.get(loop.map_source, forecasters["gt"]))
     results = run_closed_loop_settings(runs, bench.closed_loop_episodes, seed, planner, map_model=map_model,

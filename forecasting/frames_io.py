@@ -11,7 +11,7 @@ line::
                  "length": 4.5, "width": 1.8, "valid": [true, ...]}, ...]}
 
 A dataset folder without that file is opened with ``vmn.datasets.open_dataset``
-(the full sensor dataset from ``vmnbench generate``), when that is available.
+(the full sensor dataset from ``vmnbench generate``).
 """
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ from typing import Iterable
 
 import numpy as np
 
+from vmn.datasets import open_dataset
 from vmn.io import atomic_output, read_json_lines
 from vmn.types import AgentTrack, Frame, VectorMap
 
@@ -75,8 +76,4 @@ def load_split(data_dir: str | os.PathLike, split: str) -> list[Frame]:
     path = data_dir / split / "frames.jsonl"
     if path.is_file():
         return read_frames(path)
-    try:
-        from vmn.datasets import open_dataset
-    except ImportError:
-        raise ValueError(f"{path}: no such file (and vmn.datasets.open_dataset is not available)") from None
     return list(open_dataset(data_dir, split=split, sensors=False))

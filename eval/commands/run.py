@@ -34,6 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace, config: dict) -> int:
+    # Here, not at the top: eval.benchmark loads every stage (torch, highway-env), which --help need not.
     from eval.benchmark import run_benchmark
     from eval.config import preset_config
 

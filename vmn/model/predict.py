@@ -1,4 +1,4 @@
-"""Inference over a dataset, and validation (loss + map AP when ``vmn.metrics`` is present)."""
+"""Inference over a dataset, and validation (loss + map AP)."""
 from __future__ import annotations
 
 from typing import Sequence
@@ -7,6 +7,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from vmn.metrics import map_ap
 from vmn.model.vectormapnet import VectorMapNet
 from vmn.types import Frame, VectorMap
 
@@ -48,7 +49,7 @@ def _predict_batch(state: tuple, start: int) -> list[VectorMap]:
 
 @torch.no_grad()
 def evaluate_model(model: VectorMapNet, frames: Sequence[Frame], batch_size: int = 4) -> dict:
-    """Validation: stage-1 loss terms averaged over batches; Chamfer and Fréchet mAP if available."""
+    """Validation: stage-1 loss terms averaged over batches, and Chamfer and Fréchet mAP."""
     model.eval()
     sums, count = {}, 0
     for start in range(0, len(frames), batch_size):
@@ -59,10 +60,6 @@ def evaluate_model(model: VectorMapNet, frames: Sequence[Frame], batch_size: int
             sums[k] = sums.get(k, 0.0) + v
         count += 1
     result = {k: v / max(count, 1) for k, v in sums.items()}
-    try:
-        from vmn.metrics import map_ap  # written alongside; validation falls back to the loss without it
-    except ImportError:
-        return result
     predictions = predict_frames(model, frames, batch_size)
     gts = [frame.gt_map for frame in frames]
     for metric in ("chamfer", "frechet"):
