@@ -155,7 +155,8 @@ def real_forecasting(av2_root: Path, out_dir: Path, config: dict, train_config: 
     # The log's map cut to the forecaster's class set, with the lane centres it derives (the protocol).
     gt_source = forecaster_source(model_config, "gt")
     with_map = {split: extract_samples(f, gt_source, data_config) for split, f in frames.items()}
-    without_map = {split: [dataclasses.replace(s, map=None) for s in samples] for split, samples in with_map.items()}
+    without_map = {split: [dataclasses.replace(s, ego_map=None) for s in samples]
+                   for split, samples in with_map.items()}
     if not with_map["test"]:
         raise ValueError(f"{av2_root}: the test log has no forecasting samples")
     test = with_map["test"]
@@ -175,7 +176,7 @@ def real_forecasting(av2_root: Path, out_dir: Path, config: dict, train_config: 
         model = load_forecaster(run_dir / "model.pt")
         results[source] = score(*model.predict_samples(samples["test"]), gt, seed)
         if scenarios:
-            held_out = scenarios if source == "gt" else [dataclasses.replace(s, map=None) for s in scenarios]
+            held_out = scenarios if source == "gt" else [dataclasses.replace(s, ego_map=None) for s in scenarios]
             results["scenarios"][source] = score(*model.predict_samples(held_out), scenario_gt, seed)
     split_info = {"horizon_s": horizon_s, "scenarios": sorted({s.frame_id.split("/")[0] for s in scenarios}),
                   "split": {split: sorted({f.frame_id.split("/")[0] for f in fs}) for split, fs in frames.items()},

@@ -75,8 +75,11 @@ class ForecastSample:
         future: [F, 2] x, y; all steps observed.
         neighbors: [N, H, 3] like ``history`` for up to ``max_neighbors`` others.
         neighbors_valid: [N, H] bool.
-        map: the frame's map in the agent frame, or None (map source ``none``).
+        ego_map: the frame's map in the ego frame, or None (map source ``none``); one object
+            shared by all samples of a frame, so that memory grows with frames, not samples.
+        agent_from_ego: [3, 3] ego frame -> agent frame.
         future_timestamps: [F] seconds.
+        map (property): ``ego_map`` in the agent frame, computed on each access.
     """
 
     frame_id: str
@@ -88,8 +91,14 @@ class ForecastSample:
     future: np.ndarray
     neighbors: np.ndarray
     neighbors_valid: np.ndarray
-    map: VectorMap | None
+    ego_map: VectorMap | None
+    agent_from_ego: np.ndarray
     future_timestamps: np.ndarray
+
+    @property
+    def map(self) -> VectorMap | None:
+        """The frame's map in the agent frame, or None."""
+        return None if self.ego_map is None else transform_map(self.ego_map, self.agent_from_ego)
 
 
 def states_at(track: AgentTrack, times: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
@@ -156,14 +165,11 @@ def build_sample(track: AgentTrack, others: Sequence[AgentTrack], now: float, fr
     neighbors = np.array([neighbor_states[i] for i in order]).reshape(len(order), h, 3)
     neighbors_valid = np.array([neighbor_valid[i] for i in order], dtype=bool).reshape(len(order), h)
 
-    agent_map = None
-    if ego_map is not None:
-        agent_map = transform_map(ego_map, agent_from_world @ world_from_ego)
     return ForecastSample(
         frame_id=frame_id, track_id=track.track_id, agent_type=track.agent_type,
         world_from_agent=world_from_agent, history=local[:h], history_valid=valid[:h].copy(),
         future=local[h:, :2].copy(), neighbors=neighbors, neighbors_valid=neighbors_valid,
-        map=agent_map, future_timestamps=times[h:].copy(),
+        ego_map=ego_map, agent_from_ego=agent_from_world @ world_from_ego, future_timestamps=times[h:].copy(),
     )
 
 
@@ -224,9 +230,5 @@ def with_maps(samples: Sequence[ForecastSample], frames: Iterable[Frame],
         frame = by_id[sample.frame_id]
         if frame.frame_id not in ego_maps:
             ego_maps[frame.frame_id] = map_source(frame)
-        ego_map = ego_maps[frame.frame_id]
-        agent_map = None
-        if ego_map is not None:
-            agent_map = transform_map(ego_map, invert(sample.world_from_agent) @ se2_from_pose(frame.ego_pose))
-        out.append(replace(sample, map=agent_map))
+        out.append(replace(sample, ego_map=ego_maps[frame.frame_id]))   # agent_from_ego is the frame's already
     return out

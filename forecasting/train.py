@@ -80,7 +80,7 @@ def collate_for(model: Forecaster, samples: Sequence[ForecastSample], data_confi
     c = model.config
     if model.use_map:
         for sample in samples:
-            check_classes(sample.map, c)
+            check_classes(sample.ego_map, c)   # a transform keeps the classes
     batch = collate(samples, data_config.max_neighbors, c.max_polylines, c.polyline_points, with_future,
                     forward_classes=c.forward_classes)
     if not model.use_map:
