@@ -49,7 +49,7 @@ from sim.closedloop.planner import PlannerConfig
 from sim.closedloop.runner import run_closed_loop_settings
 from sim.config import sensor_config
 from sim.dataset import generate_dataset
-from sim.dispatch import kernels
+from sim.dispatch import kernels, worker_environment
 from vmn.config import ConfigError, from_dict
 from vmn.consistency import temporal_consistency
 from vmn.datasets import open_dataset
@@ -61,7 +61,7 @@ from vmn.model.config import model_config as map_model_config
 from vmn.model.config import train_config as map_train_config
 from vmn.model.predict import predict_frames
 from vmn.model.train import train as train_map_model
-from vmn.parallel import forked_imap
+from vmn.parallel import forked_imap, use_executor
 from vmn.protocol import keep_classes
 
 METRICS_SCHEMA_VERSION = 1
@@ -76,7 +76,18 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
     """Run every stage and return the metrics written to ``out_dir/metrics.json``.
 
     ``command`` is the command line that asked for the run, for ``run.json`` (by default
-    ``vmnbench run --config <config_path>``)."""
+    ``vmnbench run --config <config_path>``).
+
+    The stages' work runs on ``benchmark.executor`` (``vmn/parallel.py``): local processes or Ray
+    tasks, with the same files and numbers."""
+    bench = from_dict(BenchmarkConfig, config.get("benchmark"), "benchmark")
+    # Ray tasks compute under this process's SIMD dispatch, as its forked workers do (sim/dispatch.py).
+    with use_executor(bench.executor, bench.ray_address, env=worker_environment()):
+        return _run_benchmark(config, out_dir, seed, retrain, pred_maps, config_path, log, command)
+
+
+def _run_benchmark(config: dict, out_dir: str | Path, seed: int, retrain: bool, pred_maps, config_path: str | None,
+                   log, command: str | None) -> dict:
     out_dir = Path(out_dir)
     bench = from_dict(BenchmarkConfig, config.get("benchmark"), "benchmark")
     classes = protocol_classes(config, bench, pred_maps)

@@ -20,7 +20,8 @@ class BenchmarkConfig:
     workers: int = 1                                 # processes: generation, map prediction, sweep, closed loop
     # Where those stages' work runs (vmn/parallel.py): "local" (`workers` processes here) or "ray"
     # (Ray tasks on the cluster at ray_address, else RAY_ADDRESS, else one started on this machine;
-    # pip install "vmnbench[ray]"). Both give the same files and metrics.
+    # pip install "vmnbench[ray]"; workers > 1, and the cluster's free CPUs set how many run at
+    # once). Both give the same files and metrics.
     executor: Literal["local", "ray"] = "local"
     ray_address: str = ""
     closed_loop_episodes: int = 0
@@ -47,6 +48,10 @@ class BenchmarkConfig:
         self.checkpoints = str(resolve_path(self.checkpoints))   # the installed copy when not in the cwd
         if self.workers < 1:
             raise ConfigError(f"benchmark.workers: expected at least 1 process, got {self.workers}")
+        if self.executor == "ray" and self.workers < 2:
+            raise ConfigError("benchmark.workers: the Ray executor fans out the stages that run in more than one "
+                              f"process: give workers > 1 (--workers N; the cluster's free CPUs, not N, set how many "
+                              f"tasks run at once), got {self.workers}")
         if self.ray_address and self.executor != "ray":
             raise ConfigError(f"benchmark.ray_address: a Ray cluster's address is for executor = \"ray\", "
                               f"got executor = {self.executor!r}")

@@ -51,6 +51,7 @@ from sim.static_map import build_static_map
 from sim.traffic import simulate
 from vmn.datasets.synthetic import (DAMAGED_ON_OPENING, FORMAT_VERSION, INTENSITY_SCALE, LIDAR_SCALE, SHARD_KEYS,
                                     SPLITS, read_manifest, shard_difference, shard_meta, shard_sha256)
+from vmn import parallel
 from vmn.io import atomic_output
 from vmn.shards import shard_items
 from vmn.types import Window
@@ -255,6 +256,10 @@ def _job(args) -> tuple[str, dict]:
     return scene_id, timings
 
 
+def _scene_task(_state, job) -> tuple[str, dict]:
+    return _job(job)
+
+
 def generate_dataset(config: dict | None, out_dir: str | Path, seed: int = 0, workers: int = 1,
                      progress=None, shard: tuple[int, int] | None = None,
                      splits: Sequence[str] = SPLITS) -> dict | None:
@@ -273,7 +278,9 @@ def generate_dataset(config: dict | None, out_dir: str | Path, seed: int = 0, wo
     running again with more splits completes it.
 
     In a process not started under the fixed SIMD dispatch (not ``vmnbench``'s), the scenes are
-    made by ``workers`` spawned processes that are (``sim/dispatch.py``): the same bytes.
+    made by ``workers`` spawned processes that are (``sim/dispatch.py``): the same bytes. Under the
+    Ray executor (``vmn.parallel.use_executor``) and ``workers`` > 1 the scenes are Ray tasks
+    started under it.
     """
 
     out_dir = Path(out_dir)
@@ -307,7 +314,13 @@ def generate_dataset(config: dict | None, out_dir: str | Path, seed: int = 0, wo
             rebuilt[file] = problem
         pending.append((split, scene_id, index, seed, resolved, str(out_dir.resolve())))
     totals: dict = {}
-    if pending and dispatch.applies() and not dispatch.process_is_pinned():
+    if workers > 1 and len(pending) > 1 and parallel.current_executor().kind == "ray":
+        # Ray tasks (vmn/ray_executor.py), each process started under the fixed dispatch where it
+        # applies, whatever the node's environment: the scenes of the local pools, byte for byte.
+        env = dispatch.settings() if dispatch.applies() else None
+        for scene_id, timings in parallel.imap(_scene_task, None, pending, workers, env=env):
+            _accumulate(totals, timings, progress, scene_id)
+    elif pending and dispatch.applies() and not dispatch.process_is_pinned():
         # This process's numpy follows the CPU (a caller's process, not `vmnbench`'s): the
         # scenes come from workers started under the fixed dispatch (sim/dispatch.py).
         with dispatch.pinned_pool(min(workers, len(pending))) as pool:

@@ -110,6 +110,12 @@ def process_is_pinned() -> bool:
     return environment_is_fixed() and ("numpy" not in sys.modules or not active_numpy_targets())
 
 
+def worker_environment() -> dict[str, str] | None:
+    """The variables a worker started elsewhere (a Ray task, on any node) must start with to
+    compute as this process does: the fixed settings where this process is pinned, else None."""
+    return settings() if applies() and process_is_pinned() else None
+
+
 def reexec_pinned() -> None:
     """Replace this process by the same command under ``fixed_environment()``, unless the
     dispatch is not pinned here, is pinned already, or this process is such a replacement.

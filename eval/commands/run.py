@@ -25,6 +25,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=positive_int,
                         help="parallel processes for data generation, map prediction, the sensitivity sweep and "
                              "the closed loop (sets benchmark.workers; the default config has 2)")
+    parser.add_argument("--executor", choices=("local", "ray"),
+                        help="where those stages run: local processes, or Ray tasks (sets benchmark.executor; "
+                             'needs pip install "vmnbench[ray]")')
+    parser.add_argument("--ray-address", metavar="ADDRESS",
+                        help="the Ray cluster to run them on, e.g. auto or ray://head:10001 (sets benchmark.executor "
+                             "to ray and benchmark.ray_address; without it, RAY_ADDRESS, else a cluster started here)")
     add_device_argument(parser, default=None, help="where the models train and VectorMapNet predicts: cpu (the "
                         "default config's), cuda, cuda:N or auto (sets benchmark.device); the sweep and closed "
                         "loop stay on the CPU")
@@ -44,6 +50,12 @@ def run(args: argparse.Namespace, config: dict) -> int:
                          "configs/default.toml) or a TOML file of your own")
     if args.workers is not None:
         config.setdefault("benchmark", {})["workers"] = args.workers
+    if args.executor is not None:
+        config.setdefault("benchmark", {})["executor"] = args.executor
+    if args.ray_address is not None:
+        if args.executor == "local":
+            raise ValueError("--ray-address: a Ray cluster's address is for --executor ray")
+        config.setdefault("benchmark", {}).update(executor="ray", ray_address=args.ray_address)
     if args.device is not None:
         config.setdefault("benchmark", {})["device"] = str(args.device)
     if args.real_data is not None:

@@ -90,6 +90,11 @@ class SyntheticDataset(Sequence):
         window = self.manifest["window"]
         self.window = window
 
+    def __getstate__(self) -> dict:
+        # Pickled (a Ray task's copy, vmn/ray_executor.py): without the open shards (open files); the
+        # copy opens its own, as a forked one does.
+        return {**self.__dict__, "_open": OrderedDict()}
+
     def __len__(self) -> int:
         return len(self._index)
 
