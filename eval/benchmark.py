@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from eval import figures
-from eval.benchmark_config import BenchmarkConfig, PredForecastConfig, pred_forecast_setup
+from eval.benchmark_config import BenchmarkConfig, PredForecastConfig, extra_scenes_config, pred_forecast_setup
 from eval.config import preset_config, write_run_info
 from eval.flicker import flicker_comparison, flicker_settings
 from eval.map_protocol import check_given_classes, protocol_classes, protocol_summary, with_protocol
@@ -195,13 +195,14 @@ def _needed_splits(config: dict, bench: BenchmarkConfig, stages: Stages, pred_ma
     return SPLITS
 
 
-def _generate(config: dict, bench: BenchmarkConfig, seed: int, stages: Stages, splits: tuple[str, ...]) -> Path:
+def _generate(config: dict, bench: BenchmarkConfig, seed: int, stages: Stages, splits: tuple[str, ...],
+              stage: str = "generate") -> Path:
     """The dataset's directory, cached by config and seed; only ``splits`` are generated (more are
     added to the same directory when a later run needs them)."""
     # The kernels: fixed and native ones make other scenes (sim/dispatch.py).
     key = {"data": config.get("data", {}), "sensors": config.get("sensors", {}), "seed": seed, "kernels": kernels()}
     data_dir = Path(bench.data_root) / f"synthetic-{key_hash(key)}"
-    stages.run("generate", {**key, "splits": list(splits)}, [data_dir / "manifest.json"],
+    stages.run(stage, {**key, "splits": list(splits)}, [data_dir / "manifest.json"],
                lambda: generate_dataset(config, data_dir, seed=seed, workers=bench.workers, splits=splits))
     return data_dir
 
@@ -274,13 +275,21 @@ def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, s
            "pred": file_hash(pred_paths["train"]) if source == "pred" else None}
     if init_hash is not None:   # a model that begins from nothing keeps the key it had before warm starts
         key["init_from"] = init_hash
+    extra = bench.extra_scenes(seed) if source != "pred" else None
+    if extra is not None:       # without extra scenes a model keeps the key it had before them
+        key["extra_scenes"] = extra
 
     def work():
         model_config = from_dict(ForecastModelConfig, tables["forecast_model"], "forecast_model")
         map_source = forecaster_source(model_config, source,
                                        pred_maps=pred_paths["train"] if source == "pred" else None)
         val_source = forecaster_source(model_config, source, pred_maps=pred_paths["val"] if source == "pred" else None)
-        train_forecaster(extract_training_samples(frames["train"], map_source, data_config),
+        train_frames = frames["train"]
+        if extra is not None:
+            extra_dir = _generate(extra_scenes_config(config, extra["scenes"]), bench, extra["seed"], stages,
+                                  ("train",), stage="generate-extra")
+            train_frames = train_frames + load_split(extra_dir, "train")
+        train_forecaster(extract_training_samples(train_frames, map_source, data_config),
                          extract_samples(frames["val"], val_source, data_config), model_config,
                          from_dict(ForecastTrainConfig, tables["forecast_train"], "forecast_train"),
                          data_config, run_dir, source, seed=seed, resume=True, init_from=init_from,

@@ -33,6 +33,12 @@ class BenchmarkConfig:
     closed_loop_flicker: bool = False
     closed_loop_flicker_strength: float = 0.0        # 0: the middle of closed_loop_strengths
     real_data: str = ""                              # Argoverse 2 logs: adds the real-data section
+    # Scenes without sensors whose train split joins the run's own training scenes for the no-map and
+    # GT-map forecasters (they read tracks and maps only, so such scenes cost ~2 s each; the
+    # predicted-map forecaster needs the sensors for its maps and learns on the run's own scenes).
+    # Generated with seed forecast_extra_seed + the run's seed, like the run's [data] otherwise.
+    forecast_extra_scenes: int = 0
+    forecast_extra_seed: int = 19
     # The class protocol (vmn/protocol.py): the classes every map setting hands the forecasters and
     # the planner. "auto" takes the classes the map model under test predicts (the paper's three
     # with --pred-maps); else a protocol name ("paper", "lanes") or a list of classes.
@@ -55,6 +61,9 @@ class BenchmarkConfig:
         if self.ray_address and self.executor != "ray":
             raise ConfigError(f"benchmark.ray_address: a Ray cluster's address is for executor = \"ray\", "
                               f"got executor = {self.executor!r}")
+        if self.forecast_extra_scenes < 0 or self.forecast_extra_seed < 0:
+            raise ConfigError(f"benchmark.forecast_extra_scenes, forecast_extra_seed: expected numbers >= 0, got "
+                              f"{self.forecast_extra_scenes} and {self.forecast_extra_seed}")
         if not all(strength > 0 for strength in self.closed_loop_strengths):
             raise ConfigError(f"benchmark.closed_loop_strengths: expected strengths above 0 (0 is the ground-truth "
                               f"map, which the closed loop drives anyway), got {self.closed_loop_strengths}")
@@ -81,6 +90,12 @@ class BenchmarkConfig:
             from vmn.protocol import class_set
 
             self.map_classes = class_set(self.map_classes, "benchmark.map_classes")
+
+    def extra_scenes(self, seed: int) -> dict | None:
+        """The forecasters' extra training scenes of a run with ``seed``: {"scenes", "seed"}, or None."""
+        if self.forecast_extra_scenes == 0:
+            return None
+        return {"scenes": self.forecast_extra_scenes, "seed": self.forecast_extra_seed + seed}
 
     @property
     def torch_device(self):
@@ -109,6 +124,13 @@ class PredForecastConfig:
             raise ConfigError(f"forecast_pred.init: expected one of {', '.join(PRED_INITS)}, got {self.init!r}")
         if not isinstance(self.train, dict):
             raise ConfigError(f"forecast_pred.train: expected a table of [forecast_train] fields, got {self.train!r}")
+
+
+def extra_scenes_config(config: dict, scenes: int) -> dict:
+    """``config`` for the forecasters' extra training scenes: ``scenes`` train scenes, no val or
+    test, no sensors; every other [data] and [sensors] setting is the run's."""
+    data = {**config.get("data", {}), "train_scenes": scenes, "val_scenes": 0, "test_scenes": 0}
+    return {**config, "data": data, "sensors": {**config.get("sensors", {}), "cameras": False, "lidar": False}}
 
 
 def pred_forecast_setup(config: dict) -> tuple[dict, str]:

@@ -104,6 +104,12 @@ def shipped_forecaster(source, config, bench, stages, map_pt) -> Path | None:
     card = json.loads(shipped.with_suffix(".json").read_text())
     if card.get("init_from") != init_hash:
         return None
+    # The extra sensor-free training scenes (benchmark.forecast_extra_scenes) are part of what it
+    # learnt from; shipped models are trained at seed 0, so their scenes are those of a seed-0 run.
+    extra = card.get("extra_training_scenes") or {}
+    if ({"scenes": extra.get("scenes"), "seed": extra.get("seed")} if extra else None) != \
+            (bench.extra_scenes(0) if source != "pred" else None):
+        return None
     if source == "pred" and (card.get("map_checkpoint") != file_hash(map_pt)
                              or card.get("map_inference") != map_inference(config)):
         return None

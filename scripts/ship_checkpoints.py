@@ -23,6 +23,8 @@ in a card is typed by hand:
   training run's);
 - ``map_checkpoint``, ``map_inference`` (forecast-pred): the hash of the map model whose
   predictions it trained on, and the inference settings (score threshold, decoding) they had;
+- ``extra_training_scenes`` (forecasters): the sensor-free scenes ``benchmark.forecast_extra_scenes``
+  added to the training split (scenes, seed, manifest hash), or None;
 - ``init_from`` (forecasters): the file hash of the model a warm start began from (recorded
   in the model file itself), or None; the benchmark uses a warm-started ``pred`` model only
   when it began from the run's own GT-map forecaster (``[forecast_pred] init = "gt"``).
@@ -40,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import shutil
 import sys
 from pathlib import Path
@@ -47,8 +50,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from eval.benchmark_config import pred_forecast_setup  # noqa: E402
+from eval.benchmark_config import BenchmarkConfig, pred_forecast_setup  # noqa: E402
 from eval.provenance import model_tables  # noqa: E402
+from vmn.config import from_dict  # noqa: E402
 from vmn.io import file_hash, write_json  # noqa: E402
 
 SOURCES = ("none", "gt", "pred")
@@ -120,6 +124,32 @@ def keep_model(name: str, metrics: dict, out: Path) -> None:
     write_json(model.with_suffix(".json"), card)
 
 
+def _extra_scenes(source: str, info: dict, forecast_run: Path | None) -> dict | None:
+    """The sensor-free scenes a forecaster also trained on, {"scenes", "seed", "manifest"}, or None:
+    a benchmark run's ``benchmark.forecast_extra_scenes``, or the one ``--extra-data`` dataset of a
+    ``vmnbench train-forecast`` run (read off the command its ``run.json`` records)."""
+    if forecast_run is None:
+        if source == "pred":   # learns on the run's own scenes only
+            return None
+        bench = from_dict(BenchmarkConfig, info["config"].get("benchmark"), "benchmark")
+        return bench.extra_scenes(info.get("seed") or 0)
+    options = argparse.ArgumentParser(add_help=False)
+    options.add_argument("--extra-data", action="append", default=[])
+    roots = options.parse_known_args(shlex.split(info.get("command") or "")[2:])[0].extra_data
+    if not roots:
+        return None
+    if len(roots) > 1:
+        raise SystemExit(f"error: {forecast_run}: trained with {len(roots)} --extra-data datasets; a card records one "
+                         f"(benchmark.forecast_extra_scenes)")
+    manifest_path = Path(roots[0]) / "manifest.json"
+    manifest = _json(manifest_path)
+    data = manifest["config"]["data"]
+    if data.get("val_scenes") or data.get("test_scenes"):
+        raise SystemExit(f"error: {roots[0]}: the extra scenes of benchmark.forecast_extra_scenes are a train split "
+                         f"alone (val_scenes = test_scenes = 0)")
+    return {"scenes": data["train_scenes"], "seed": manifest["seed"], "manifest": file_hash(manifest_path)}
+
+
 def ship_forecaster(source: str, bench_run: Path, forecast_run: Path | None, metrics: dict, out: Path) -> None:
     from forecasting.checkpoint import load
 
@@ -138,7 +168,8 @@ def ship_forecaster(source: str, bench_run: Path, forecast_run: Path | None, met
     card = {"model": f"forecaster, map source {source}", "config": model_tables(config, "forecast"),
             "seed": info.get("seed"), "data_manifest": metrics["run"]["data_manifest"],
             "command": info.get("command"), "git_commit": info.get("git_commit"), "training": log,
-            "init_from": init_from, "test_metrics": metrics["forecasting"][source]}
+            "init_from": init_from, "test_metrics": metrics["forecasting"][source],
+            "extra_training_scenes": _extra_scenes(source, info, forecast_run)}
     if source == "pred":  # the map model whose predictions it trained on (eval.benchmark checks it)
         card["map_checkpoint"] = metrics["run"].get("map_checkpoint")
         card["map_inference"] = metrics["run"].get("map_inference")

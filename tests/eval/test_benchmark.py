@@ -224,6 +224,29 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     assert shipped_forecaster("gt", with_shipped, bench, stages, other_map) == shipped / "forecast-gt.pt"
     # Another mapper's maps (--pred-maps, no map checkpoint): no shipped model learnt on them.
     assert shipped_forecaster("pred", with_shipped, bench, stages, None) is None
+    # Extra sensor-free training scenes are part of what a no-map or GT-map forecaster learnt from.
+    assert json.loads(card_path.read_text())["extra_training_scenes"] is None
+    more_scenes = BenchmarkConfig(checkpoints=str(shipped), forecast_extra_scenes=4)
+    assert shipped_forecaster("gt", with_shipped, more_scenes, stages, shipped / "map.pt") is None
+    card_path.write_text(json.dumps({**card, "extra_training_scenes": {"scenes": 4, "seed": 19, "manifest": "x"}}))
+    assert shipped_forecaster("gt", with_shipped, more_scenes, stages, shipped / "map.pt") == shipped / "forecast-gt.pt"
+    assert shipped_forecaster("gt", with_shipped, bench, stages, shipped / "map.pt") is None
+    card_path.write_text(json.dumps(card))
+
+
+def test_extra_forecaster_scenes_are_a_sensor_free_train_split():
+    from eval.benchmark_config import BenchmarkConfig, extra_scenes_config
+
+    config = {"data": {"train_scenes": 8, "val_scenes": 2, "test_scenes": 2, "duration_s": 6.0},
+              "sensors": {"lidar_beams": 16}}
+    extra = extra_scenes_config(config, 5)
+    assert extra["data"] == {"train_scenes": 5, "val_scenes": 0, "test_scenes": 0, "duration_s": 6.0}
+    assert extra["sensors"] == {"lidar_beams": 16, "cameras": False, "lidar": False}
+    assert config["data"]["train_scenes"] == 8                       # the run's own config is untouched
+    assert BenchmarkConfig().extra_scenes(3) is None
+    assert BenchmarkConfig(forecast_extra_scenes=5, forecast_extra_seed=19).extra_scenes(3) == {"scenes": 5, "seed": 22}
+    with pytest.raises(ValueError, match="forecast_extra_scenes"):
+        BenchmarkConfig(forecast_extra_scenes=-1)
 
 
 def test_the_run_records_its_test_split_fingerprint_from_the_bytes(quick_run):
