@@ -90,8 +90,8 @@ def flicker_sentence(comparison: dict) -> str:
     if lo > 0 or hi < 0:
         way = "raises" if score["mean_diff"] > 0 else "lowers"
         return f"Flicker alone {way} the closed-loop score ({what})."
-    return (f"Flicker alone does not measurably move the closed-loop score ({what}; the interval holds 0, "
-            f"so any effect is within it).")
+    return (f"Flicker alone does not measurably move the closed-loop score ({what}): the interval holds 0, "
+            f"so at {comparison['episodes']} episodes an effect of flicker alone lies within it.")
 
 
 def _p(value: float) -> str:
