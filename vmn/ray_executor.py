@@ -2,8 +2,8 @@
 
 Ray is an optional extra (``pip install "vmnbench[ray]"``), imported only here and only when the
 executor is chosen. The cluster is the one at the given address, else at ``RAY_ADDRESS``, else a
-local one started for the run; every node must have vmnbench installed and see the run's folders
-at the same paths (scene generation writes its shards from the tasks).
+local one started for the run. Every node must have vmnbench installed and see the dataset folder
+at the same path: generation tasks write their shards there, map-prediction tasks read frames.
 
 - **The same results as the local pool.** The items are the caller's fixed list and each task
   computes ``function(state, item)``, which depends on the item and the state alone; the results
