@@ -11,8 +11,9 @@ at the same path: generation tasks write their shards there, map-prediction task
   ``state`` are pickled once per call and each worker unpickles them once, into a copy of its
   own as a forked worker has (writable arrays, per-process caches), with one torch thread.
 - **The same numbers on another machine.** ``env`` is given to every task's process when it
-  starts (Ray's ``runtime_env`` ``env_vars``), before it loads numpy: the fixed SIMD dispatch of
-  ``sim/dispatch.py``, so a scene is the same bytes on every node.
+  starts (Ray's ``runtime_env`` ``env_vars``, unless a cluster started here has it from this
+  process already), before it loads numpy: the fixed SIMD dispatch of ``sim/dispatch.py``, so a
+  scene is the same bytes on every node.
 - **Dying workers.** A task whose process dies (killed, out of memory, its node lost) is run again
   on another, up to ``MAX_RETRIES`` times (Ray's ``max_retries``); the work is only outputs that
   are written atomically (``vmn.io.atomic_output``) or returned, so a killed try leaves no half a
@@ -22,6 +23,7 @@ at the same path: generation tasks write their shards there, map-prediction task
 from __future__ import annotations
 
 import logging
+import os
 import pickle
 import sys
 from collections.abc import Callable, Iterator, Mapping
@@ -49,8 +51,11 @@ def ray_imap(function: Callable[[Any, Any], Any], state: Any, items: list, addre
     from ray import cloudpickle
 
     options: dict = {"max_retries": MAX_RETRIES}
+    # Variables a cluster started here has from this process anyway need no runtime_env, whose
+    # workers Ray would start afresh (seconds each) instead of using the ones it started with.
+    env = {key: value for key, value in (env or {}).items() if _DRIVER["inherited"].get(key) != value}
     if env:
-        options["runtime_env"] = {"env_vars": dict(env)}
+        options["runtime_env"] = {"env_vars": env}
     shared = [ray.put(cloudpickle.dumps((function, state)))]   # in a list: tasks get the reference, not the bytes
     refs = [_DRIVER["task"].options(**options).remote(shared, item) for item in items]
     done = 0
@@ -75,9 +80,12 @@ def disconnect() -> None:
 def _connect(address: str | None):
     ray = require_ray()
     if not ray.is_initialized():
-        # address None: ray.init reads RAY_ADDRESS, else starts a cluster on this machine
+        # address None: ray.init reads RAY_ADDRESS, else starts a cluster on this machine, whose
+        # processes inherit this one's environment
+        started_here = address is None and not os.environ.get("RAY_ADDRESS")
         ray.init(address=address, include_dashboard=False, logging_level=logging.WARNING)
-        _DRIVER["initialized"] = True
+        _DRIVER.update(initialized=True, inherited=dict(os.environ) if started_here else {})
+    _DRIVER.setdefault("inherited", {})   # a cluster joined by someone else: nothing is known of it
     if "task" not in _DRIVER:
         _DRIVER["task"] = ray.remote(_run)
     return ray
