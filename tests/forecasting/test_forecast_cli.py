@@ -120,6 +120,9 @@ def test_config_tables_parse_and_default_equals_the_dataclasses():
             # must keep meaning that); the preset derives them.
             defaults = {name: cls() for name, cls in tables.items()}
             defaults["forecast_model"].lane_centres = "derived"
+            # 2 epochs over its 432 scenes (benchmark.forecast_extra_scenes): the steps of 6 over 144
+            defaults["forecast_train"].epochs = 2
+            assert config["benchmark"]["forecast_extra_scenes"] == 288
             assert built == defaults
 
 
