@@ -89,13 +89,15 @@ def _centres_between_lines(lines: list[np.ndarray], cfg: PlannerConfig) -> list[
     """Lane centres (with half the lane's width) from the lines that cross the ego's
     cross-section (x = 0): two neighbouring lines a lane width apart bound a lane, whose centre
     runs midway between them, each point of one line paired with its nearest point on the
-    other (so the centre follows curves)."""
+    other (so the centre follows curves). Of a line that folds back on itself (``_piece_through``)
+    only the piece that crosses x = 0 where the pair does bounds the lane."""
     lines = _joined(lines, cfg.successor_gap, cfg.max_join_turn)
     crossings = sorted((y, k) for k, line in enumerate(lines) for y in _crossings_at(line, 0.0))
     centres = []
     for (y_a, a), (y_b, b) in zip(crossings[:-1], crossings[1:]):
         if a != b and cfg.min_lane_width <= y_b - y_a <= cfg.max_lane_width:
-            centre = _midline(lines[a], lines[b], cfg)
+            centre = _midline(_piece_through(lines[a], y_a, cfg.max_join_turn),
+                              _piece_through(lines[b], y_b, cfg.max_join_turn), y_a, cfg)
             if centre is not None:
                 centres.append((centre, (y_b - y_a) / 2))
     return centres
@@ -138,11 +140,42 @@ def _cos_between(u: np.ndarray, v: np.ndarray) -> float:
     return float(np.dot(u, v) / (np.linalg.norm(u) * np.linalg.norm(v) + 1e-12))
 
 
-def _midline(line_a: np.ndarray, line_b: np.ndarray, cfg: PlannerConfig) -> np.ndarray | None:
+def _piece_through(line: np.ndarray, y: float, max_turn: float) -> np.ndarray:
+    """The piece of ``line`` that crosses x = 0 at ``y``, between the vertices nearest it either
+    side where the line folds back (turns by more than ``max_turn`` rad at one vertex), fold
+    vertices included; the whole line when it does not fold. Boundaries are the outline of the
+    drivable area, cut by the map's window, so one line can bound several lanes: the edge of a
+    road that an on-ramp joins runs out to the gore's tip, turns there and comes back along the
+    ramp's edge; where a road starts inside the window, its two edges and the line across its
+    start are one line. A lane beside one piece is bounded by that piece alone: taken whole,
+    the line led the lane's centre round the gore's tip and back along the ramp (proc_road,
+    episode seed 737399), or from the road's start to its other edge (merge, at its start)."""
+    distinct = line[np.r_[True, np.hypot(*np.diff(line, axis=0).T) > 1e-6]]
+    if len(distinct) < 3:
+        return line
+    line = distinct
+    x0, x1 = line[:-1, 0], line[1:, 0]
+    hit = np.flatnonzero((np.minimum(x0, x1) <= 0.0) & (np.maximum(x0, x1) > 0.0))
+    if not len(hit):
+        return line
+    t = -x0[hit] / (x1[hit] - x0[hit])
+    segment = int(hit[np.argmin(np.abs(line[hit, 1] + t * (line[hit + 1, 1] - line[hit, 1]) - y))])
+    steps = np.diff(line, axis=0)
+    cos = np.einsum("ij,ij->i", steps[:-1], steps[1:]) / (np.linalg.norm(steps[:-1], axis=1)
+                                                          * np.linalg.norm(steps[1:], axis=1))
+    folds = np.flatnonzero(cos < np.cos(max_turn)) + 1          # vertex indices
+    start = max([0, *folds[folds <= segment]])
+    stop = min([len(line) - 1, *folds[folds > segment]])
+    return line[start:stop + 1]
+
+
+def _midline(line_a: np.ndarray, line_b: np.ndarray, y_a: float, cfg: PlannerConfig) -> np.ndarray | None:
     """Midpoints between ``line_a`` (sampled every ``station_spacing`` m, forward of x = 0 and a
-    little behind) and its nearest points on ``line_b``, while they stay a lane width apart."""
+    little behind, from where it crosses x = 0 at ``y_a``) and its nearest points on ``line_b``,
+    while they stay a lane width apart."""
     a, b = shapely.LineString(line_a), shapely.LineString(line_b)
-    at_ego = a.project(shapely.Point(0.0, float(np.interp(0.0, *_sorted_xy(line_a)))))
+    # The crossing itself: a line can cross x = 0 more than once (a hairpin).
+    at_ego = a.project(shapely.Point(0.0, y_a))
     ahead = a.interpolate(min(at_ego + 1.0, a.length))
     forward = shapely.get_x(ahead) >= shapely.get_x(a.interpolate(at_ego))
     stations = np.arange(at_ego - 10.0, a.length, cfg.station_spacing) if forward else \
@@ -161,11 +194,6 @@ def _midline(line_a: np.ndarray, line_b: np.ndarray, cfg: PlannerConfig) -> np.n
     xy_b = shapely.get_coordinates(points_b[first:stop])
     centre = 0.5 * (xy_a + xy_b)
     return centre if len(centre) >= 3 else None
-
-
-def _sorted_xy(line: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    order = np.argsort(line[:, 0])
-    return line[order, 0], line[order, 1]
 
 
 def _crossings_at(line: np.ndarray, x: float) -> list[float]:

@@ -127,6 +127,48 @@ def test_at_an_on_ramp_gore_the_lane_continues_straight():
     assert np.abs(path[:, 1]).max() < 0.5, "and stay in its lane"
 
 
+@pytest.mark.parametrize("ramp_first", [True, False])
+@pytest.mark.parametrize("heading", [0.0, -0.12])
+def test_a_road_edge_that_folds_back_at_a_gore_bounds_only_its_own_lane(ramp_first, heading):
+    """A generated road's on-ramp: the main road's right edge and the ramp's left edge are one
+    boundary line, out to the gore's tip and back (proc_road, episode seed 737399). Only the side
+    the ego's lane touches bounds it: taken whole, the line led the lane centre round the tip and
+    back along the ramp, the planner lost its lane for steps at a time and drove off the road."""
+    tip = 18.0
+    fold = np.array([[-30.0, -LANE / 2 - 8.0], [tip, -LANE / 2], [-30.0, -LANE / 2]])
+    elements = [MapElement("boundary", np.array([[-30.0, 1.5 * LANE], [30.0, 1.5 * LANE]])),
+                MapElement("divider", np.array([[-30.0, LANE / 2], [30.0, LANE / 2]])),
+                MapElement("boundary", fold if ramp_first else fold[::-1]),
+                MapElement("divider", np.array([[tip + 0.5, -LANE / 2], [30.0, -LANE / 2]])),
+                MapElement("boundary", np.array([[-30.0, -LANE / 2 - 13.0], [30.0, -1.5 * LANE]]))]
+    rotation = np.array([[np.cos(heading), np.sin(heading)], [-np.sin(heading), np.cos(heading)]])  # ego yawed
+    road = VectorMap("test/000000", [MapElement(e.label, e.points @ rotation) for e in elements])
+    centres = lane_centerlines(road, PlannerConfig())
+    ego_lane = [c for c in centres if np.hypot(*c[np.argmin(np.hypot(*c.T))]) < 1.0]
+    assert len(ego_lane) == 1
+    along = ego_lane[0] @ rotation.T        # back in the road's frame
+    assert np.all(np.diff(along[:, 0]) > 0) and along[-1, 0] == pytest.approx(tip, abs=2.0)
+    np.testing.assert_allclose(along[:, 1], 0.0, atol=1e-6)
+    result = plan(road, [], speed=10.0, speed_limit=LIMIT)
+    assert result.used_map
+    path = result.trajectory @ rotation.T
+    assert np.all(np.diff(path[:, 0]) > 0) and path[-1, 0] > 30.0, "the path must run on past the gore"
+    assert np.abs(path[:, 1]).max() < 0.1, "and stay in its lane"
+
+
+def test_the_start_of_a_road_behind_the_ego_does_not_bend_its_lanes():
+    """Boundaries are the drivable area's outline: where the road starts inside the map's window,
+    its two edges and the line across its start are one line, with two right-angle folds. Each
+    lane's centre runs along its own lane (the upper one came out on top of the lower one)."""
+    start = -10.0
+    elements = [MapElement("boundary", np.array([[30.0, -LANE / 2], [start, -LANE / 2], [start, 1.5 * LANE],
+                                                 [30.0, 1.5 * LANE]])),
+                MapElement("divider", np.array([[start + 0.5, LANE / 2], [30.0, LANE / 2]]))]
+    centres = lane_centerlines(VectorMap("test/000000", elements), PlannerConfig())
+    assert len(centres) == 2
+    np.testing.assert_allclose(sorted(c[:, 1].mean() for c in centres), [0.0, LANE], atol=1e-9)
+
+
 def test_a_remembered_lane_carries_the_ego_through_a_map_that_misses_it():
     """A curve seen on an earlier step, then a map without lanes: the planner keeps to the
     remembered lane (curving with it) instead of falling back to its yaw-rate arc; a memory
