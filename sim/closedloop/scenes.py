@@ -79,7 +79,13 @@ def _procedural_road(inner, layout: str, config: ClosedLoopConfig, rng: np.rando
 
     scene = build_road(layout, rng)
     network = scene.network
-    road = FastRoad(network=network, np_random=inner.np_random, record_history=False)
+    # Neighbours are looked for on the lane segments before and after a vehicle's own too, as
+    # highway-env's v1 tasks do: a generated road is many short segments, and MOBIL's safety check
+    # otherwise misses a follower still on the previous segment, so a vehicle just past a segment's
+    # start changes lanes in front of a car a few metres behind it (it cut in 3 m ahead of the ego
+    # closing at 7.7 m/s; episode 737407).
+    road = FastRoad(network=network, np_random=inner.np_random, record_history=False,
+                    neighbour_vehicles_connected_lanes=True)
     inner.road = road
     lanes = [(a, b, i) for a, targets in network.graph.items() for b, ls in targets.items() for i in range(len(ls))]
     lane = network.get_lane(("f0", "f1", int(rng.integers(through_lanes(network)))))

@@ -222,3 +222,29 @@ def test_the_planner_brakes_no_harder_than_the_action_allows():
 
     env = MapClosedLoopEnv(ClosedLoopConfig(map_source="gt", **SHORT))
     assert PlannerConfig().max_decel <= -env.action_space.low[0]
+
+
+def test_procedural_traffic_sees_the_car_behind_on_the_previous_lane_segment():
+    """A generated road is many short lane segments. MOBIL lets a vehicle change lanes only if
+    the car behind in the target lane would not have to brake hard; that car must be found on
+    the segment before the vehicle's own too. Episode seed 737407: a car stalled just past the
+    start of a curve turned into the ego's lane 3 m ahead of it, closing at 7.7 m/s, because
+    the ego, still on the straight before the curve, was not seen."""
+    from highway_env.vehicle.behavior import IDMVehicle
+    from highway_env.vehicle.kinematics import Vehicle
+
+    from sim.closedloop.scenes import make_highway
+
+    highway, _ = make_highway("proc_road", ClosedLoopConfig(**PROCEDURAL), 737407)
+    road = highway.unwrapped.road
+    straight, curve = road.network.get_lane(("f0", "f1", 1)), road.network.get_lane(("f1", "f2", 0))
+    ego = Vehicle(road, straight.position(straight.length - 6.5, 0.0), straight.heading_at(straight.length), 10.0)
+    slow = IDMVehicle(road, curve.position(2.5, 0.0), curve.heading_at(2.5), 2.2, target_speed=9.0)
+    ahead = IDMVehicle(road, curve.position(12.0, 0.0), curve.heading_at(12.0), 2.0)   # why it would change lanes
+    road.vehicles = [ego, slow, ahead]
+    for vehicle in (slow, ahead):
+        vehicle.lane_index = road.network.get_closest_lane_index(vehicle.position, vehicle.heading)
+    target = ("f1", "f2", 1)
+    assert road.neighbour_vehicles(slow, target) == (None, ego)
+    assert not slow.mobil(target)
+    highway.close()
