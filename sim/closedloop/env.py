@@ -248,7 +248,7 @@ class MapClosedLoopEnv(gym.Env):
         the planner saw."""
         ego, agents = self._traces()
         result = closed_loop_score(ego, agents, self.drivable, self.route, self.reference_progress,
-                                   self.speed_limit)
+                                   self.speed_limit, crashed=bool(self.highway.unwrapped.vehicle.crashed))
         clock = time.perf_counter()
         result["consistency"] = map_consistency(self.seen, self.config.map_classes)
         self._lap("consistency", clock)

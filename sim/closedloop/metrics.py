@@ -106,29 +106,91 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return overlap.reshape(shape)
 
 
-def at_fault_collisions(ego: Trace, agents: list[Trace], cfg: ScoreConfig | None = None) -> list[dict]:
+def at_fault_collisions(ego: Trace, agents: list[Trace], cfg: ScoreConfig | None = None,
+                        crashed: bool = False) -> list[dict]:
     """The first contact with each agent where the ego is at fault.
 
     As in nuPlan, the ego is not at fault when stopped, or when the other party
     hits it from behind (the contact lies behind the ego's rear axle region).
+
+    ``crashed``: the simulator ended the trace on a collision of the ego (``foreseen_contacts``),
+    which the recorded boxes need not show.
     """
     cfg = ScoreConfig() if cfg is None else cfg
     ego_corners = ego.corners()
-    events = []
+    last = len(ego.timestamps) - 1
+    events, touching_at_end = [], False
     for agent in agents:
         corners = agent.corners()
         touching = boxes_overlap(ego_corners, corners) & agent.valid & ego.valid
         if not touching.any():
             continue
+        touching_at_end |= bool(touching[last])
         t = int(np.argmax(touching))
         contact = shapely.centroid(shapely.intersection(shapely.Polygon(ego_corners[t]), shapely.Polygon(corners[t])))
-        dx, dy = shapely.get_x(contact) - ego.x[t], shapely.get_y(contact) - ego.y[t]
-        longitudinal = np.cos(ego.heading[t]) * dx + np.sin(ego.heading[t]) * dy
-        rear_ended = longitudinal < -ego.length / 4
-        if ego.speed[t] <= cfg.stopped_speed or rear_ended:
-            continue
-        events.append({"step": t, "time": float(ego.timestamps[t]), "kind": agent.kind})
+        if _ego_at_fault(contact, (ego.x[t], ego.y[t]), ego.heading[t], ego.speed[t], ego.length, cfg):
+            events.append({"step": t, "time": float(ego.timestamps[t]), "kind": agent.kind})
+    if crashed and not touching_at_end:
+        for agent, contact, centre in foreseen_contacts(ego, agents):
+            if _ego_at_fault(contact, centre, ego.heading[last - 1], ego.speed[last - 1], ego.length, cfg):
+                events.append({"step": last, "time": float(ego.timestamps[last]), "kind": agent.kind})
     return events
+
+
+def foreseen_contacts(ego: Trace, agents: list[Trace]) -> list[tuple[Trace, shapely.Point, tuple[float, float]]]:
+    """The collision highway-env ended an episode on, where the recorded boxes do not touch:
+    ``(agent, contact point, the ego's centre then)`` for each agent it was with.
+
+    highway-env foresees a collision: where two boxes moving on at constant velocity would
+    overlap within the next step (its swept separating-axis test, ``are_polygons_intersecting``),
+    it pushes the two apart and marks both crashed, so the episode ends with boxes that never
+    touched. Its test is repeated on the boxes of the step before the last; the contact is taken
+    on the boxes moved one step on (their overlap's centroid, or the point midway between them).
+    Where the test finds no one (a walker moves after the simulator's check), the agent nearest
+    to the ego is taken."""
+    from highway_env.utils import are_polygons_intersecting
+
+    last = len(ego.timestamps) - 1
+    if last < 1:
+        return []
+    t, dt = last - 1, float(ego.timestamps[last] - ego.timestamps[last - 1])
+    ego_box, centre = _moved_box(ego, t, dt)
+    ego_now = np.vstack([ego.corners()[t], ego.corners()[t][:1]])
+    ego_step = ego.speed[t] * dt * np.array([np.cos(ego.heading[t]), np.sin(ego.heading[t])])
+    found, nearest = [], (np.inf, None)
+    for agent in agents:
+        if not agent.valid[t]:
+            continue
+        box, _ = _moved_box(agent, t, dt)
+        moved = shapely.Polygon(ego_box), shapely.Polygon(box)
+        gap = float(shapely.distance(*moved))
+        agent_now = np.vstack([agent.corners()[t], agent.corners()[t][:1]])
+        agent_step = agent.speed[t] * dt * np.array([np.cos(agent.heading[t]), np.sin(agent.heading[t])])
+        _, will_intersect, _ = are_polygons_intersecting(ego_now, agent_now, ego_step, agent_step)
+        contact = shapely.centroid(shapely.intersection(*moved)) if gap == 0.0 else \
+            shapely.centroid(shapely.shortest_line(*moved))
+        if will_intersect:
+            found.append((agent, contact, centre))
+        elif gap < nearest[0]:
+            nearest = gap, (agent, contact, centre)
+    return found or ([nearest[1]] if nearest[1] is not None else [])
+
+
+def _ego_at_fault(contact: shapely.Point, centre, heading: float, speed: float, length: float,
+                  cfg: ScoreConfig) -> bool:
+    """Whether the ego (centred at ``centre``, ``heading``, ``speed``) is at fault for a contact at
+    ``contact``: it is moving, and the contact is not behind its rear axle region."""
+    dx, dy = shapely.get_x(contact) - centre[0], shapely.get_y(contact) - centre[1]
+    rear_ended = np.cos(heading) * dx + np.sin(heading) * dy < -length / 4
+    return bool(speed > cfg.stopped_speed and not rear_ended)
+
+
+def _moved_box(trace: Trace, t: int, dt: float) -> tuple[np.ndarray, tuple[float, float]]:
+    """The corners [4, 2] and the centre of ``trace``'s box at step ``t`` moved ``dt`` seconds at
+    constant velocity."""
+    reach = trace.speed[t] * dt
+    x, y = trace.x[t] + np.cos(trace.heading[t]) * reach, trace.y[t] + np.sin(trace.heading[t]) * reach
+    return box_corners(np.asarray(x), np.asarray(y), np.asarray(trace.heading[t]), trace.length, trace.width), (x, y)
 
 
 def drivable_area_violation(ego: Trace, drivable_area) -> np.ndarray:
@@ -228,7 +290,8 @@ def comfort_score(ego: Trace, cfg: ScoreConfig) -> float:
 
 
 def closed_loop_score(ego: Trace, agents: list[Trace], drivable_area, route: np.ndarray,
-                      reference_progress: float, speed_limit, cfg: ScoreConfig | None = None) -> dict:
+                      reference_progress: float, speed_limit, cfg: ScoreConfig | None = None,
+                      crashed: bool = False) -> dict:
     """All terms of the closed-loop score for one episode, and the score itself.
 
     Args:
@@ -237,11 +300,12 @@ def closed_loop_score(ego: Trace, agents: list[Trace], drivable_area, route: np.
         route: [N, 2] the ego's route centreline (progress and direction are measured on it).
         reference_progress: metres a reference driver makes along the route in the episode.
         speed_limit: m/s, a scalar or [T].
+        crashed: the simulator ended the episode on a collision of the ego (see ``at_fault_collisions``).
     """
     cfg = ScoreConfig() if cfg is None else cfg
     if not (np.isfinite(reference_progress) and reference_progress > 0):
         raise ValueError(f"reference_progress: must be a positive distance, got {reference_progress}")
-    collisions = at_fault_collisions(ego, agents, cfg)
+    collisions = at_fault_collisions(ego, agents, cfg, crashed)
     collision_multiplier = 1.0
     for event in collisions:
         collision_multiplier = min(collision_multiplier, 0.5 if event["kind"] == "static" else 0.0)

@@ -58,6 +58,52 @@ def test_rear_ending_a_stopped_car_is_an_at_fault_collision():
     assert result["collisions_per_km"] > 0 and result["min_ttc"] < 0.95 and result["ttc"] == 0.0
 
 
+def test_a_crash_the_simulator_foresaw_one_step_early_is_counted():
+    """highway-env marks a crash where two boxes moved on one step at constant velocity would
+    overlap, and pushes them apart: the episode ends with boxes that never touched (merge,
+    episode seeds 737377 and 737421: the ego into a car merging from the ramp). The score counts
+    that collision, and judges fault on the boxes the simulator foresaw."""
+    t = np.arange(3) * DT
+    def car(x, speed):
+        return Trace(t, np.array(x), np.zeros(3), np.zeros(3), np.full(3, speed), 4.5, 2.0)
+    # 20 m/s 1 m behind a car at 5 m/s: one step on, at constant velocity, they overlap by 0.5 m.
+    fast, slow = car([0.0, 2.0, 3.4], 20.0), car([6.0, 7.5, 8.1], 5.0)   # the last step pushed apart
+    assert not boxes_overlap(fast.corners(), slow.corners()).any()
+    assert closed_loop_score(fast, [slow], ROAD, ROUTE, 50.0, LIMIT)["at_fault_collisions"] == 0
+    result = closed_loop_score(fast, [slow], ROAD, ROUTE, 50.0, LIMIT, crashed=True)
+    assert result["at_fault_collisions"] == 1 and result["score"] == 0.0
+    # Hit from behind, the ego is not at fault however the episode ended.
+    assert closed_loop_score(slow, [fast], ROAD, ROUTE, 50.0, LIMIT, crashed=True)["at_fault_collisions"] == 0
+
+
+def test_a_crash_highway_env_ends_an_episode_on_is_counted_though_the_boxes_never_touch():
+    """A car cutting in at 15 m/s 5 m ahead of an ego braking from 25 m/s: highway-env foresees the
+    collision, pushes the two apart and ends the ego's run, and no recorded step has their boxes
+    touching."""
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.kinematics import Vehicle
+
+    road = Road(RoadNetwork.straight_road_network(3, length=1000))
+    ego, cut_in = Vehicle(road, [0.0, 4.0], 0.0, 25.0), Vehicle(road, [10.0, 6.5], -0.2, 15.0)  # y down
+    road.vehicles = [ego, cut_in]
+    states = {id(v): [] for v in road.vehicles}
+    for _ in range(40):
+        for v in road.vehicles:   # as the closed loop records them: y up
+            states[id(v)].append((v.position[0], -v.position[1], -v.heading, v.speed))
+        if ego.crashed:
+            break
+        ego.act({"steering": 0.0, "acceleration": -5.0})
+        cut_in.act({"steering": 0.0, "acceleration": 0.0})
+        road.step(DT)
+    assert ego.crashed
+    t = np.arange(len(states[id(ego)])) * DT
+    ego_trace, other = (Trace(t, *np.array(states[id(v)]).T, v.LENGTH, v.WIDTH) for v in (ego, cut_in))
+    assert not boxes_overlap(ego_trace.corners(), other.corners()).any()
+    assert closed_loop_score(ego_trace, [other], ROAD, ROUTE, 50.0, LIMIT)["at_fault_collisions"] == 0
+    result = closed_loop_score(ego_trace, [other], ROAD, ROUTE, 50.0, LIMIT, crashed=True)
+    assert result["at_fault_collisions"] == 1 and result["no_at_fault_collisions"] == 0.0
+
+
 def test_being_rear_ended_while_stopped_is_not_at_fault():
     follower = drive(10.0, x0=-40.0)
     ego = drive(np.zeros(50))
