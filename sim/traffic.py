@@ -79,6 +79,65 @@ class FastRoad(Road):
                 self.vehicles[i].handle_collisions(everyone[j], dt)
 
 
+class ConnectedRoad(FastRoad):
+    """FastRoad whose neighbour search (``neighbour_vehicles``: IDM's leader, MOBIL's new leader
+    and follower) also covers the lane segments that a lane continues and that continue it, so
+    a vehicle near a segment's end or start sees the one just across the join. highway-env's own
+    option (``neighbour_vehicles_connected_lanes``) matches those segments by lane index, taking
+    the leftmost lane where the index is missing: on a generated road a dropped lane's vehicles
+    then follow cars in the leftmost lane, and an on-ramp's vehicles are taken to be behind every
+    lane past it. Here a segment is connected where its start meets the lane's end (or its end
+    the lane's start) within ``JOIN`` metres, as highway-env's lanes join end to end."""
+
+    JOIN = 0.5
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._connected: dict = {}
+
+    def connected_lanes(self, lane_index) -> list:
+        """``(lane, offset)``: the lane itself (offset 0), the segments continuing it (offset: its
+        length) and those it continues (offset: minus theirs), in its longitudinal coordinate."""
+        if lane_index not in self._connected:
+            lane = self.network.get_lane(lane_index)
+            start, end = lane.position(0.0, 0.0), lane.position(lane.length, 0.0)
+            found = [(lane, 0.0)]
+            for lanes in self.network.graph.get(lane_index[1], {}).values():
+                found += [(other, lane.length) for other in lanes
+                          if np.linalg.norm(other.position(0.0, 0.0) - end) < self.JOIN]
+            for targets in self.network.graph.values():
+                found += [(other, -other.length) for other in targets.get(lane_index[0], [])
+                          if np.linalg.norm(other.position(other.length, 0.0) - start) < self.JOIN]
+            self._connected[lane_index] = found
+        return self._connected[lane_index]
+
+    def neighbour_vehicles(self, vehicle, lane_index=None):
+        """The vehicles (or road objects) just ahead of and just behind ``vehicle`` on ``lane_index``
+        (default: its own lane) and the segments connected to it; as ``Road.neighbour_vehicles``."""
+        from highway_env.vehicle.objects import Landmark
+
+        lane_index = lane_index or vehicle.lane_index
+        if not lane_index:
+            return None, None
+        lanes = self.connected_lanes(lane_index)
+        s = lanes[0][0].local_coordinates(vehicle.position)[0]
+        s_front = s_rear = v_front = v_rear = None
+        for other in self.vehicles + self.objects:
+            if other is vehicle or isinstance(other, Landmark):
+                continue
+            for lane, offset in lanes:
+                s_other, lateral = lane.local_coordinates(other.position)
+                if not lane.on_lane(other.position, s_other, lateral, margin=1):
+                    continue
+                s_other += offset
+                if s <= s_other and (s_front is None or s_other <= s_front):
+                    s_front, v_front = s_other, other
+                if s_other < s and (s_rear is None or s_other > s_rear):
+                    s_rear, v_rear = s_other, other
+                break
+        return v_front, v_rear
+
+
 class NearRegulatedRoad(RegulatedRoad, FastRoad):
     """highway-env's priority rules at junctions, checking only pairs closer than ``CONFLICT_RADIUS``."""
 

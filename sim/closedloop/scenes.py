@@ -75,17 +75,16 @@ def _procedural_road(inner, layout: str, config: ClosedLoopConfig, rng: np.rando
     from highway_env.vehicle.behavior import IDMVehicle
 
     from sim.roads import build_road
-    from sim.traffic import FastRoad
+    from sim.traffic import ConnectedRoad
 
     scene = build_road(layout, rng)
     network = scene.network
-    # Neighbours are looked for on the lane segments before and after a vehicle's own too, as
-    # highway-env's v1 tasks do: a generated road is many short segments, and MOBIL's safety check
-    # otherwise misses a follower still on the previous segment, so a vehicle just past a segment's
-    # start changes lanes in front of a car a few metres behind it (it cut in 3 m ahead of the ego
-    # closing at 7.7 m/s; episode 737407).
-    road = FastRoad(network=network, np_random=inner.np_random, record_history=False,
-                    neighbour_vehicles_connected_lanes=True)
+    # Neighbours are looked for on the lane segments joined to a vehicle's own too: a generated
+    # road is many short segments, and MOBIL's safety check otherwise misses a follower still on
+    # the previous segment, so a vehicle just past a segment's start changes lanes in front of a
+    # car a few metres behind it (it cut in 3 m ahead of the ego closing at 7.7 m/s; episode
+    # 737407). Not highway-env's own option: it joins segments by lane index (ConnectedRoad).
+    road = ConnectedRoad(network=network, np_random=inner.np_random, record_history=False)
     inner.road = road
     lanes = [(a, b, i) for a, targets in network.graph.items() for b, ls in targets.items() for i in range(len(ls))]
     lane = network.get_lane(("f0", "f1", int(rng.integers(through_lanes(network)))))

@@ -248,3 +248,32 @@ def test_procedural_traffic_sees_the_car_behind_on_the_previous_lane_segment():
     assert road.neighbour_vehicles(slow, target) == (None, ego)
     assert not slow.mobil(target)
     highway.close()
+
+
+def test_procedural_traffic_joins_lane_segments_end_to_end_not_by_lane_index():
+    """The segments searched for neighbours are those joined end to end: a lane that ends at a
+    lane drop has none ahead (highway-env's own option took the leftmost lane of the next segment
+    for it; episode seed 7: a car on the dropped lane braked from 16 to 9 m/s behind a car 15 m to
+    its left, then had to merge in front of the ego), and an on-ramp continues only into the lane it
+    becomes."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    from sim.closedloop.scenes import make_highway
+
+    highway, _ = make_highway("proc_road", ClosedLoopConfig(**PROCEDURAL), 7)
+    road = highway.unwrapped.road
+    dropped, leftmost = road.network.get_lane(("f1", "f2", 4)), road.network.get_lane(("f2", "f3", 0))
+    assert len(road.network.graph["f2"]["f3"]) == 4   # lane 4 ends at f2
+    behind = IDMVehicle(road, dropped.position(dropped.length - 8.0, 0.0), dropped.heading_at(dropped.length), 15.0)
+    far_left = IDMVehicle(road, leftmost.position(3.0, 0.0), leftmost.heading_at(3.0), 9.0)
+    road.vehicles = [behind, far_left]
+    for vehicle in road.vehicles:
+        vehicle.lane_index = road.network.get_closest_lane_index(vehicle.position, vehicle.heading)
+    assert behind.lane_index == ("f1", "f2", 4) and road.neighbour_vehicles(behind) == (None, None)
+    ramp = road.network.get_lane(("r4", "f4", 0))
+    (after, offset), = [(lane, offset) for lane, offset in road.connected_lanes(("r4", "f4", 0)) if offset > 0]
+    assert np.linalg.norm(after.position(0.0, 0.0) - ramp.position(ramp.length, 0.0)) < 0.5
+    for index in [("f4", "f5", i) for i in range(len(road.network.graph["f4"]["f5"]))]:
+        behind_it = [lane for lane, offset in road.connected_lanes(index) if offset < 0]
+        assert len(behind_it) == 1 and (behind_it[0] is ramp) == (road.network.get_lane(index) is after)
+    highway.close()
