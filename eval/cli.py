@@ -65,7 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
         when = IGNORES_SHARED.get(module.NAME)
         note = "" if when is None else f" ({module.NAME} ignores it{'' if when == 'always' else ' ' + when})"
         command.add_argument("--config", metavar="FILE",
-                             help="TOML config: a file, or a shipped preset's name (default, quick, paper)" + note)
+                             help="TOML config: a file, or a shipped preset's name "
+                                  "(default, quick, large, paper)" + note)
         # None marks "not given" (for the note above); main() makes it 0.
         command.add_argument("--seed", type=seed_int, default=None,
                              help="random seed, 0 to 2**32 - 1 (default: 0)" + note)

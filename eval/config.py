@@ -29,9 +29,12 @@ TABLES = ("data", "sensors", "map_model", "map_train", "forecast_data", "forecas
 class PresetConfig:
     """``[preset]``: what a config is for, which no stage reads. A smoke test (``configs/quick.toml``:
     tiny models, a few scenes) only shows that the pipeline runs; its numbers judge no map, and
-    its report must say so."""
+    its report must say so. ``base`` is read by ``load_config`` alone: the config (a preset's name,
+    or a file beside this one) whose values this file's values override, key by key, so that a
+    preset such as ``configs/large.toml`` holds only what it changes."""
 
     smoke_test: bool = False
+    base: str | None = None
 
 
 def preset_config(config: dict[str, Any]) -> PresetConfig:
@@ -42,21 +45,7 @@ def load_config(path: str | Path | None, overrides: list[str] = ()) -> dict[str,
     """The config as nested dicts. ``path`` is a TOML file or a shipped preset's name
     (``eval.resources.resolve_config``). ``overrides`` are ``section.key=value`` with TOML values.
     A table outside ``TABLES`` (a typo such as ``map_trian``) is refused, whichever command runs."""
-    config: dict[str, Any] = {}
-    if path is not None:
-        path = resolve_config(path)
-        if path.is_dir():
-            raise ConfigError(f"{path}: a directory, not a config file")
-        if not path.is_file():
-            shipped = presets()
-            raise ConfigError(f"{path}: no such config file" + (f" (the shipped presets: {', '.join(shipped)})"
-                                                                 if shipped else ""))
-        try:
-            config = tomllib.loads(path.read_text(encoding="utf-8"))
-        except tomllib.TOMLDecodeError as err:
-            raise ConfigError(f"{path}: invalid TOML ({err})") from None
-        except UnicodeDecodeError:
-            raise ConfigError(f"{path}: not a UTF-8 text file") from None
+    config = _read_config(path, chain=()) if path is not None else {}
     for override in overrides:
         key, sep, raw = override.partition("=")
         if not sep or not key.strip():
@@ -72,6 +61,46 @@ def load_config(path: str | Path | None, overrides: list[str] = ()) -> dict[str,
     if unknown:
         raise ConfigError(f"[{unknown[0]}]: not a config table (a typo?); the tables are {', '.join(TABLES)}")
     return config
+
+
+def _read_config(path: str | Path, chain: tuple[Path, ...]) -> dict[str, Any]:
+    """One config file as nested dicts, its ``[preset] base`` (if any) read first and overridden
+    by this file's values. ``chain`` is the files already being read, to refuse a cycle."""
+    path = resolve_config(path)
+    if path.is_dir():
+        raise ConfigError(f"{path}: a directory, not a config file")
+    if not path.is_file():
+        shipped = presets()
+        raise ConfigError(f"{path}: no such config file" + (f" (the shipped presets: {', '.join(shipped)})"
+                                                             if shipped else ""))
+    try:
+        config = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: invalid TOML ({err})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a UTF-8 text file") from None
+    base = config.get("preset", {}).pop("base", None) if isinstance(config.get("preset"), dict) else None
+    if base is None:
+        return config
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"{path}: [preset] base must be a config's name or path, got {base!r}")
+    if path.resolve() in chain:
+        raise ConfigError(f"{path}: [preset] base makes a cycle ({' -> '.join(p.name for p in chain + (path,))})")
+    beside = path.parent / base
+    parent = _read_config(beside if beside.is_file() else base, chain + (path.resolve(),))
+    return _merged(parent, config)
+
+
+def _merged(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``override``'s values put in, sub-table by sub-table (a table is merged, any
+    other value, lists too, replaces)."""
+    merged = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merged(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
 
 
 def _parse_value(raw: str):

@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_the_installed_copies_hold_the_repositorys_files():
     # An editable install (scripts/setup.sh) maps the resource packages onto the checkout's
     # folders; a plain one copies them (.ci/run checks that one from an empty folder).
-    assert presets() == ["default", "paper", "quick"]
+    assert presets() == ["default", "large", "paper", "quick"]
     for name in ("configs/quick.toml", "checkpoints/default/map.json"):
         folder, _, rest = name.partition("/")
         assert (shipped_dir(folder) / rest).read_bytes() == (ROOT / name).read_bytes()
@@ -45,7 +45,8 @@ def test_load_config_reads_a_preset_by_name_and_names_the_presets_when_it_finds_
     monkeypatch.chdir(tmp_path)
     assert preset_config(load_config("quick")).smoke_test
     assert not preset_config(load_config("default")).smoke_test
-    with pytest.raises(ValueError, match=r"nosuch: no such config file \(the shipped presets: default, paper, quick\)"):
+    with pytest.raises(ValueError,
+                       match=r"nosuch: no such config file \(the shipped presets: default, large, paper, quick\)"):
         load_config("nosuch")
     with pytest.raises(ValueError, match=r"\[preset\] unknown key 'smoke'"):
         preset_config(load_config("quick", ["preset.smoke=true"]))
@@ -57,4 +58,32 @@ def test_the_command_line_takes_a_preset_by_name_from_any_folder(tmp_path, monke
     assert main(["evaluate", "--config", "quick", *maps, "--out", "out"]) == 0
     assert (tmp_path / "out" / "metrics.json").is_file()
     assert main(["evaluate", "--config", "nosuch", *maps, "--out", "out"]) == 2
-    assert "nosuch: no such config file (the shipped presets: default, paper, quick)" in capsys.readouterr().err
+    assert "nosuch: no such config file (the shipped presets: default, large, paper, quick)" in capsys.readouterr().err
+
+
+def test_a_config_with_a_base_overrides_the_base_key_by_key(tmp_path):
+    (tmp_path / "parent.toml").write_text("[data]\ntrain_scenes = 7\ntest_scenes = 3\n[sensors]\nlidar = false\n")
+    (tmp_path / "child.toml").write_text("[preset]\nbase = 'parent.toml'\n[data]\ntest_scenes = 30\n")
+    config = load_config(tmp_path / "child.toml", ["data.train_scenes=8"])
+    assert config["data"] == {"train_scenes": 8, "test_scenes": 30}
+    assert config["sensors"] == {"lidar": False}
+    assert config["preset"] == {}
+
+
+def test_the_large_preset_is_the_default_with_more_test_scenes_and_episodes():
+    default, large = load_config("default"), load_config("large")
+    assert large["data"].pop("test_scenes") > default["data"].pop("test_scenes")
+    assert large["benchmark"].pop("closed_loop_episodes") >= 100
+    default["benchmark"].pop("closed_loop_episodes")
+    large.pop("preset")
+    assert large == default
+
+
+@pytest.mark.parametrize("base, message", [("nosuch.toml", "no such config file"), ("", "a config's name or path"),
+                                           ("child.toml", "makes a cycle")])
+def test_a_bad_base_is_refused(tmp_path, base, message):
+    from vmn.config import ConfigError
+
+    (tmp_path / "child.toml").write_text(f"[preset]\nbase = '{base}'\n")
+    with pytest.raises(ConfigError, match=message):
+        load_config(tmp_path / "child.toml")
