@@ -59,6 +59,7 @@ def make_highway(scenario: str, config: ClosedLoopConfig, seed: int):
         scene = _procedural_road(inner, scenario, config, np.random.default_rng(seed))
     else:
         scene = RoadScene(scenario, inner.road.network, STOCK_SCENARIOS[scenario][1])
+        _connect_segments(inner)
     old = inner.vehicle
     ego = Vehicle(inner.road, old.position, old.heading, old.speed)
     inner.road.vehicles[inner.road.vehicles.index(old)] = ego
@@ -66,6 +67,24 @@ def make_highway(scenario: str, config: ClosedLoopConfig, seed: int):
     inner.action_type = ContinuousAction(inner, longitudinal=True, lateral=True)
     inner.action_type.controlled_vehicle = ego
     return env, scene
+
+
+def _connect_segments(inner) -> None:
+    """A stock task's road, vehicles and objects kept, its neighbour search made ConnectedRoad's.
+
+    merge-v0's ramp lane runs beside the main road from where the main lanes' segment ends, 230 m
+    in: a ramp car starting its merge there did not see the ego still on the previous segment
+    (highway-env looks one car length across a join), 18 m behind it, and MOBIL let it cut in
+    with the ego closing at 10 m/s (fresh seeds 4100000 + 500: 24 of 125 merge episodes ended at
+    step 78-80 on the ego running into such a car)."""
+    from sim.traffic import ConnectedRoad
+
+    old = inner.road
+    road = ConnectedRoad(network=old.network, vehicles=old.vehicles, road_objects=old.objects,
+                         np_random=old.np_random, record_history=old.record_history)
+    for thing in road.vehicles + road.objects:
+        thing.road = road
+    inner.road = road
 
 
 def _procedural_road(inner, layout: str, config: ClosedLoopConfig, rng: np.random.Generator) -> RoadScene:

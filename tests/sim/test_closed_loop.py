@@ -250,6 +250,32 @@ def test_procedural_traffic_sees_the_car_behind_on_the_previous_lane_segment():
     highway.close()
 
 
+def test_merge_traffic_sees_the_ego_still_on_the_segment_before_the_ramp_joins():
+    """merge-v0's ramp lane runs beside the main road from 230 m, where the main lanes' segment
+    ends too. A ramp car there looking to merge must find the ego 18 m behind it on the main
+    road's previous segment, or MOBIL lets it cut in with the ego closing at 10 m/s (24 of 125
+    merge episodes of fresh seeds 4100000 + 500 ended on the ego running into such a car)."""
+    from highway_env.vehicle.behavior import IDMVehicle
+    from highway_env.vehicle.kinematics import Vehicle
+
+    from sim.closedloop.scenes import make_highway
+
+    highway, _ = make_highway("merge", ClosedLoopConfig(scenarios=("merge",), duration_s=3.0), 4100013)
+    road = highway.unwrapped.road
+    main, ramp = road.network.get_lane(("a", "b", 1)), road.network.get_lane(("b", "c", 2))
+    # Episode 4100013 at 6.3 s, the step before the cut-in: highway-env's own search finds a
+    # vehicle up to a car length before a segment's start, not 12 m.
+    ego = Vehicle(road, main.position(main.length - 12.3, 0.0), 0.0, 28.0)
+    merging = IDMVehicle(road, ramp.position(5.5, 0.0), 0.0, 18.6)
+    ahead = IDMVehicle(road, ramp.position(20.0, 0.0), 0.0, 10.0)   # why it would change lanes
+    road.vehicles = [ego, merging, ahead]
+    merging.lane_index = ("b", "c", 2)
+    assert all(thing.road is road for thing in road.vehicles + road.objects)
+    assert road.neighbour_vehicles(merging, ("b", "c", 1)) == (None, ego)
+    assert not merging.mobil(("b", "c", 1))
+    highway.close()
+
+
 def test_procedural_traffic_joins_lane_segments_end_to_end_not_by_lane_index():
     """The segments searched for neighbours are those joined end to end: a lane that ends at a
     lane drop has none ahead (highway-env's own option took the leftmost lane of the next segment
