@@ -180,9 +180,14 @@ def _ego_at_fault(contact: shapely.Point, centre, heading: float, speed: float, 
                   cfg: ScoreConfig) -> bool:
     """Whether the ego (centred at ``centre``, ``heading``, ``speed``) is at fault for a contact at
     ``contact``: it is moving, and the contact is not behind its rear axle region."""
+    return bool(speed > cfg.stopped_speed and not hit_from_behind(contact, centre, heading, length))
+
+
+def hit_from_behind(contact: shapely.Point, centre, heading: float, length: float) -> bool:
+    """Whether a contact at ``contact`` lies behind the rear axle region of a vehicle of ``length``
+    centred at ``centre`` with ``heading``: the other party ran into it."""
     dx, dy = shapely.get_x(contact) - centre[0], shapely.get_y(contact) - centre[1]
-    rear_ended = np.cos(heading) * dx + np.sin(heading) * dy < -length / 4
-    return bool(speed > cfg.stopped_speed and not rear_ended)
+    return bool(np.cos(heading) * dx + np.sin(heading) * dy < -length / 4)
 
 
 def _moved_box(trace: Trace, t: int, dt: float) -> tuple[np.ndarray, tuple[float, float]]:

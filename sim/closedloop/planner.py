@@ -32,7 +32,7 @@ from sim.closedloop.lane_corridors import drivable_area, ego_lane, lane_corridor
 from sim.closedloop.metrics import ScoreConfig, Trace
 from sim.closedloop.paths import extended, offset_sideways, poses_along, with_tail
 from sim.closedloop.pure_pursuit import pure_pursuit_steering
-from sim.closedloop.scoring import proposal_score
+from sim.closedloop.scoring import proposal_score, time_to_contact
 from vmn.types import VectorMap
 
 
@@ -73,6 +73,13 @@ class PlannerConfig:
     # speed * sin(beta) / (length / 2) with beta = atan(tan(steering) / 2).
     ego_length: float = 5.0
     ego_width: float = 2.0
+    # PDM-Closed's emergency brake: below this speed, where the chosen proposal runs into someone
+    # ahead or beside within emergency_brake_time, the ego brakes at max_decel instead. The IDM
+    # rollouts start off from a stop while a walker is still beside the lane and brake only once
+    # it is in the corridor, too late at a crossing's edge (fresh seeds 4100000 + 500: episodes
+    # 4100243 and 4100427 ran into walkers at 1-2 m/s).
+    emergency_brake_speed: float = 5.0         # m/s
+    emergency_brake_time: float = 2.0          # s
 
 
 @dataclass
@@ -157,8 +164,10 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
             # Prefer the lane centre on ties: PDM-Closed scores offsets the same way.
             score = weighted - 1e-3 * abs(offset)
             if best is None or score > best[0]:
-                best = (score, offset, float(target), xy, v, accel[0])
-    score, offset, target, xy, v, acceleration = best
+                best = (score, offset, float(target), xy, v, accel[0], ego)
+    score, offset, target, xy, v, acceleration, rollout = best
+    if speed < cfg.emergency_brake_speed and time_to_contact(rollout, agent_traces) < cfg.emergency_brake_time:
+        acceleration = -cfg.max_decel
     steering = pure_pursuit_steering(xy, speed, cfg.lookahead_min, cfg.lookahead_time, cfg.ego_length)
     return Plan(xy, v, float(acceleration), steering, float(score), offset, target, from_map,
                 with_tail(path, cfg.memory_tail) if on_lane else None, from_memory)

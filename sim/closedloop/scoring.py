@@ -12,7 +12,15 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-from sim.closedloop.metrics import ScoreConfig, Trace, at_fault_collisions, comfort_score, min_time_to_collision
+from sim.closedloop.metrics import (
+    ScoreConfig,
+    Trace,
+    at_fault_collisions,
+    boxes_overlap,
+    comfort_score,
+    hit_from_behind,
+    min_time_to_collision,
+)
 
 #: The weighted terms of a proposal's score, each weighted by ``ScoreConfig.weights[term]``.
 PROPOSAL_TERMS = ("progress", "ttc", "comfort")
@@ -61,3 +69,22 @@ def agents_within_reach(ego: Trace, agents: list[Trace], cfg: ScoreConfig) -> li
         if np.any(gap < reach):
             out.append(agent)
     return out
+
+
+def time_to_contact(ego: Trace, agents: list[Trace]) -> float:
+    """Seconds until the rollout ``ego`` first touches an agent anywhere but behind its rear axle
+    region, whatever the ego's speed then (``at_fault_collisions`` excuses a stopped ego, so a
+    rollout that brakes to a stop just as a walker steps against its front counts no collision);
+    inf if it never does."""
+    ego_corners = ego.corners()
+    first = np.inf
+    for agent in agents:
+        touching = boxes_overlap(ego_corners, agent.corners()) & agent.valid & ego.valid
+        if not touching.any():
+            continue
+        t = int(np.argmax(touching))
+        contact = shapely.centroid(shapely.intersection(shapely.Polygon(ego_corners[t]),
+                                                        shapely.Polygon(agent.corners()[t])))
+        if not hit_from_behind(contact, (ego.x[t], ego.y[t]), ego.heading[t], ego.length):
+            first = min(first, float(ego.timestamps[t] - ego.timestamps[0]))
+    return first

@@ -227,3 +227,43 @@ def test_leaving_the_drivable_area_is_the_largest_corner_distance_beyond_the_mar
     # No drivable area at all (an empty union): every corner leaves it, as the full distance
     # (NaN against an empty geometry) also said.
     assert leaves_drivable(ego, shapely.union_all([]), margin)
+
+
+def walker(x, y, vy, steps=41, step=0.1):
+    """A pedestrian at (x, y) walking across the road at ``vy`` m/s (constant-velocity forecast)."""
+    t = np.arange(steps) * step
+    return AgentForecast(np.stack([np.full(steps, x), y + vy * t], axis=1), 0.6, 0.6, kind="pedestrian")
+
+
+def test_starting_off_towards_a_walker_about_to_step_in_front_brakes_instead():
+    """PDM-Closed's emergency brake. The ego waits at a crossing; a walker beside its front, 1.2 m
+    from its side, walks towards it. The IDM rollouts start off and brake only once the walker is
+    in the corridor, and a stopped ego is never at fault, so every proposal looked fine while the
+    walker walked into the ego's front (episodes 4100243, 4100427). Below emergency_brake_speed a
+    chosen rollout that touches someone, other than from behind, within emergency_brake_time
+    brakes instead."""
+    cfg = PlannerConfig()
+    crossing = [walker(2.0, -2.2, 1.2)]
+    assert plan(straight_road(), crossing, speed=0.2, speed_limit=LIMIT,
+                cfg=PlannerConfig(emergency_brake_speed=0.0)).acceleration > 0   # what it did before
+    assert plan(straight_road(), crossing, speed=0.2, speed_limit=LIMIT).acceleration == -cfg.max_decel
+    gone = [walker(2.0, 2.2, 1.2)]   # the same walker past the lane, walking away
+    assert plan(straight_road(), gone, speed=0.2, speed_limit=LIMIT).acceleration > 0
+    # Above emergency_brake_speed the proposals' own braking decides.
+    fast = plan(straight_road(), crossing, speed=8.0, speed_limit=LIMIT)
+    assert fast.acceleration > -cfg.max_decel
+
+
+def test_time_to_contact_counts_contacts_ahead_and_beside_not_from_behind():
+    from sim.closedloop.metrics import Trace
+    from sim.closedloop.scoring import time_to_contact
+
+    times = np.arange(0.0, 2.05, 0.1)
+    still = np.zeros_like(times)
+    ego = Trace(times, 2.0 * times, still, still, np.full_like(times, 2.0), 5.0, 2.0)   # 2 m/s along x
+    ahead = Trace(times, np.full_like(times, 6.0), still, still, still, 1.0, 1.0)      # a 1 m box, still
+    # The ego's front (x + 2.5) meets the box's back (5.5) when 2 t + 2.5 = 5.5: t = 1.5 s.
+    assert time_to_contact(ego, [ahead]) == pytest.approx(1.5)
+    behind = Trace(times, -5.0 + 6.0 * times, still, still, np.full_like(times, 6.0), 5.0, 2.0)
+    assert time_to_contact(ego, [behind]) == np.inf   # it runs into the ego's back
+    assert time_to_contact(ego, []) == np.inf
