@@ -29,7 +29,7 @@ from eval.benchmark_config import BenchmarkConfig, PredForecastConfig, extra_sce
 from eval.config import preset_config, write_run_info
 from eval.flicker import flicker_comparison, flicker_settings
 from eval.map_protocol import check_given_classes, protocol_classes, protocol_summary, with_protocol
-from eval.provenance import map_inference, model_tables, shipped_forecaster, shipped_map
+from eval.provenance import map_inference, model_tables, run_map, shipped_forecaster
 from eval.realdata import real_data_report
 from eval.report import render_report
 from eval.stages import Stages, key_hash
@@ -46,6 +46,7 @@ from forecasting.train import ForecastTrainConfig
 from forecasting.train import train as train_forecaster
 from sim.closedloop.env import ClosedLoopConfig
 from sim.closedloop.planner import PlannerConfig
+from sim.closedloop.progress import EpisodeLog, finished_episodes
 from sim.closedloop.runner import run_closed_loop_settings
 from sim.config import sensor_config
 from sim.dataset import generate_dataset
@@ -144,7 +145,9 @@ def _run_benchmark(config: dict, out_dir: str | Path, seed: int, retrain: bool, 
     evaluate_seconds = time.perf_counter() - started
     if bench.closed_loop_episodes > 0:
         started = time.perf_counter()
-        metrics["closed_loop"], flicker = _closed_loop(config, bench, seed, forecasters, map_pt, classes)
+        model_hashes = {"map": metrics["run"]["map_checkpoint"], **metrics["run"]["forecasters"]}
+        metrics["closed_loop"], flicker = _closed_loop(config, bench, seed, forecasters, map_pt, classes, out_dir,
+                                                       model_hashes)
         if flicker is not None:
             metrics["closed_loop_flicker"] = flicker
         metrics["closed_loop_sensitivity"] = _closed_loop_sensitivity(metrics["closed_loop"], metrics["sensitivity"],
@@ -180,14 +183,14 @@ def _real_data(config, bench, seed, map_pt, out_dir, stages) -> dict:
 
 
 def _needed_splits(config: dict, bench: BenchmarkConfig, stages: Stages, pred_maps) -> tuple[str, ...]:
-    """("test",) when every model comes shipped (nothing to train), else all splits.
+    """("test",) when every model comes shipped or given (nothing to train), else all splits.
 
-    The shipped map checkpoint stands in for the one this run would use, so that the
+    The shipped or given map checkpoint stands in for the one this run would use, so that the
     shipped predicted-map forecaster is checked against it as ``shipped_forecaster`` does.
     """
     map_pt = None
     if pred_maps is None:
-        map_pt = shipped_map(config, bench, stages)
+        map_pt = run_map(config, bench, stages)
         if map_pt is None:
             return SPLITS
     if all(shipped_forecaster(source, config, bench, stages, map_pt) for source in ("none", "gt", "pred")):
@@ -244,10 +247,10 @@ def _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, p
 
 def _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, log) -> Path:
     tables = {"map_model": config.get("map_model", {}), "map_train": config.get("map_train", {})}
-    shipped = shipped_map(config, bench, stages)
-    if shipped is not None:
-        log(f"[train-map] using the shipped checkpoint {shipped}")
-        return shipped
+    given = run_map(config, bench, stages)
+    if given is not None:
+        log(f"[train-map] using the {'given' if bench.map_checkpoint else 'shipped'} checkpoint {given}")
+        return given
     run_dir = out_dir / "map"
     stages.run("train-map", {**tables, "data": data_hash, "seed": seed}, [run_dir / "map.pt"],
                lambda: train_map_model(map_model_config(tables["map_model"]), map_train_config(tables["map_train"]),
@@ -379,10 +382,11 @@ def _closed_loop_sensitivity(closed_loop: dict, sensitivity: dict, bench, test_f
             "spearman_map_vs_score": spearman([p["mAP"] for p in points], [p["score"] for p in points])}
 
 
-def _closed_loop(config, bench, seed, forecasters, map_pt, classes) -> dict:
+def _closed_loop(config, bench, seed, forecasters, map_pt, classes, out_dir: Path, model_hashes: dict) -> dict:
     """gt, pred (VectorMapNet on live sensors), perturbed levels and none, on the same episodes,
     every map cut to the protocol's ``classes``: their summaries, and the coherent-vs-flickering
-    comparison (``eval/flicker.py``; None when off)."""
+    comparison (``eval/flicker.py``; None when off). ``model_hashes``: the hashes of the map
+    model and forecasters, which the episodes kept from an interrupted run must share."""
     table = dict(config.get("closed_loop", {}))
     table.pop("episodes", None)
     if "map_classes" in table and tuple(table["map_classes"]) != classes:
@@ -406,8 +410,21 @@ def _closed_loop(config, bench, seed, forecasters, map_pt, classes) -> dict:
         loop = dataclasses.replace(base, **overrides)
         runs[name] = (loop, forecasters["none"] if loop.map_source == "none" else
                       forecasters.get(loop.map_source, forecasters["gt"]))
-    results = run_closed_loop_settings(runs, bench.closed_loop_episodes, seed, planner, map_model=map_model,
-                                       sensors=sensor_config(config.get("sensors")), workers=bench.workers)
+    # Episodes go to disk as they end, so that a run interrupted in the closed loop drives only the
+    # rest when run again (the file is removed once every episode is in).
+    key = json.dumps({"settings": {name: dataclasses.asdict(loop) for name, (loop, _) in runs.items()},
+                      "planner": dataclasses.asdict(planner), "episodes": bench.closed_loop_episodes,
+                      "seed": seed, "models": model_hashes, "sensors": config.get("sensors"),
+                      "in_workers": bench.workers > 1}, sort_keys=True, default=str)
+    progress_path = out_dir / "closed-loop.progress.jsonl"
+    kept = finished_episodes(progress_path, key)
+    done = {(record["setting"], record["result"]["seed"]): record["result"] for record in kept}
+    with EpisodeLog(progress_path, key, kept) as progress:
+        results = run_closed_loop_settings(runs, bench.closed_loop_episodes, seed, planner, map_model=map_model,
+                                           sensors=sensor_config(config.get("sensors")), workers=bench.workers,
+                                           done=done, on_result=lambda name, result: progress.append(
+                                               {"setting": name, "result": result}))
+    progress_path.unlink()
     return {name: result["summary"] for name, result in results.items()}, flicker_comparison(bench, results, seed)
 
 

@@ -52,6 +52,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
     from sim.closedloop.env import ClosedLoopConfig, perturbed_setting_name
     from sim.closedloop.planner import PlannerConfig
     from sim.closedloop.plots import animate_trace, plot_trace
+    from sim.closedloop.progress import EpisodeLog, finished_episodes
     from sim.closedloop.runner import drive_episodes, summarize
     from vmn.shards import parse_shard, shard_items, shard_suffix
 
@@ -91,20 +92,16 @@ def run(args: argparse.Namespace, config: dict) -> int:
     seeds = [args.seed + k for k in shard_items(range(episodes), shard)]
     key = _run_key(config, loop_config, args)
     progress_path = args.out / f"episodes{shard_suffix(shard)}.progress.jsonl"
-    done = _finished_episodes(progress_path, key) if args.resume else {}
+    done = {r["seed"]: r for r in finished_episodes(progress_path, key)} if args.resume else {}
     if done:
         print(f"resuming: {len(done)} of {len(seeds)} episodes already driven ({progress_path})")
-    with atomic_output(progress_path) as handle:  # the episodes kept, before anything is driven
-        handle.write(json.dumps({"key": key}) + "\n")
-        handle.writelines(json.dumps(done[seed]) + "\n" for seed in seeds if seed in done)
-    with open(progress_path, "a") as progress:
+    with EpisodeLog(progress_path, key, [done[seed] for seed in seeds if seed in done]) as progress:
         for result, trace in drive_episodes(loop_config, [s for s in seeds if s not in done], forecaster, planner,
                                             map_model, sensor_config(config.get("sensors")), args.workers,
                                             trace_seeds=range(args.seed, args.seed + max(args.plots,
                                                                                          int(args.gif)))):
             done[result["seed"]] = result
-            progress.write(json.dumps(result) + "\n")
-            progress.flush()  # each episode on disk as soon as it ends: an interrupted run loses none
+            progress.append(result)
             if trace is not None:
                 k = result["seed"] - args.seed
                 if k < args.plots:
@@ -143,29 +140,6 @@ def _run_key(config: dict, loop_config, args: argparse.Namespace) -> str:
               for name, path in (("map_model", args.map_model), ("forecaster", args.forecaster))}
     return json.dumps({"config": config, "loop": asdict(loop_config), "seed": args.seed, **models},
                       sort_keys=True, default=str)
-
-
-def _finished_episodes(path: Path, key: str) -> dict[int, dict]:
-    """Seed -> result of the episodes in a progress file written under ``key`` (a last line cut
-    short by the interruption is dropped); nothing when the file is missing or from another run."""
-    if not path.is_file():
-        return {}
-    lines = path.read_text().splitlines()
-    try:
-        header = json.loads(lines[0]) if lines else {}
-    except json.JSONDecodeError:
-        return {}
-    if header.get("key") != key:
-        print(f"{path}: written by a run with another config, map source, model or seed; starting afresh")
-        return {}
-    done = {}
-    for line in lines[1:]:
-        try:
-            result = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        done[result["seed"]] = result
-    return done
 
 
 def _merged_shards(out: Path, count: int) -> list[dict] | None:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+from typing import Callable
 
 import numpy as np
 from tqdm import tqdm
@@ -124,17 +125,27 @@ def run_closed_loop(config: ClosedLoopConfig, episodes: int, seed: int = 0, fore
 
 
 def run_closed_loop_settings(settings: dict, episodes: int, seed: int = 0, planner: PlannerConfig | None = None,
-                             progress: bool = True, map_model=None, sensors=None, workers: int = 1) -> dict:
+                             progress: bool = True, map_model=None, sensors=None, workers: int = 1,
+                             done: dict | None = None, on_result: Callable[[str, dict], None] | None = None) -> dict:
     """``run_closed_loop`` for several settings (name -> ``(config, forecaster)``) on the same
     episodes, all in one pool of workers: a setting's slowest episodes overlap the next
     setting's instead of leaving a worker idle, and each worker starts once. The results
-    are those of one ``run_closed_loop`` per setting."""
-    jobs = [(name, episode, False) for name in settings for episode in range(seed, seed + episodes)]
-    results: dict[str, list] = {name: [] for name in settings}
-    for job, (result, _) in zip(jobs, _drive_jobs(settings, jobs, planner, map_model, sensors, workers,
-                                                  "closed loop", progress)):
-        results[job[0]].append(result)
-    return {name: {"summary": summarize(found), "episodes": found} for name, found in results.items()}
+    are those of one ``run_closed_loop`` per setting.
+
+    ``done``: ``{(setting name, episode seed): result}`` of episodes an interrupted run already
+    drove, kept instead of driven again; ``on_result(name, result)`` is called as each episode
+    driven here ends (``sim/closedloop/progress.py`` keeps them on disk)."""
+    done = {} if done is None else done
+    seeds = range(seed, seed + episodes)
+    jobs = [(name, episode, False) for name in settings for episode in seeds if (name, episode) not in done]
+    found = dict(done)
+    for (name, episode, _), (result, _) in zip(jobs, _drive_jobs(settings, jobs, planner, map_model, sensors,
+                                                                 workers, "closed loop", progress)):
+        found[name, episode] = result
+        if on_result is not None:
+            on_result(name, result)
+    results = {name: [found[name, episode] for episode in seeds] for name in settings}
+    return {name: {"summary": summarize(kept), "episodes": kept} for name, kept in results.items()}
 
 
 def _drive_jobs(settings: dict, jobs: list, planner, map_model, sensors, workers: int, desc: str, progress: bool):

@@ -70,6 +70,35 @@ def test_settings_in_one_pool_equal_one_run_per_setting():
     assert [e["used_map"] for e in pooled["dropout"]["episodes"]] == [0.0] * 3
 
 
+def test_settings_keep_the_episodes_an_interrupted_run_drove_and_drive_the_rest(tmp_path):
+    """``done`` episodes are kept, not driven again, and each episode driven reaches
+    ``on_result``; through a progress file (sim/closedloop/progress.py) the results are those
+    of an uninterrupted run."""
+    from sim.closedloop.progress import EpisodeLog, finished_episodes
+    from sim.closedloop.runner import run_closed_loop_settings
+
+    short = {**SHORT, "duration_s": 1.0}
+    settings = {"gt": (ClosedLoopConfig(map_source="gt", **short), None),
+                "none": (ClosedLoopConfig(map_source="none", **short), None)}
+    whole = run_closed_loop_settings(settings, episodes=2, seed=3, progress=False)
+    path = tmp_path / "progress.jsonl"
+    with EpisodeLog(path, "k", [{"setting": "gt", "result": whole["gt"]["episodes"][0]}]) as log:
+        log.append({"setting": "none", "result": whole["none"]["episodes"][1]})
+    with path.open("a") as file:
+        file.write('{"setting": "gt", "res')   # a line cut short by the kill
+    kept = finished_episodes(path, "k")
+    assert finished_episodes(path, "another key", log=lambda _: None) == []
+    driven = []
+    resumed = run_closed_loop_settings(settings, episodes=2, seed=3, progress=False,
+                                       done={(r["setting"], r["result"]["seed"]): r["result"] for r in kept},
+                                       on_result=lambda name, result: driven.append((name, result["seed"])))
+    assert driven == [("gt", 4), ("none", 3)]
+    for name in settings:
+        assert [{k: v for k, v in e.items() if k != "seconds"} for e in resumed[name]["episodes"]] == \
+            [{k: v for k, v in e.items() if k != "seconds"} for e in whole[name]["episodes"]]
+        assert resumed[name]["summary"] == whole[name]["summary"]
+
+
 def test_registered_environment_and_bad_config():
     env = gym.make("vmnbench/MapClosedLoop-v0", config=ClosedLoopConfig(**{**SHORT, "duration_s": 0.5}))
     observation, info = env.reset(seed=0)
