@@ -33,6 +33,10 @@ class BenchmarkConfig:
     closed_loop_flicker: bool = False
     closed_loop_flicker_strength: float = 0.0        # 0: the middle of closed_loop_strengths
     real_data: str = ""                              # Argoverse 2 logs: adds the real-data section
+    # A map.pt trained elsewhere (e.g. `torchrun ... vmnbench train-map` on a cluster) with this
+    # run's [map_model] architecture: the run predicts with it instead of training one or using
+    # the shipped one (eval/provenance.py run_map).
+    map_checkpoint: str = ""
     # Scenes without sensors whose train split joins the run's own training scenes for the no-map and
     # GT-map forecasters (they read tracks and maps only, so such scenes cost ~2 s each; the
     # predicted-map forecaster needs the sensors for its maps and learns on the run's own scenes).

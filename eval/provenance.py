@@ -9,11 +9,12 @@ shipped model only when all of these are the run's own (``shipped_map``, ``shipp
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 from eval.benchmark_config import pred_forecast_setup
-from vmn.config import from_dict
+from vmn.config import ConfigError, from_dict
 from vmn.io import file_hash
 
 
@@ -67,6 +68,28 @@ def card_matches(checkpoint: Path, config: dict, model: str, source: str | None 
             for name in MAP_BRANCH_FIELDS:
                 fields.pop(name)
     return all(recorded.get(name) == value for name, value in tables.items())
+
+
+def run_map(config, bench, stages) -> Path | None:
+    """The map model a run uses without training one: ``benchmark.map_checkpoint`` (trained
+    elsewhere; refused unless it has the run's [map_model] architecture, since the report
+    describes that model), else the shipped one if its card matches, else None."""
+    if not bench.map_checkpoint:
+        return shipped_map(config, bench, stages)
+    from vmn.model.checkpoint import load_model
+    from vmn.model.config import model_config, without_inference
+
+    given = Path(bench.map_checkpoint)
+    if not given.is_file():
+        raise FileNotFoundError(f"benchmark.map_checkpoint {given}: no such file")
+    trained = json.loads(json.dumps(dataclasses.asdict(load_model(given).config)))
+    wanted = json.loads(json.dumps(dataclasses.asdict(model_config(config.get("map_model")))))
+    trained, wanted = without_inference(trained), without_inference(wanted)
+    if trained != wanted:
+        section = next(name for name in wanted if trained.get(name) != wanted[name])
+        raise ConfigError(f"benchmark.map_checkpoint {given}: trained with another [map_model] than this run's "
+                          f"(first difference in {section!r}); run with the config it was trained with")
+    return given
 
 
 def shipped_map(config, bench, stages) -> Path | None:

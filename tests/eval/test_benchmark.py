@@ -234,6 +234,32 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     card_path.write_text(json.dumps(card))
 
 
+def test_a_given_map_checkpoint_stands_in_for_training_one(quick_run, tmp_path):
+    """benchmark.map_checkpoint: a map.pt trained elsewhere (e.g. under torchrun) is predicted
+    with, and no map model is trained; one of another architecture is refused."""
+    from eval.benchmark_config import BenchmarkConfig
+    from eval.provenance import run_map
+    from eval.stages import Stages
+    from vmn.config import ConfigError, from_dict
+
+    config, _, out, metrics, _ = quick_run
+    given = tmp_path / "trained-elsewhere.pt"
+    shutil.copy(out / "map" / "map.pt", given)
+    table = {**config["benchmark"], "map_checkpoint": str(given), "closed_loop_episodes": 0}
+    logs = []
+    again = run_benchmark({**config, "benchmark": table}, tmp_path / "run", seed=0, config_path=str(QUICK),
+                          log=logs.append)
+    assert f"[train-map] using the given checkpoint {given}" in logs
+    assert "[train-map] running" not in logs
+    assert again["run"]["map_checkpoint"] == metrics["run"]["map_checkpoint"] and again["map"] == metrics["map"]
+    wider = {**config, "map_model": {**config["map_model"], "d_model": 2 * config["map_model"]["d_model"]}}
+    with pytest.raises(ConfigError, match="trained with another \\[map_model\\] than this run's"):
+        run_map(wider, from_dict(BenchmarkConfig, table, "benchmark"), Stages(tmp_path / "refused"))
+    missing = {**table, "map_checkpoint": str(tmp_path / "nosuch.pt")}
+    with pytest.raises(FileNotFoundError, match="benchmark.map_checkpoint .*nosuch.pt: no such file"):
+        run_map(config, from_dict(BenchmarkConfig, missing, "benchmark"), Stages(tmp_path / "refused"))
+
+
 def test_extra_forecaster_scenes_are_a_sensor_free_train_split():
     from eval.benchmark_config import BenchmarkConfig, extra_scenes_config
 
