@@ -201,6 +201,7 @@ def _idm_rollouts(path, agents, speed, targets, times, cfg):
     if agents:
         along, lateral = map(np.stack, zip(*(_project(line, a.trajectory) for a in agents)))   # [A, T]
         half = np.array([(cfg.ego_width + a.width) / 2 + cfg.corridor_margin for a in agents])
+        along, lateral = _yield_to_walkers(agents, along, lateral, half)
         reach = np.array([(cfg.ego_length + a.length) / 2 for a in agents])
         agent_speed = np.diff(along, axis=1, append=along[:, -1:]) / cfg.step
     rows = np.arange(count)
@@ -223,6 +224,22 @@ def _idm_rollouts(path, agents, speed, targets, times, cfg):
         s[:, k + 1] = s[:, k] + 0.5 * (v[:, k] + v[:, k + 1]) * cfg.step
     accel[:, -1] = accel[:, -2] if steps > 1 else 0.0
     return s, v, accel
+
+
+def _yield_to_walkers(agents, along: np.ndarray, lateral: np.ndarray, half: np.ndarray):
+    """``along``, ``lateral`` [A, T] with each pedestrian forecast to step into the corridor
+    within the horizon standing where it steps in from now until then: the ego yields to a
+    walker about to cross instead of driving on until the walker is in front of it (fresh
+    seeds 5300000 + 500: episode 5300011 reached a crossing at 16 m/s as two walkers stepped
+    onto it, 27 m ahead, and could not stop at 5 m/s^2)."""
+    along, lateral = along.copy(), lateral.copy()
+    for a, agent in enumerate(agents):
+        inside = np.abs(lateral[a]) < half[a]
+        if agent.kind != "pedestrian" or not inside.any():
+            continue
+        steps_in = int(np.argmax(inside))
+        along[a, :steps_in], lateral[a, :steps_in] = along[a, steps_in], lateral[a, steps_in]
+    return along, lateral
 
 
 def _project(line, trajectory: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -163,8 +163,32 @@ class Walkers:
             return
         self.walking = walk(road, self.walking, dt)
         for pedestrian in new_pedestrians(road, self.crossings, ego, self.rng, self.probability, self.counter):
+            if not ego_could_stop_for(ego, pedestrian.position):
+                continue   # it waits at the kerb; the crossing draws again at the next step
             self.walking.append(pedestrian)
             road.objects.append(pedestrian)
+
+
+#: m/s^2: a walker steps onto a crossing only where the ego, approaching, could stop before it
+#: braking this hard (gap acceptance). Without it a walker appeared at the kerb 32 m ahead of an ego
+#: at 17 m/s, which needs 30 m to stop at the 5 m/s^2 highway-env allows (fresh seeds 5300000 +
+#: 500, episode 5300011). The dataset's traffic is unchanged: its walkers are not the planner's test.
+WALKER_GAP_DECEL = 3.0
+WALKER_GAP_REACTION = 0.5    # s the ego drives on before it brakes
+WALKER_GAP_LATERAL = 10.0    # m: a crossing farther from the ego's heading line is on another road
+
+
+def ego_could_stop_for(ego, start: np.ndarray) -> bool:
+    """Whether ``ego`` (a highway-env vehicle) could stop before a walker starting at ``start``
+    (highway-env frame) at ``WALKER_GAP_DECEL`` after ``WALKER_GAP_REACTION``; true for a crossing
+    behind the ego's front, off its heading line, or far enough ahead (a stopped ego's crossing)."""
+    heading = np.array([np.cos(ego.heading), np.sin(ego.heading)])
+    offset = np.asarray(start, dtype=float) - ego.position
+    ahead = float(offset @ heading) - ego.LENGTH / 2
+    lateral = abs(float(offset[0] * heading[1] - offset[1] * heading[0]))
+    if ahead <= 0.0 or lateral > WALKER_GAP_LATERAL:
+        return True
+    return ahead > ego.speed * WALKER_GAP_REACTION + ego.speed ** 2 / (2 * WALKER_GAP_DECEL)
 
 
 def place_stopped_car(env, distance: float) -> None:

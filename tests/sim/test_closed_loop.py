@@ -332,3 +332,20 @@ def test_procedural_traffic_joins_lane_segments_end_to_end_not_by_lane_index():
         behind_it = [lane for lane, offset in road.connected_lanes(index) if offset < 0]
         assert len(behind_it) == 1 and (behind_it[0] is ramp) == (road.network.get_lane(index) is after)
     highway.close()
+
+
+@pytest.mark.parametrize("speed, ahead, lateral, steps_out", [
+    (17.4, 32.0, 3.3, False),   # episode 5300011: 30 m to stop at 5 m/s^2, let alone 3
+    (17.4, 70.0, 3.3, True),    # 0.5 s x 17.4 + 17.4^2 / 6 = 59 m
+    (0.0, 2.0, 3.0, True),      # a stopped ego: walkers cross in front of it
+    (17.4, -4.0, 3.0, True),    # behind the ego's front
+    (17.4, 32.0, 25.0, True),   # a crossing on another road
+])
+def test_a_walker_steps_out_only_where_the_ego_could_stop_for_it(speed, ahead, lateral, steps_out):
+    from types import SimpleNamespace
+
+    from sim.closedloop.scenes import ego_could_stop_for
+
+    ego = SimpleNamespace(position=np.array([10.0, 5.0]), heading=np.pi / 2, speed=speed, LENGTH=5.0)
+    start = ego.position + np.array([-lateral, ahead + ego.LENGTH / 2])   # heading +y: ahead is +y
+    assert ego_could_stop_for(ego, start) == steps_out

@@ -235,22 +235,25 @@ def walker(x, y, vy, steps=41, step=0.1):
     return AgentForecast(np.stack([np.full(steps, x), y + vy * t], axis=1), 0.6, 0.6, kind="pedestrian")
 
 
-def test_starting_off_towards_a_walker_about_to_step_in_front_brakes_instead():
-    """PDM-Closed's emergency brake. The ego waits at a crossing; a walker beside its front, 1.2 m
-    from its side, walks towards it. The IDM rollouts start off and brake only once the walker is
-    in the corridor, and a stopped ego is never at fault, so every proposal looked fine while the
-    walker walked into the ego's front (episodes 4100243, 4100427). Below emergency_brake_speed a
-    chosen rollout that touches someone, other than from behind, within emergency_brake_time
-    brakes instead."""
+def test_starting_off_towards_someone_about_to_cross_in_front_brakes_instead():
+    """PDM-Closed's emergency brake. The ego waits; a cyclist beside its front, 1.2 m from its
+    side, crosses towards it. The IDM rollouts start off and brake only once the cyclist is in
+    the corridor, and a stopped ego is never at fault, so every proposal looked fine (walkers
+    walked into the ego's front so, episodes 4100243, 4100427; walkers are also yielded to, see
+    below). Below emergency_brake_speed a chosen rollout that touches someone, other than from
+    behind, within emergency_brake_time brakes instead."""
     cfg = PlannerConfig()
-    crossing = [walker(2.0, -2.2, 1.2)]
-    assert plan(straight_road(), crossing, speed=0.2, speed_limit=LIMIT,
+    t = np.arange(41) * 0.1
+    cyclist = [AgentForecast(np.stack([np.full(41, 2.0), -2.2 + 1.2 * t], axis=1), 1.8, 0.7)]
+    assert plan(straight_road(), cyclist, speed=0.2, speed_limit=LIMIT,
                 cfg=PlannerConfig(emergency_brake_speed=0.0)).acceleration > 0   # what it did before
-    assert plan(straight_road(), crossing, speed=0.2, speed_limit=LIMIT).acceleration == -cfg.max_decel
-    gone = [walker(2.0, 2.2, 1.2)]   # the same walker past the lane, walking away
+    assert plan(straight_road(), cyclist, speed=0.2, speed_limit=LIMIT).acceleration == -cfg.max_decel
+    assert plan(straight_road(), [walker(2.0, -2.2, 1.2)], speed=0.2, speed_limit=LIMIT).acceleration == \
+        -cfg.max_decel
+    gone = [walker(2.0, 2.2, 1.2)]   # a walker past the lane, walking away
     assert plan(straight_road(), gone, speed=0.2, speed_limit=LIMIT).acceleration > 0
     # Above emergency_brake_speed the proposals' own braking decides.
-    fast = plan(straight_road(), crossing, speed=8.0, speed_limit=LIMIT)
+    fast = plan(straight_road(), cyclist, speed=8.0, speed_limit=LIMIT)
     assert fast.acceleration > -cfg.max_decel
 
 
@@ -267,3 +270,14 @@ def test_time_to_contact_counts_contacts_ahead_and_beside_not_from_behind():
     behind = Trace(times, -5.0 + 6.0 * times, still, still, np.full_like(times, 6.0), 5.0, 2.0)
     assert time_to_contact(ego, [behind]) == np.inf   # it runs into the ego's back
     assert time_to_contact(ego, []) == np.inf
+
+
+def test_the_ego_yields_to_a_walker_about_to_step_onto_its_lane():
+    """A walker 4 m beside the lane, 20 m ahead, walking towards it: the rollouts treat it as
+    standing where it will step into the corridor, so the ego brakes now (it drove on until the
+    walker was in front of it, episode 5300011); walking away, it is no reason to brake."""
+    coming = plan(straight_road(), [walker(20.0, -4.0, 1.3)], speed=10.0, speed_limit=LIMIT)
+    assert coming.acceleration < 0 and coming.speeds[-1] < 1.0
+    assert coming.trajectory[-1, 0] < 20.0 - (5.0 + 0.6) / 2
+    going = plan(straight_road(), [walker(20.0, 4.0, 1.3)], speed=10.0, speed_limit=LIMIT)
+    assert going.acceleration > 0
