@@ -109,18 +109,22 @@ def predict_batch(model: Forecaster, batch: dict[str, torch.Tensor], batch_size:
     threads = torch.get_num_threads()
     alone = [part for part in parts if _runs_alone(model, part)]
     results: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    if threads > 1 and len(alone) > 1 and batch["history"].device.type == "cpu":
-        def one_thread(part):
-            torch.set_num_threads(1)            # this worker thread's OpenMP and MKL threads only
-            with torch.inference_mode():
-                return _modes_numpy(model, part, k)
+    try:
+        if threads > 1 and len(alone) > 1 and batch["history"].device.type == "cpu":
+            def one_thread(part):
+                torch.set_num_threads(1)            # this worker thread's OpenMP and MKL threads only
+                with torch.inference_mode():
+                    return _modes_numpy(model, part, k)
 
-        try:
             with ThreadPoolExecutor(min(threads, len(alone))) as pool:
                 results = dict(zip(map(id, alone), pool.map(one_thread, alone)))
-        finally:
-            torch.set_num_threads(threads)      # the default that new threads start with
-    out = [results[id(part)] if id(part) in results else _modes_numpy(model, part, k) for part in parts]
+        # The other parts run on one thread too, so that the numbers do not follow the thread count
+        # (a run that trained first, at forecast_train.num_threads, and one with shipped models
+        # differed in the 7th digit of minFDE).
+        torch.set_num_threads(1)
+        out = [results[id(part)] if id(part) in results else _modes_numpy(model, part, k) for part in parts]
+    finally:
+        torch.set_num_threads(threads)      # the default that new threads start with
     return (np.concatenate([t for t, _ in out]).astype(np.float64),
             np.concatenate([p for _, p in out]).astype(np.float64))
 

@@ -325,3 +325,17 @@ def test_lane_centres_are_those_of_the_loop_over_stations(synthetic_frames):
             assert all(d.points.tobytes() == e.points.tobytes() for d, e in zip(derived, expected))
             found += len(derived)
     assert found > 50
+
+
+def test_the_numbers_do_not_follow_the_thread_count(many_samples, threads):
+    """Every part runs on one thread whatever the thread count: a benchmark run that trained its
+    forecasters first (at forecast_train.num_threads = 1) and one that loaded shipped ones (at
+    torch's default) scored the same models differently in the 7th digit."""
+    model = inference_model()
+    batch = inference_batch(model, many_samples)
+    threads(1)
+    one = predict_batch(model, batch, 40)
+    threads(2)
+    two = predict_batch(model, batch, 40)
+    assert np.array_equal(one[0], two[0]) and np.array_equal(one[1], two[1])
+    assert torch.get_num_threads() == 2
