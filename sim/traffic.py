@@ -95,6 +95,15 @@ class ConnectedRoad(FastRoad):
         super().__init__(*args, **kwargs)
         self._connected: dict = {}
 
+    def step(self, dt: float) -> None:
+        """As FastRoad's, and no vehicle drives backwards: IDM brakes behind a walker or a stopped
+        car harder than a stop needs, and highway-env lets a speed fall to ``Vehicle.MIN_SPEED``
+        (-40 m/s). A car stopped for walkers reversed at 2.4 m/s and swung into the ego's lane
+        (fresh seeds 6400000 + 500, episode 6400135)."""
+        super().step(dt)
+        for vehicle in self.vehicles:
+            vehicle.speed = max(vehicle.speed, 0.0)
+
     def connected_lanes(self, lane_index) -> list:
         """``(lane, offset)``: the lane itself (offset 0), the segments continuing it (offset: its
         length) and those it continues (offset: minus theirs), in its longitudinal coordinate."""

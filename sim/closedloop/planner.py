@@ -167,7 +167,7 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
                 best = (score, offset, float(target), xy, v, accel[0], ego)
     score, offset, target, xy, v, acceleration, rollout = best
     if speed < cfg.emergency_brake_speed and time_to_contact(rollout, agent_traces) < cfg.emergency_brake_time:
-        acceleration = -cfg.max_decel
+        acceleration = -min(cfg.max_decel, speed / cfg.step)   # to a stop, never into reverse
     steering = pure_pursuit_steering(xy, speed, cfg.lookahead_min, cfg.lookahead_time, cfg.ego_length)
     return Plan(xy, v, float(acceleration), steering, float(score), offset, target, from_map,
                 with_tail(path, cfg.memory_tail) if on_lane else None, from_memory)

@@ -349,3 +349,27 @@ def test_a_walker_steps_out_only_where_the_ego_could_stop_for_it(speed, ahead, l
     ego = SimpleNamespace(position=np.array([10.0, 5.0]), heading=np.pi / 2, speed=speed, LENGTH=5.0)
     start = ego.position + np.array([-lateral, ahead + ego.LENGTH / 2])   # heading +y: ahead is +y
     assert ego_could_stop_for(ego, start) == steps_out
+
+
+def test_closed_loop_traffic_never_drives_backwards():
+    """IDM brakes behind an obstacle harder than a stop needs, and highway-env lets speeds fall
+    to -40 m/s: a car stopped for walkers reversed at 2.4 m/s into the ego's lane (episode
+    6400135). On the closed loop's roads a vehicle stops instead."""
+    from highway_env.vehicle.behavior import IDMVehicle
+    from highway_env.vehicle.objects import Obstacle
+
+    from sim.closedloop.scenes import make_highway
+
+    highway, _ = make_highway("merge", ClosedLoopConfig(scenarios=("merge",), duration_s=3.0), 0)
+    road = highway.unwrapped.road
+    lane = road.network.get_lane(("a", "b", 0))
+    car = IDMVehicle(road, lane.position(50.0, 0.0), 0.0, 3.0)
+    road.vehicles, road.objects = [car], [Obstacle(road, lane.position(56.0, 0.0))]   # 1 m bumper gap
+    car.lane_index = ("a", "b", 0)
+    speeds = []
+    for _ in range(20):
+        road.act()
+        road.step(0.1)
+        speeds.append(car.speed)
+    assert min(speeds) == 0.0 and speeds[-1] == 0.0
+    highway.close()

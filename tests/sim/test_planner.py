@@ -247,14 +247,19 @@ def test_starting_off_towards_someone_about_to_cross_in_front_brakes_instead():
     cyclist = [AgentForecast(np.stack([np.full(41, 2.0), -2.2 + 1.2 * t], axis=1), 1.8, 0.7)]
     assert plan(straight_road(), cyclist, speed=0.2, speed_limit=LIMIT,
                 cfg=PlannerConfig(emergency_brake_speed=0.0)).acceleration > 0   # what it did before
-    assert plan(straight_road(), cyclist, speed=0.2, speed_limit=LIMIT).acceleration == -cfg.max_decel
+    stop = -0.2 / cfg.step   # to a stop within the step, under max_decel
+    assert plan(straight_road(), cyclist, speed=0.2, speed_limit=LIMIT).acceleration == pytest.approx(stop)
     assert plan(straight_road(), [walker(2.0, -2.2, 1.2)], speed=0.2, speed_limit=LIMIT).acceleration == \
-        -cfg.max_decel
+        pytest.approx(stop)
+    assert plan(straight_road(), cyclist, speed=1.0, speed_limit=LIMIT).acceleration == -cfg.max_decel
     gone = [walker(2.0, 2.2, 1.2)]   # a walker past the lane, walking away
     assert plan(straight_road(), gone, speed=0.2, speed_limit=LIMIT).acceleration > 0
     # Above emergency_brake_speed the proposals' own braking decides.
     fast = plan(straight_road(), cyclist, speed=8.0, speed_limit=LIMIT)
     assert fast.acceleration > -cfg.max_decel
+    # A stopped ego stays stopped: the brake never asks for reverse.
+    assert plan(straight_road(), cyclist, speed=0.0, speed_limit=LIMIT).acceleration == 0.0
+    assert plan(straight_road(), cyclist, speed=0.1, speed_limit=LIMIT).acceleration == pytest.approx(-0.1 / cfg.step)
 
 
 def test_time_to_contact_counts_contacts_ahead_and_beside_not_from_behind():
