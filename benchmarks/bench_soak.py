@@ -73,7 +73,9 @@ def main() -> None:
         finished = child.poll() is not None
         pids = process_tree(child.pid) if not finished else []
         rss = [resident_mib(pid) for pid in pids]
-        sample = {"seconds": round(time.monotonic() - started, 1), "episodes": episodes_done(args.out),
+        # The progress file goes once the episodes are merged: the count done only grows.
+        done = max(episodes_done(args.out), samples[-1]["episodes"] if samples else 0)
+        sample = {"seconds": round(time.monotonic() - started, 1), "episodes": done,
                   "rss_total_mib": round(sum(rss), 1), "rss_max_mib": round(max(rss, default=0.0), 1),
                   "processes": len(pids)}
         if not finished:

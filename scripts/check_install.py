@@ -16,7 +16,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-EXPECTED_PRESETS = ("default", "paper", "quick")
+EXPECTED_PRESETS = ("default", "large", "paper", "quick")
 FORECASTERS = ("none", "gt", "pred")
 
 
