@@ -117,17 +117,10 @@ def at_fault_collisions(ego: Trace, agents: list[Trace], cfg: ScoreConfig | None
     which the recorded boxes need not show.
     """
     cfg = ScoreConfig() if cfg is None else cfg
-    ego_corners = ego.corners()
     last = len(ego.timestamps) - 1
     events, touching_at_end = [], False
-    for agent in agents:
-        corners = agent.corners()
-        touching = boxes_overlap(ego_corners, corners) & agent.valid & ego.valid
-        if not touching.any():
-            continue
+    for agent, touching, t, contact in first_contacts(ego, agents):
         touching_at_end |= bool(touching[last])
-        t = int(np.argmax(touching))
-        contact = shapely.centroid(shapely.intersection(shapely.Polygon(ego_corners[t]), shapely.Polygon(corners[t])))
         if _ego_at_fault(contact, (ego.x[t], ego.y[t]), ego.heading[t], ego.speed[t], ego.length, cfg):
             events.append({"step": t, "time": float(ego.timestamps[t]), "kind": agent.kind})
     if crashed and not touching_at_end:
@@ -135,6 +128,19 @@ def at_fault_collisions(ego: Trace, agents: list[Trace], cfg: ScoreConfig | None
             if _ego_at_fault(contact, centre, ego.heading[last - 1], ego.speed[last - 1], ego.length, cfg):
                 events.append({"step": last, "time": float(ego.timestamps[last]), "kind": agent.kind})
     return events
+
+
+def first_contacts(ego: Trace, agents: list[Trace]):
+    """For each agent whose box touches the ego's: ``(agent, touching [T], first step, contact
+    point)``, the contact point being the centroid of the two boxes' overlap at that step."""
+    ego_corners = ego.corners()
+    for agent in agents:
+        corners = agent.corners()
+        touching = boxes_overlap(ego_corners, corners) & agent.valid & ego.valid
+        if touching.any():
+            t = int(np.argmax(touching))
+            overlap = shapely.intersection(shapely.Polygon(ego_corners[t]), shapely.Polygon(corners[t]))
+            yield agent, touching, t, shapely.centroid(overlap)
 
 
 def foreseen_contacts(ego: Trace, agents: list[Trace]) -> list[tuple[Trace, shapely.Point, tuple[float, float]]]:

@@ -16,8 +16,8 @@ from sim.closedloop.metrics import (
     ScoreConfig,
     Trace,
     at_fault_collisions,
-    boxes_overlap,
     comfort_score,
+    first_contacts,
     hit_from_behind,
     min_time_to_collision,
 )
@@ -76,15 +76,8 @@ def time_to_contact(ego: Trace, agents: list[Trace]) -> float:
     region, whatever the ego's speed then (``at_fault_collisions`` excuses a stopped ego, so a
     rollout that brakes to a stop just as a walker steps against its front counts no collision);
     inf if it never does."""
-    ego_corners = ego.corners()
     first = np.inf
-    for agent in agents:
-        touching = boxes_overlap(ego_corners, agent.corners()) & agent.valid & ego.valid
-        if not touching.any():
-            continue
-        t = int(np.argmax(touching))
-        contact = shapely.centroid(shapely.intersection(shapely.Polygon(ego_corners[t]),
-                                                        shapely.Polygon(agent.corners()[t])))
+    for _, _, t, contact in first_contacts(ego, agents):
         if not hit_from_behind(contact, (ego.x[t], ego.y[t]), ego.heading[t], ego.length):
             first = min(first, float(ego.timestamps[t] - ego.timestamps[0]))
     return first
