@@ -35,6 +35,7 @@ import numpy as np
 
 from sim.closedloop.metrics import Trace, closed_loop_score
 from sim.closedloop.scenes import (
+    EGO_ACCELERATION_RANGE,
     PROCEDURAL_SCENARIOS,
     SCENARIOS,
     Walkers,
@@ -183,7 +184,8 @@ class MapClosedLoopEnv(gym.Env):
         if unknown:
             raise ValueError(f"scenarios: unknown {unknown[0]!r}; expected some of {', '.join(SCENARIOS)}")
         self.window = Window(*config.window_x, *config.window_y)
-        self.action_space = gym.spaces.Box(np.array([-5.0, -np.pi / 4]), np.array([5.0, np.pi / 4]), dtype=np.float64)
+        low, high = EGO_ACCELERATION_RANGE
+        self.action_space = gym.spaces.Box(np.array([low, -np.pi / 4]), np.array([high, np.pi / 4]), dtype=np.float64)
         self.observation_space = observation_space(config)
         self.highway = None
 
@@ -221,7 +223,9 @@ class MapClosedLoopEnv(gym.Env):
     def step(self, action):
         acceleration, steering = np.clip(np.asarray(action, dtype=np.float64), self.action_space.low,
                                          self.action_space.high)
-        normalized = np.array([acceleration / 5.0, -steering / (np.pi / 4)])  # highway-env: y down
+        low, high = EGO_ACCELERATION_RANGE
+        # ContinuousAction maps [-1, 1] onto its acceleration range; highway-env's y is down.
+        normalized = np.array([np.interp(acceleration, (low, high), (-1.0, 1.0)), -steering / (np.pi / 4)])
         env = self.highway.unwrapped
         clock = time.perf_counter()
         # Stepping the road directly, as highway-env's own step does, without its task rewards

@@ -58,7 +58,7 @@ class PlannerConfig:
     idm_time_headway: float = 1.5              # s
     idm_min_gap: float = 2.0                   # m
     idm_delta: float = 4.0
-    max_decel: float = 5.0                     # m/s^2 the rollout may brake with: what ContinuousAction allows
+    max_decel: float = 8.0                     # m/s^2 the rollout may brake with: scenes.EGO_ACCELERATION_RANGE
     corridor_margin: float = 0.5               # m beyond the two half-widths for an agent to count as ahead
     drivable_half_width: float = 2.0           # m either side of a lane centre that is drivable
     # m a proposal's footprint may leave the planner's drivable area: none, so that the metric's
@@ -193,7 +193,7 @@ def _follow_leader(agents: list[AgentForecast], cfg: PlannerConfig) -> np.ndarra
 
 def _idm_rollouts(path, agents, speed, targets, times, cfg):
     """Arc length, speed and acceleration [F, T] along ``path`` under IDM towards each of the
-    F target speeds, behind whichever agent leads in the corridor at each step."""
+    F target speeds, braking for the agent in the corridor that asks most of it at each step."""
     count, steps = len(targets), len(times)
     s, v, accel = np.zeros((count, steps)), np.zeros((count, steps)), np.zeros((count, steps))
     v[:, 0] = speed
@@ -204,19 +204,20 @@ def _idm_rollouts(path, agents, speed, targets, times, cfg):
         along, lateral = _yield_to_walkers(agents, along, lateral, half)
         reach = np.array([(cfg.ego_length + a.length) / 2 for a in agents])
         agent_speed = np.diff(along, axis=1, append=along[:, -1:]) / cfg.step
-    rows = np.arange(count)
     for k in range(steps - 1):
-        gap, leader_speed = np.full(count, np.inf), np.zeros(count)
+        interaction = np.zeros(count)
         if agents:
             ahead = along[None, :, k] - s[:, k, None]                                      # [F, A]
-            distance = np.where((np.abs(lateral[:, k]) < half) & (ahead > 0), ahead - reach, np.inf)
-            leader = np.argmin(distance, axis=1)
-            gap, leader_speed = distance[rows, leader], agent_speed[leader, k]
+            gap = np.where((np.abs(lateral[:, k]) < half) & (ahead > 0), ahead - reach, np.inf)  # [F, A]
+            closing = v[:, k, None] - agent_speed[None, :, k]                              # [F, A]
+            desired = cfg.idm_min_gap + np.maximum(0.0, v[:, k, None] * cfg.idm_time_headway + v[:, k, None] * closing
+                                                   / (2 * np.sqrt(cfg.idm_accel * cfg.idm_comfort_decel)))  # [F, A]
+            with np.errstate(divide="ignore"):
+                pressure = np.where(np.isfinite(gap), (desired / np.maximum(gap, 0.1)) ** 2, 0.0)  # [F, A]
+            # Every agent in the corridor, not only the nearest: a faster car just ahead in the
+            # next lane hid a slow one farther along the offset path (fresh seed 7500223).
+            interaction = pressure.max(axis=1)                                             # [F]
         free = 1.0 - (v[:, k] / np.maximum(targets, 0.1)) ** cfg.idm_delta
-        desired = cfg.idm_min_gap + np.maximum(0.0, v[:, k] * cfg.idm_time_headway + v[:, k] * (v[:, k] - leader_speed)
-                                               / (2 * np.sqrt(cfg.idm_accel * cfg.idm_comfort_decel)))
-        with np.errstate(divide="ignore"):
-            interaction = np.where(np.isfinite(gap), (desired / np.maximum(gap, 0.1)) ** 2, 0.0)
         accel[:, k] = np.clip(cfg.idm_accel * (free - interaction), -cfg.max_decel, cfg.idm_accel)
         v[:, k + 1] = np.maximum(0.0, v[:, k] + accel[:, k] * cfg.step)
         # The acceleration that reaches that speed: braking stops at standstill, never reverses.

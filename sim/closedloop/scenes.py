@@ -31,6 +31,10 @@ SCENARIOS = (*STOCK_SCENARIOS, *PROCEDURAL_SCENARIOS)
 PROCEDURAL_TRAFFIC_RADIUS = 250.0   # m around the ego's start where procedural roads get traffic
 PROCEDURAL_GAP = (25.0, 60.0)       # m between vehicles placed on a procedural lane
 ROUTE_LENGTH = 1500.0               # m of the ego's lane chain kept as its route
+# m/s^2 the ego may brake and accelerate with: a car's full braking on a dry road, beyond the
+# 5-6 m/s^2 highway-env's IDM cars brake with (ContinuousAction's default, +-5, left the ego
+# unable to stop behind a leader braking harder: fresh seed 7500136).
+EGO_ACCELERATION_RANGE = (-8.0, 8.0)
 
 
 def make_highway(scenario: str, config: ClosedLoopConfig, seed: int):
@@ -64,7 +68,8 @@ def make_highway(scenario: str, config: ClosedLoopConfig, seed: int):
     ego = Vehicle(inner.road, old.position, old.heading, old.speed)
     inner.road.vehicles[inner.road.vehicles.index(old)] = ego
     inner.controlled_vehicles = [ego]
-    inner.action_type = ContinuousAction(inner, longitudinal=True, lateral=True)
+    inner.action_type = ContinuousAction(inner, longitudinal=True, lateral=True,
+                                         acceleration_range=EGO_ACCELERATION_RANGE)
     inner.action_type.controlled_vehicle = ego
     return env, scene
 

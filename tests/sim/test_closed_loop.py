@@ -253,6 +253,21 @@ def test_the_planner_brakes_no_harder_than_the_action_allows():
     assert PlannerConfig().max_decel <= -env.action_space.low[0]
 
 
+def test_the_ego_brakes_at_the_asked_rate_and_harder_than_traffic_can():
+    """A leader braking at highway-env's IDM limit (6 m/s^2) left an ego held to 5 m/s^2 unable
+    to stop behind it (episode 7500136). Full braking asks for -8 m/s^2 and gets it."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    env = MapClosedLoopEnv(ClosedLoopConfig(map_source="gt", **SHORT))
+    observation, _ = env.reset(seed=3)
+    assert -env.action_space.low[0] > IDMVehicle.ACC_MAX
+    speeds = [observation["ego"][0]]
+    for _ in range(3):
+        observation, *_ = env.step(np.array([env.action_space.low[0], 0.0]))
+        speeds.append(observation["ego"][0])
+    assert np.diff(speeds) == pytest.approx(env.action_space.low[0] / env.config.hz, rel=0.05)
+
+
 def test_procedural_traffic_sees_the_car_behind_on_the_previous_lane_segment():
     """A generated road is many short lane segments. MOBIL lets a vehicle change lanes only if
     the car behind in the target lane would not have to brake hard; that car must be found on

@@ -187,11 +187,11 @@ def test_a_remembered_lane_carries_the_ego_through_a_map_that_misses_it():
 
 
 def test_proposals_keep_the_whole_footprint_on_the_road():
-    """A car sits in the left half of a one-lane road. Passing it 1 m to the right would put
-    the ego's right side 0.25 m over the edge of the 3.5 m lane: within the metric's 0.3 m
-    tolerance, which is kept for the controller's tracking error, so the planner brakes."""
+    """A car is parked half on the left verge of a one-lane road. Passing it 1 m to the right
+    would put the ego's right side 0.25 m over the edge of the 3.5 m lane: within the metric's
+    0.3 m tolerance, which is kept for the controller's tracking error, so the planner brakes."""
     one_lane = straight_road(lanes=(0,))
-    blocker = AgentForecast(np.tile([15.0, 1.3], (41, 1)), 4.5, 1.9)
+    blocker = AgentForecast(np.tile([15.0, 1.5], (41, 1)), 4.5, 1.9)
     result = plan(one_lane, [blocker], speed=10.0, speed_limit=LIMIT)
     assert result.offset != -1.0
     assert result.acceleration < 0.0
@@ -286,3 +286,16 @@ def test_the_ego_yields_to_a_walker_about_to_step_onto_its_lane():
     assert coming.trajectory[-1, 0] < 20.0 - (5.0 + 0.6) / 2
     going = plan(straight_road(), [walker(20.0, 4.0, 1.3)], speed=10.0, speed_limit=LIMIT)
     assert going.acceleration > 0
+
+
+def test_a_faster_car_just_ahead_does_not_hide_a_stopped_car_beyond_it():
+    """A car 15 m ahead at 16 m/s, half in the ego's lane, and a stopped car 9 m beyond it: the
+    ego brakes as it would for the stopped car alone (taking the nearest as the only leader, it
+    accelerated, episode 7500223)."""
+    times = np.arange(41) * 0.1
+    faster = AgentForecast(np.stack([15.0 + 16.0 * times, np.full_like(times, 1.5)], axis=1), 4.5, 1.9)
+    both = plan(straight_road(), [faster, stopped_car(24.0)], speed=10.0, speed_limit=LIMIT)
+    alone = plan(straight_road(), [stopped_car(24.0)], speed=10.0, speed_limit=LIMIT)
+    assert both.acceleration < 0.0
+    assert both.acceleration == pytest.approx(alone.acceleration)
+    assert both.trajectory[:, 0].max() < 24.0 - (5.0 + 4.5) / 2
