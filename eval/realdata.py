@@ -5,7 +5,7 @@
 
 - ``figures/real/<log id>-<timestamp>.png``: a BEV figure of each LiDAR sweep (at
   most ``FIGURES_PER_LOG`` a log, evenly spaced) with its converted map on top;
-- forecasting on the real tracks (``vmn.datasets.av2.forecast_splits``: the last
+- forecasting on the real tracks (``forecasting.datasets.av2.forecast_splits``: the last
   log by id is the test split, the others train, the last part of each train log
   is val): the forecaster trained with trajectories only and with the real
   ground-truth map, on ``REAL_EPOCHS`` epochs of the config's ``[forecast_train]``
@@ -33,6 +33,7 @@ from torch import nn
 from eval.figures import COLOURS, bev_maps
 from eval.metrics import map_ap
 from forecasting.baselines import constant_velocity
+from forecasting.datasets.av2 import find_scenarios, forecast_splits, scenario_splits
 from forecasting.evaluate import score
 from forecasting.inference import load_model as load_forecaster
 from forecasting.map_sources import forecaster_source
@@ -40,7 +41,7 @@ from forecasting.model import ForecastModelConfig
 from forecasting.samples import ForecastDataConfig, ForecastSample, extract_samples
 from forecasting.train import ForecastTrainConfig, train
 from vmn.config import from_dict
-from vmn.datasets.av2 import find_logs, find_scenarios, forecast_splits, log_frames, scenario_splits
+from vmn.datasets.av2 import find_logs, log_frames
 from vmn.io import write_json
 from vmn.types import Camera, Frame, Window
 

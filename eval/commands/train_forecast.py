@@ -16,11 +16,11 @@ scenes; validation and test stay on ``--data``'s.
 ``--kind av2`` reads a folder of Argoverse 2 sensor logs instead: tracks from each
 log's ``annotations.feather`` at its 10 Hz annotation frames, with the log's map as
 the ``gt`` source; the last log (by id) is the test split, the others train, the
-last part of each train log is val (``vmn.datasets.av2.forecast_splits``).
+last part of each train log is val (``forecasting.datasets.av2.forecast_splits``).
 ``--kind av2-scenarios`` reads Argoverse 2 motion-forecasting scenarios: one frame a
 scenario at its last observed step, seen from the focal track, its split the nearest
 folder named train / val / test below the root, test for loose scenarios
-(``vmn.datasets.av2.scenario_splits``).
+(``forecasting.datasets.av2.scenario_splits``).
 
 ``--test-data ROOT2 [--test-kind KIND]`` scores on the test split of another dataset
 instead (e.g. train on sensor logs, score on scenarios); ``--dataset`` and ``--root``
@@ -204,16 +204,16 @@ def _split_frames(data: Path, kind: str, data_config: ForecastDataConfig) -> dic
     """{"train", "val", "test"} -> frames."""
     horizon_s = data_config.future_steps * data_config.dt
     if kind == "av2":
-        from vmn.datasets.av2 import forecast_splits
+        from forecasting.datasets.av2 import forecast_splits
 
         return forecast_splits(data, horizon_s=horizon_s)
     if kind == "av2-scenarios":
-        from vmn.datasets.av2 import scenario_splits
+        from forecasting.datasets.av2 import scenario_splits
 
         return scenario_splits(data, history_s=(data_config.history_steps - 1) * data_config.dt,
                                horizon_s=horizon_s)
     if kind == "nuscenes":
-        from vmn.datasets.nuscenes import forecast_splits as nuscenes_splits
+        from forecasting.datasets.nuscenes import forecast_splits as nuscenes_splits
 
         return nuscenes_splits(data, dt=data_config.dt, train_offsets_steps=data_config.train_offsets_steps)
     return {split: load_split(data, split) for split in ("train", "val", "test")}

@@ -17,9 +17,10 @@ import torch
 
 from eval.cli import main
 from eval.config import load_config
+from forecasting.datasets.av2 import forecast_splits
 from forecasting.map_sources import GroundTruthMap
 from forecasting.samples import ForecastDataConfig, extract_samples
-from vmn.datasets.av2 import find_logs, forecast_splits
+from vmn.datasets.av2 import find_logs
 
 SAMPLE = os.environ.get("VMN_AV2_SAMPLE")
 pytestmark = pytest.mark.skipif(not SAMPLE, reason="VMN_AV2_SAMPLE is not set")
@@ -127,7 +128,7 @@ def tiny_fusion_checkpoint(tmp_path):
 def test_real_data_report_writes_figures_markdown_and_finite_numbers(short_root, tmp_path,
                                                                      tiny_fusion_checkpoint, capsys):
     from eval.realdata import real_data_report
-    from vmn.datasets.av2 import find_scenarios
+    from forecasting.datasets.av2 import find_scenarios
 
     # The short logs plus the sample's motion-forecasting scenario, all linked into one root.
     root = tmp_path / "root"

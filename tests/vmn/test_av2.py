@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import shapely
 
+from forecasting.datasets.av2 import scenario_frames, scenario_tracks
 from vmn.datasets import av2
 from vmn.datasets.av2 import (
     annotation_tracks,
@@ -15,8 +16,6 @@ from vmn.datasets.av2 import (
     load_city_map,
     log_frames,
     map_at_pose,
-    scenario_frames,
-    scenario_tracks,
 )
 
 SAMPLE = os.environ.get("VMN_AV2_SAMPLE")

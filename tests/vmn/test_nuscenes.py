@@ -11,9 +11,10 @@ import pytest
 pytest.importorskip("nuscenes.nuscenes")
 
 from eval.cli import main  # noqa: E402
+from forecasting.datasets.nuscenes import FORECAST_SETTINGS, forecast_splits  # noqa: E402
 from forecasting.map_sources import GroundTruthMap  # noqa: E402
 from forecasting.samples import ForecastDataConfig, extract_samples  # noqa: E402
-from vmn.datasets.nuscenes import FORECAST_SETTINGS, forecast_splits, open_nuscenes, scene_frames, scene_tracks  # noqa: E402
+from vmn.datasets.nuscenes import open_nuscenes, scene_frames, scene_tracks  # noqa: E402
 from vmn.types import LABELS  # noqa: E402
 
 VERSION = "v1.0-mini"
@@ -342,6 +343,7 @@ def test_train_forecast_on_nuscenes(forecast_root, tmp_path, capsys):
 
 
 def test_the_devkit_import_stays_lazy():
-    code = ("import sys, vmn.datasets.nuscenes, vmn.datasets, eval.commands.train_forecast; "
+    code = ("import sys, vmn.datasets.nuscenes, vmn.datasets, forecasting.datasets.nuscenes, "
+            "eval.commands.train_forecast; "
             "assert not [m for m in sys.modules if m.split('.')[0] == 'nuscenes'], 'nuscenes imported'")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[2])

@@ -1,4 +1,4 @@
-"""Argoverse 2 adapters: vector maps, LiDAR frames and agent tracks.
+"""Argoverse 2 adapters: vector maps, sensor frames and agent tracks.
 
 Reads a sensor log folder (``city_SE3_egovehicle.feather``, ``sensors/lidar/*.feather``,
 ``annotations.feather``, ``map/log_map_archive_*.json``) or a motion-forecasting
@@ -36,16 +36,8 @@ Map conversion (after the rules MapTR and StreamMapNet use for Argoverse 2):
 Elements are moved into the ego frame with the ego's planar pose (x, y, yaw; roll
 and pitch change BEV positions by millimetres at 30 m) and clipped to the window.
 
-Forecasting on sensor logs (``annotation_frames``, ``forecast_splits``): one
-sensorless ``Frame`` per annotation timestamp (10 Hz), frame id ``<log id>/<timestamp
-ns>``, carrying the log's tracks and its converted map at the ego pose, so that
-``forecasting.samples.extract_samples`` cuts history/future windows from it as from
-synthetic frames. The split rule for a folder of logs is in ``forecast_splits``.
-
-Forecasting on motion-forecasting scenarios (``scenario_frames``, ``find_scenarios``,
-``scenario_splits``): one sensorless ``Frame`` per scenario, at its last observed step
-(49), seen from the focal track; the split of a scenario follows the folder layout
-(rule in ``scenario_splits``).
+The forecasting splits of sensor logs and of motion-forecasting scenarios are in
+``forecasting/datasets/av2.py``.
 """
 from __future__ import annotations
 
@@ -75,11 +67,6 @@ AGENT_TYPES = {
     "BICYCLIST": "cyclist", "WHEELED_RIDER": "cyclist", "PEDESTRIAN": "pedestrian",
     "WHEELCHAIR": "pedestrian", "STROLLER": "pedestrian",
 }
-#: Steps of an Argoverse 2 scenario: 5 s observed, then 6 s of future, at 10 Hz.
-SCENARIO_OBSERVED_STEPS, SCENARIO_FUTURE_STEPS, SCENARIO_DT = 50, 60, 0.1
-SCENARIO_SPLITS = ("train", "val", "test")
-SCENARIO_TYPES = {"vehicle": "car", "bus": "bus", "pedestrian": "pedestrian", "cyclist": "cyclist",
-                  "motorcyclist": "cyclist", "riderless_bicycle": "cyclist"}
 
 
 @dataclass
@@ -285,7 +272,7 @@ def map_at_pose(city_map: CityMap, city_from_ego: np.ndarray, frame_id: str, win
 
 def read_poses(log_dir: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """(timestamps_ns [T] int64, city_from_ego [T, 4, 4]) from ``city_SE3_egovehicle.feather``."""
-    table = _read_feather(Path(log_dir) / "city_SE3_egovehicle.feather")
+    table = read_feather(Path(log_dir) / "city_SE3_egovehicle.feather")
     poses = np.tile(np.eye(4), (len(table), 1, 1))
     poses[:, :3, :3] = quaternion_matrices(table[["qw", "qx", "qy", "qz"]].to_numpy())
     poses[:, :3, 3] = table[["tx_m", "ty_m", "tz_m"]].to_numpy()
@@ -303,7 +290,7 @@ def pose_at(timestamps_ns: np.ndarray, poses: np.ndarray, t_ns: int) -> np.ndarr
 
 def read_lidar(path: str | Path) -> np.ndarray:
     """[N, 4] float32 x, y, z, intensity in the ego frame (intensity scaled to [0, 1])."""
-    table = _read_feather(Path(path))
+    table = read_feather(Path(path))
     points = table[["x", "y", "z", "intensity"]].to_numpy(dtype=np.float32)
     points[:, 3] /= 255.0
     return points
@@ -329,8 +316,8 @@ def camera_rig(log_dir: str | Path) -> dict[str, tuple[Path, np.ndarray, np.ndar
         if cameras_dir.is_dir() else []
     if not folders:
         return {}
-    intrinsics = _read_feather(log_dir / "calibration" / "intrinsics.feather").set_index("sensor_name")
-    extrinsics = _read_feather(log_dir / "calibration" / "egovehicle_SE3_sensor.feather").set_index("sensor_name")
+    intrinsics = read_feather(log_dir / "calibration" / "intrinsics.feather").set_index("sensor_name")
+    extrinsics = read_feather(log_dir / "calibration" / "egovehicle_SE3_sensor.feather").set_index("sensor_name")
     rig = {}
     for folder in folders:
         if folder.name not in intrinsics.index or folder.name not in extrinsics.index:
@@ -388,66 +375,13 @@ def find_logs(root: str | Path) -> list[Path]:
     A log folder holds ``annotations.feather`` and ``city_SE3_egovehicle.feather``;
     ``root`` itself may be one.
     """
-    logs = {folder for folder, files in _folders(root)
+    logs = {folder for folder, files in walk_folders(root)
             if "annotations.feather" in files and "city_SE3_egovehicle.feather" in files}
     ids = [log.name for log in logs]
     repeated = sorted({i for i in ids if ids.count(i) > 1})
     if repeated:
         raise ValueError(f"{root}: log {repeated[0]} appears in more than one folder")
     return sorted(logs, key=lambda log: log.name)
-
-
-def annotation_frames(log_dir: str | Path, window: Window = DEFAULT_WINDOW, classes=LABELS,
-                      reader: str = "plain") -> list[Frame]:
-    """One sensorless ``Frame`` per annotation timestamp of a sensor log, for forecasting.
-
-    Frame ids are ``<log id>/<timestamp ns>``; a frame's agents are the whole tracks
-    (``annotation_tracks``) of the objects annotated at its timestamp, plus the ego,
-    and its map is the log's map in its ego frame, centrelines included by default
-    (as in the synthetic ground truth the forecaster trains on).
-    """
-    log_dir = Path(log_dir)
-    city_map = load_city_map(find_map_archive(log_dir), reader)
-    pose_times, poses = read_poses(log_dir)
-    tracks = annotation_tracks(log_dir)
-    frames = []
-    for step, t_ns in enumerate(np.unique(_read_feather(log_dir / "annotations.feather")["timestamp_ns"])):
-        pose = pose_at(pose_times, poses, t_ns)
-        frame_id = f"{log_dir.name}/{t_ns}"
-        # Only objects seen now can be forecast or be neighbours; leaving the others out
-        # changes no sample and spares the sampler most of its work.
-        present = [t for t in tracks if t.valid[step]]
-        frames.append(Frame(frame_id, t_ns * 1e-9, [], np.zeros((0, 4), np.float32), pose,
-                            map_at_pose(city_map, pose, frame_id, window, classes), present))
-    return frames
-
-
-def forecast_splits(root: str | Path, horizon_s: float = 3.0, val_fraction: float = 0.2,
-                    window: Window = DEFAULT_WINDOW, classes=LABELS) -> dict[str, list[Frame]]:
-    """Train / val / test frames (``annotation_frames``) of the sensor logs under ``root``.
-
-    The rule, deterministic: logs sorted by id; the last log is the test split, the
-    others train. Of each train log, the frames in the last ``val_fraction`` of the
-    time that has a full future (``horizon_s`` seconds) after it are val, and only
-    frames whose future ends before that part begins are train, so no val target
-    is a train target.
-    With the sample's two logs: train and val from 7fab2350, test on adcf7d18.
-    """
-    logs = find_logs(root)
-    if len(logs) < 2:
-        raise ValueError(f"{root}: forecasting needs at least two Argoverse 2 sensor logs (annotations.feather "
-                         f"+ city_SE3_egovehicle.feather), found {len(logs)}")
-    if not 0 < val_fraction < 1:
-        raise ValueError(f"val_fraction: expected a value in (0, 1), got {val_fraction}")
-    splits = {"train": [], "val": [], "test": annotation_frames(logs[-1], window, classes)}
-    for log in logs[:-1]:
-        frames = annotation_frames(log, window, classes)
-        # Frames later than last_start have no full future; val takes the last part of the rest.
-        start, last_start = frames[0].timestamp, frames[-1].timestamp - horizon_s
-        val_start = last_start - val_fraction * (last_start - start)
-        splits["val"] += [f for f in frames if f.timestamp >= val_start]
-        splits["train"] += [f for f in frames if f.timestamp + horizon_s < val_start]
-    return splits
 
 
 def annotation_tracks(log_dir: str | Path) -> list[AgentTrack]:
@@ -457,7 +391,7 @@ def annotation_tracks(log_dir: str | Path) -> list[AgentTrack]:
     annotated. Speed is the finite difference of consecutive annotated positions.
     """
     log_dir = Path(log_dir)
-    table = _read_feather(log_dir / "annotations.feather")
+    table = read_feather(log_dir / "annotations.feather")
     pose_times, poses = read_poses(log_dir)
     times = np.unique(table["timestamp_ns"].to_numpy())
     frame_poses = np.stack([pose_at(pose_times, poses, t) for t in times])
@@ -470,79 +404,15 @@ def annotation_tracks(log_dir: str | Path) -> list[AgentTrack]:
         world = np.einsum("nij,nj->ni", frame_poses[steps], local)[:, :2]
         local_yaw = quaternion_yaw(rows[["qw", "qx", "qy", "qz"]].to_numpy())
         ego_yaw = np.arctan2(frame_poses[steps, 1, 0], frame_poses[steps, 0, 0])
-        tracks.append(_track(str(uuid), AGENT_TYPES[rows["category"].iloc[0]], seconds, steps, world,
+        tracks.append(agent_track(str(uuid), AGENT_TYPES[rows["category"].iloc[0]], seconds, steps, world,
                              local_yaw + ego_yaw, rows["length_m"].iloc[0], rows["width_m"].iloc[0]))
     ego_yaw = np.arctan2(frame_poses[:, 1, 0], frame_poses[:, 0, 0])
-    tracks.append(_track("ego", "ego", seconds, np.arange(len(times)), frame_poses[:, :2, 3], ego_yaw,
-                         *_default_size("ego")))
+    tracks.append(agent_track("ego", "ego", seconds, np.arange(len(times)), frame_poses[:, :2, 3], ego_yaw,
+                         *default_size("ego")))
     return tracks
 
 
-def scenario_tracks(scenario_dir: str | Path) -> tuple[list[AgentTrack], str]:
-    """Tracks of a motion-forecasting scenario (city frame, 10 Hz) and its focal track id.
-
-    The autonomous vehicle (track ``AV``) becomes the suite's ``ego`` track; static
-    and unknown objects are left out.
-    """
-    files = sorted(Path(scenario_dir).glob("scenario_*.parquet"))
-    if not files:
-        raise FileNotFoundError(f"{scenario_dir}: no scenario_*.parquet")
-    import pandas as pd
-
-    table = pd.read_parquet(files[0])
-    num_steps = int(table["num_timestamps"].iloc[0])
-    times = table["start_timestamp"].iloc[0] * 1e-9 + 0.1 * np.arange(num_steps)
-    tracks = []
-    for track_id, rows in table.groupby("track_id", sort=True):
-        agent_type = "ego" if track_id == "AV" else SCENARIO_TYPES.get(rows["object_type"].iloc[0])
-        if agent_type is None:
-            continue
-        steps = rows["timestep"].to_numpy()
-        speed = np.hypot(rows["velocity_x"].to_numpy(), rows["velocity_y"].to_numpy())
-        tracks.append(_track("ego" if track_id == "AV" else str(track_id), agent_type, times, steps,
-                             rows[["position_x", "position_y"]].to_numpy(), rows["heading"].to_numpy(),
-                             *_default_size(agent_type), speed=speed))
-    return tracks, str(table["focal_track_id"].iloc[0])
-
-
-def scenario_frames(scenario_dir: str | Path, keyframe_steps=(SCENARIO_OBSERVED_STEPS - 1,),
-                    window: Window = DEFAULT_WINDOW, classes=MAP_CLASSES, viewpoint: str = "focal") -> list[Frame]:
-    """Sensorless ``Frame``s of a forecasting scenario at the given time steps, for forecasting.
-
-    A frame's ``ego_pose`` is the viewpoint its map window is centred on, at the keyframe:
-    ``viewpoint="focal"`` the focal track's pose, ``"av"`` the autonomous vehicle's. The
-    focal view is the default because the official protocol scores the focal track,
-    and the AV is often too far from it for a 60 x 30 m window (102 m in the sample
-    scenario); the AV view is what an online mapper on the AV would see. Either way
-    the AV stays the ``ego`` track, a neighbour that is never a forecast target.
-    The ground-truth map comes from the scenario's map archive. Step 49 is the last
-    observed step of an Argoverse 2 scenario. Frame ids: ``<scenario id>/<step, 6 digits>``.
-    """
-    if viewpoint not in ("focal", "av"):
-        raise ValueError(f"viewpoint: expected 'focal' or 'av', got {viewpoint!r}")
-    scenario_dir = Path(scenario_dir)
-    tracks, focal = scenario_tracks(scenario_dir)
-    centre_id = focal if viewpoint == "focal" else "ego"
-    centre = next((t for t in tracks if t.track_id == centre_id), None)
-    if centre is None:
-        raise ValueError(f"{scenario_dir}: no track {centre_id!r} (the {viewpoint} viewpoint)")
-    city_map = load_city_map(find_map_archive(scenario_dir))
-    frames = []
-    for step in keyframe_steps:
-        if not centre.valid[step]:
-            raise ValueError(f"{scenario_dir}: track {centre_id!r} (the {viewpoint} viewpoint) has no pose "
-                             f"at step {step}")
-        pose = np.eye(4)
-        cos, sin = np.cos(centre.heading[step]), np.sin(centre.heading[step])
-        pose[:2, :2] = [[cos, -sin], [sin, cos]]
-        pose[:2, 3] = centre.x[step], centre.y[step]
-        frame_id = f"{scenario_dir.name}/{step:06d}"
-        frames.append(Frame(frame_id, float(centre.timestamps[step]), [], np.zeros((0, 4), np.float32), pose,
-                            map_at_pose(city_map, pose, frame_id, window, classes), tracks))
-    return frames
-
-
-def _folders(root: str | Path):
+def walk_folders(root: str | Path):
     """``(folder, file names)`` of ``root`` and every folder below it, symbolic links followed."""
     root = Path(root)
     if not root.is_dir():
@@ -554,65 +424,7 @@ def _folders(root: str | Path):
         yield Path(folder), set(files)
 
 
-def find_scenarios(root: str | Path) -> list[Path]:
-    """Scenario folders at or below ``root`` (any depth, symlinks followed), sorted by scenario id.
-
-    A scenario folder holds ``scenario_*.parquet`` and ``log_map_archive_*.json``; its
-    name is the scenario id, which must be unique under ``root``.
-    """
-    found = [folder for folder, files in _folders(root)
-             if any(f.startswith("scenario_") and f.endswith(".parquet") for f in files)
-             and any(f.startswith("log_map_archive_") and f.endswith(".json") for f in files)]
-    if not found:
-        raise ValueError(f"{root}: no Argoverse 2 forecasting scenarios (folders holding scenario_*.parquet "
-                         f"and log_map_archive_*.json)")
-    by_id: dict[str, list[Path]] = {}
-    for folder in found:
-        by_id.setdefault(folder.name, []).append(folder)
-    repeated = sorted(i for i, folders in by_id.items() if len(folders) > 1)
-    if repeated:
-        where = ", ".join(str(f) for f in sorted(by_id[repeated[0]]))
-        raise ValueError(f"{root}: scenario {repeated[0]} appears in more than one folder ({where})")
-    return sorted(found, key=lambda folder: folder.name)
-
-
-def scenario_splits(root: str | Path, history_s: float = 1.0, horizon_s: float = 3.0,
-                    window: Window = DEFAULT_WINDOW, classes=LABELS,
-                    viewpoint: str = "focal", scenarios: list[Path] | None = None) -> dict[str, list[Frame]]:
-    """Train / val / test frames (``scenario_frames``) of the scenarios under ``root``
-    (``scenarios``: what ``find_scenarios(root)`` already returned, to skip a second walk).
-
-    The split rule: a scenario's split is the name of the nearest folder called
-    ``train``, ``val`` or ``test`` between ``root`` (excluded) and the scenario folder,
-    as in the official layout ``root/{train,val,test}/<scenario id>/``. A scenario under
-    no such folder is ``test`` (evaluation only): pointing ``root`` at one split's
-    folder, or at loose scenarios, gives test frames only. The official test split
-    hides the future (its scenarios end at step 49), so it yields no scored samples;
-    score on the val folder instead (e.g. ``root/val`` as a test root).
-
-    Each scenario gives one frame, at step 49 (the last observed step), whatever the
-    split. That is the official protocol's forecast time: histories end at the last
-    observed step and futures cover the steps the official test split hides, so every
-    scored sample is cut where the official benchmark forecasts from. Training also
-    cuts samples a few steps earlier (``train_offsets_steps``). ``history_s`` (the
-    current step excluded) and ``horizon_s`` are checked against the 4.9 s of history
-    and 6 s of future that a scenario has around step 49. Centrelines are in the map
-    by default, as for the sensor logs (``annotation_frames``).
-    """
-    has_history, has_future = (SCENARIO_OBSERVED_STEPS - 1) * SCENARIO_DT, SCENARIO_FUTURE_STEPS * SCENARIO_DT
-    if history_s > has_history + 1e-9 or horizon_s > has_future + 1e-9:
-        raise ValueError(f"Argoverse 2 scenarios have {has_history:.1f} s of history and {has_future:.1f} s of "
-                         f"future around their last observed step; asked for {history_s:.1f} s and "
-                         f"{horizon_s:.1f} s")
-    splits = {name: [] for name in SCENARIO_SPLITS}
-    for scenario in find_scenarios(root) if scenarios is None else scenarios:
-        between = scenario.relative_to(root).parent.parts
-        split = next((name for name in reversed(between) if name in SCENARIO_SPLITS), "test")
-        splits[split] += scenario_frames(scenario, window=window, classes=classes, viewpoint=viewpoint)
-    return splits
-
-
-def _track(track_id, agent_type, seconds, steps, xy, heading, length, width, speed=None):
+def agent_track(track_id, agent_type, seconds, steps, xy, heading, length, width, speed=None):
     seconds = np.asarray(seconds, dtype=np.float64)
     n = len(seconds)
     x, y, yaw, spd = (np.full(n, np.nan) for _ in range(4))
@@ -629,12 +441,12 @@ def _track(track_id, agent_type, seconds, steps, xy, heading, length, width, spe
                       np.nan_to_num(spd), float(length), float(width), valid)
 
 
-def _default_size(agent_type: str) -> tuple[float, float]:
+def default_size(agent_type: str) -> tuple[float, float]:
     return {"car": (4.5, 1.9), "ego": (4.9, 2.0), "bus": (12.0, 2.6), "pedestrian": (0.6, 0.6),
             "cyclist": (1.8, 0.7)}.get(agent_type, (4.5, 1.9))
 
 
-def _read_feather(path: Path):
+def read_feather(path: Path):
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
     try:
