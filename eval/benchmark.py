@@ -33,7 +33,7 @@ from eval.provenance import map_inference, model_tables, run_map, shipped_foreca
 from eval.realdata import real_data_report
 from eval.report import render_report
 from eval.stages import Stages, key_hash
-from eval.stats import gap_closure, paired_comparison, spearman
+from eval.stats import gap_closure, spearman
 from forecasting.baselines import BASELINES
 from forecasting.evaluate import score
 from forecasting.frames_io import load_split
@@ -64,6 +64,7 @@ from vmn.model.predict import predict_frames
 from vmn.model.train import train as train_map_model
 from vmn.parallel import forked_imap, use_executor
 from vmn.protocol import keep_classes
+from vmn.stats import paired_comparison
 
 METRICS_SCHEMA_VERSION = 1
 SPLITS = ("train", "val", "test")

@@ -6,7 +6,7 @@ world-tied error at every perception update of an episode, and *flickering*, tha
 error drawn anew at every update (``ClosedLoopConfig.perturbation_draws``,
 ``sim/closedloop/env.py``). Both are equally wrong at any one update; they differ only in
 whether the error repeats, so the paired difference of the driving score over the episodes
-(``eval.stats.paired_comparison``, flickering minus coherent) is what flicker alone costs.
+(``vmn.stats.paired_comparison``, flickering minus coherent) is what flicker alone costs.
 
 For ``lateral_shift`` the closed loop's own perturbed setting (``perturbation_draws =
 "episode"``) is already the coherent one, draw for draw (one sign per episode, the same offset
@@ -16,7 +16,7 @@ setting is added too.
 """
 from __future__ import annotations
 
-from eval.stats import paired_comparison
+from vmn.stats import paired_comparison
 
 #: The per-episode metrics compared, flickering minus coherent.
 PAIRED_METRICS = ("score", "comfort", "progress")

@@ -130,6 +130,8 @@ def _paired_section(metrics: dict) -> list[str]:
     if not paired:
         return []
     lines = ["## Paired comparisons (same samples)", "",
+             "Mean differences with 95% BCa bootstrap intervals; p from a two-sided permutation test that "
+             "swaps each sample's pair.", "",
              "| comparison | metric | mean difference | 95% interval | p |", "|---|---|---|---|---|"]
     for name, per_metric in paired.items():
         for metric, result in per_metric.items():

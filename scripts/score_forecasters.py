@@ -9,7 +9,7 @@ A training run keeps two models: ``model.pt`` (the one ``[forecast_train] keep``
 samples, so the choice between them can be checked without retraining. Prints one line a
 checkpoint: minADE, minFDE, MR and the minFDE's 95% bootstrap interval. ``--paired`` adds
 each checkpoint's minFDE minus the first one's on the same agents, with its interval and
-p-value (``eval.stats.paired_comparison``, as ``vmnbench run`` reports them).
+p-value (``vmn.stats.paired_comparison``, as ``vmnbench run`` reports them).
 """
 from __future__ import annotations
 
@@ -19,13 +19,13 @@ from pathlib import Path
 import numpy as np
 
 from eval.commands.train_forecast import _split_frames
-from eval.stats import paired_comparison
 from forecasting.evaluate import score
 from forecasting.frames_io import load_split
 from forecasting.inference import load_model
 from forecasting.map_sources import forecaster_source
 from forecasting.metrics import forecast_errors
 from forecasting.samples import extract_samples
+from vmn.stats import paired_comparison
 
 
 def main(argv=None) -> int:

@@ -11,6 +11,7 @@ from sim.closedloop.env import CONSISTENCY_KEYS, ClosedLoopConfig, MapClosedLoop
 from sim.closedloop.planner import AgentForecast, PlannerConfig, plan
 from vmn.geometry import world_to_ego_xy
 from vmn.parallel import forked_imap
+from vmn.stats import bootstrap_ci
 
 TRACE_MAP_EVERY = 20  # steps between the maps a trace plot keeps
 TRACE_FRAME_EVERY = 5  # steps between the snapshots an animation of the trace shows
@@ -189,10 +190,7 @@ def summarize(results: list[dict], seed: int = 0) -> dict:
     summary["at_fault_collisions"] = int(sum(r["at_fault_collisions"] for r in results))
     summary["episodes"] = len(results)
     summary["consistency"] = summarize_consistency(results)
-    rng = np.random.default_rng(seed)
-    picks = rng.integers(0, len(results), size=(1000, len(results)))
-    summary["ci95"] = {key: [float(v) for v in np.percentile(np.array([r[key] for r in results])[picks].mean(axis=1),
-                                                            [2.5, 97.5])] for key in ("score", "progress")}
+    summary["ci95"] = {key: list(bootstrap_ci([r[key] for r in results], seed=seed)) for key in ("score", "progress")}
     return summary
 
 
