@@ -28,7 +28,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from matplotlib.figure import Figure
-from torch import nn
 
 from eval.figures import COLOURS, bev_maps
 from eval.metrics import map_ap
@@ -207,22 +206,6 @@ def _counts(samples: list[ForecastSample]) -> dict[str, int]:
     return {t: types.count(t) for t in sorted(set(types))}
 
 
-class CamerasAbsent(nn.Module):
-    """Stands in for a fusion model's camera branch on sweeps without images.
-
-    It returns zero camera BEV features, the value of "no camera evidence"; the fusion
-    layers then see only the LiDAR half of their input. The model was never trained
-    that way, so this measures a LiDAR-only use of a fusion model, not the model.
-    """
-
-    def __init__(self, channels: int, bev_size: tuple[int, int]):
-        super().__init__()
-        self.channels, self.bev_size = channels, bev_size
-
-    def forward(self, images, intrinsics, cam_to_ego) -> torch.Tensor:
-        return torch.zeros(images.shape[0], self.channels, *self.bev_size)
-
-
 def real_map_quality(checkpoint: Path, logs: list[Path], figure_dir: Path) -> dict:
     """Predict every sweep's map with a VectorMapNet checkpoint and score it against the converted map."""
     from vmn.model import load_model, predict_frames
@@ -236,9 +219,7 @@ def real_map_quality(checkpoint: Path, logs: list[Path], figure_dir: Path) -> di
                 "skipped": "camera-only model and some sweeps have no camera images"}
     if config.modality == "fusion" and not with_images:
         frames = [dataclasses.replace(f, cameras=[_blank_camera()]) for f in frames]
-        nx, ny = config.grid
-        model.bev.camera = CamerasAbsent(config.camera.out_channels,
-                                         (ny // config.bev_downsample, nx // config.bev_downsample))
+        model.without_cameras()
     predictions = predict_frames(model, frames)
     gts = [f.gt_map for f in frames]
     bev_maps(frames, predictions, figure_dir)
@@ -252,7 +233,7 @@ def real_map_quality(checkpoint: Path, logs: list[Path], figure_dir: Path) -> di
 
 
 def _blank_camera() -> Camera:
-    """A placeholder image so the fusion encoder builds its batch; ``CamerasAbsent`` ignores it."""
+    """A placeholder image so the fusion encoder builds its batch; ``without_cameras`` ignores it."""
     return Camera("ABSENT", np.zeros((2, 2, 3), np.uint8), np.eye(3), np.eye(4))
 
 
@@ -339,7 +320,7 @@ def _map_lines(result: dict | None, lidar: dict) -> list[str]:
               "ground) where the synthetic world is a flat plane with box-shaped clutter."]
     if result["modality"] == "fusion" and not result.get("camera_images"):
         lines.append("The sample has no camera images: the fusion model ran with zero camera BEV features "
-                     "(`CamerasAbsent`), an input it was never trained on.")
+                     "(`VectorMapNet.without_cameras`), an input it was never trained on.")
     lines += ["Whatever these APs are, they measure that gap, not VectorMapNet on Argoverse 2.", ""]
     return lines
 

@@ -93,6 +93,24 @@ def test_bev_extractor_shapes(frames, modality):
     assert [tuple(level.shape) for level in levels] == [(2, 32, 25, 50), (2, 32, 13, 25)]
 
 
+def test_a_fusion_model_without_cameras_sees_zero_camera_features(frames):
+    """``without_cameras``: the images no longer matter, and the fused input's camera half is 0."""
+    model = VectorMapNet(tiny_model_config("fusion")).eval()
+    batch = model.encoder(frames)
+    with torch.no_grad():
+        with_images = model.bev(batch)[0]
+        model.without_cameras()
+        blind = model.bev(batch)[0]
+        batch.images.normal_()
+        assert torch.equal(model.bev(batch)[0], blind)
+        lidar = model.bev.lidar(batch.points, batch.point_batch, len(batch))
+        camera_zeros = torch.zeros(len(batch), model.bev.camera.out_channels, *lidar.shape[2:])
+        assert torch.allclose(blind, model.bev.fuse(torch.cat([camera_zeros, lidar], dim=1)))
+    assert not torch.allclose(blind, with_images)
+    with pytest.raises(ValueError, match="fusion model's switch"):
+        VectorMapNet(tiny_model_config("lidar")).without_cameras()
+
+
 def test_camera_modality_without_images_is_a_clear_error():
     config = tiny_model_config("camera")
     frame = toy_frames(1, cameras=False)[0]

@@ -25,9 +25,10 @@ class CameraBranch(nn.Module):
         camera = config.camera
         self.encoder = ImageEncoder(camera)
         nx, ny = config.grid
-        bev_size = (ny // config.bev_downsample, nx // config.bev_downsample)
+        self.out_channels = camera.out_channels
+        self.bev_size = (ny // config.bev_downsample, nx // config.bev_downsample)
         self.ipm = IPM(camera.neck_channels, camera.out_channels, camera.plane_heights, config.window,
-                       bev_size, camera.image_size)
+                       self.bev_size, camera.image_size)
 
     def forward(self, images, intrinsics, cam_to_ego) -> torch.Tensor:
         B, N = images.shape[:2]
@@ -43,6 +44,9 @@ class BEVFeatureExtractor(nn.Module):
         self.modality = config.modality
         channels = 0
         self.camera = self.lidar = None
+        # A fusion model on sweeps without images: the camera half of the fused input is zero,
+        # the value of "no camera evidence" (``VectorMapNet.without_cameras``).
+        self.cameras_absent = False
         if config.modality in ("camera", "fusion"):
             self.camera = CameraBranch(config)
             channels += config.camera.out_channels
@@ -56,7 +60,10 @@ class BEVFeatureExtractor(nn.Module):
 
     def forward(self, batch: Batch) -> list[torch.Tensor]:
         maps = []
-        if self.camera is not None:
+        if self.camera is not None and self.cameras_absent:
+            maps.append(torch.zeros(len(batch), self.camera.out_channels, *self.camera.bev_size,
+                                    device=batch.images.device))
+        elif self.camera is not None:
             maps.append(self.camera(batch.images, batch.intrinsics, batch.cam_to_ego))
         if self.lidar is not None:
             maps.append(self.lidar(batch.points, batch.point_batch, len(batch)))

@@ -30,6 +30,16 @@ class VectorMapNet(nn.Module):
         self.generator = PolylineGenerator(config)
         self.criterion = SetCriterion(config)
 
+    def without_cameras(self) -> VectorMapNet:
+        """A fusion model for sweeps without camera images (their frames carry a placeholder image
+        for batching): the camera branch is not run and gives zero BEV features, so the fusion
+        layers see only the LiDAR half of their input. The model was never trained that way,
+        so its scores then measure a LiDAR-only use of a fusion model, not the model."""
+        if self.config.modality != "fusion":
+            raise ValueError(f"without_cameras: a fusion model's switch; this model is {self.config.modality!r}")
+        self.bev.cameras_absent = True
+        return self
+
     @property
     def device(self) -> torch.device:
         """Where the weights are (``model.to(device)`` moves them); batches must be there too."""
