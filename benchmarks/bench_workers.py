@@ -65,8 +65,9 @@ def bench_prediction(frame_count: int, workers: int) -> tuple[float, float]:
 def bench_sweep(frame_count: int, setting_count: int, workers: int, data: Path | None) -> tuple[float, float]:
     import tempfile
 
-    from eval.benchmark import _sensitivity
+    from eval.benchmark import RunContext, _sensitivity
     from eval.benchmark_config import BenchmarkConfig
+    from eval.stages import Stages
     from forecasting.frames_io import load_split
     from forecasting.inference import load_model
     from forecasting.map_sources import build_map_source
@@ -86,13 +87,15 @@ def bench_sweep(frame_count: int, setting_count: int, workers: int, data: Path |
     gt = [f.gt_map for f in frames]
     families = ("vertex_jitter", "lateral_shift", "dropout", "false_positive", "class_flip", "truncation")
     bench = BenchmarkConfig(perturbations=families[:setting_count], strengths=(0.5,))
-    quiet = dict(log=lambda line: None)
+    scratch = Path(tempfile.mkdtemp())
+    run = RunContext({}, bench, model.data_config, model.model.config.map_classes, 0, scratch, Stages(scratch),
+                     log=lambda line: None)
     first = {f.frame_id for f in frames[:2]}
-    _sensitivity(model, frames[:2], [s for s in samples if s.frame_id in first], gt[:2],
-                 BenchmarkConfig(perturbations=families[:1], strengths=(0.5,)), 0, **quiet)   # warm-up
-    alone, one = timed(lambda: _sensitivity(model, frames, samples, gt, bench, 0, **quiet))
-    shared, many = timed(lambda: _sensitivity(model, frames, samples, gt, dataclasses.replace(bench, workers=workers),
-                                              0, **quiet))
+    warm_up = dataclasses.replace(run, bench=BenchmarkConfig(perturbations=families[:1], strengths=(0.5,)))
+    _sensitivity(warm_up, model, frames[:2], [s for s in samples if s.frame_id in first], gt[:2])
+    alone, one = timed(lambda: _sensitivity(run, model, frames, samples, gt))
+    fanned_out = dataclasses.replace(run, bench=dataclasses.replace(bench, workers=workers))
+    shared, many = timed(lambda: _sensitivity(fanned_out, model, frames, samples, gt))
     close = np.allclose([p["minFDE"] for c in one["curves"].values() for p in c],
                         [p["minFDE"] for c in many["curves"].values() for p in c], atol=1e-5)
     print(f"sensitivity sweep, {len(bench.perturbations)} settings x {len(frames)} frames ({len(samples)} samples): "

@@ -20,7 +20,9 @@ import dataclasses
 import json
 import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -72,6 +74,23 @@ PAIRED = (("pred_vs_none", "none", "pred"), ("gt_vs_none", "none", "gt"), ("pred
 GAP_METRICS = ("minADE", "minFDE", "MR")
 
 
+@dataclass(frozen=True)
+class RunContext:
+    """What the stages of one ``vmnbench run`` share; each stage takes it instead of a list of
+    its parts. ``data_dir`` and ``data_hash`` are set once the dataset is generated."""
+
+    config: dict                       # the run's config tables, its class protocol applied
+    bench: BenchmarkConfig
+    forecast_data: ForecastDataConfig
+    classes: tuple[str, ...]           # the class protocol (eval/map_protocol.py)
+    seed: int
+    out_dir: Path
+    stages: Stages
+    log: Callable[[str], None]
+    data_dir: Path | None = None
+    data_hash: str | None = None       # sha256 of the dataset's manifest
+
+
 def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: bool = False,
                   pred_maps: str | Path | list | None = None, config_path: str | None = None,
                   log=print, command: str | None = None) -> dict:
@@ -94,14 +113,16 @@ def _run_benchmark(config: dict, out_dir: str | Path, seed: int, retrain: bool, 
     bench = from_dict(BenchmarkConfig, config.get("benchmark"), "benchmark")
     classes = protocol_classes(config, bench, pred_maps)
     config = with_protocol(config, classes)
-    data_config = from_dict(ForecastDataConfig, config.get("forecast_data"), "forecast_data")
     stages = Stages(out_dir, force=retrain, log=log)
+    run = RunContext(config, bench, from_dict(ForecastDataConfig, config.get("forecast_data"), "forecast_data"),
+                     classes, seed, out_dir, stages, log)
     write_run_info(out_dir, config, seed, command or f"vmnbench run --config {config_path}")
 
-    splits = _needed_splits(config, bench, stages, pred_maps)
-    data_dir = _generate(config, bench, seed, stages, splits)
+    splits = _needed_splits(run, pred_maps)
+    data_dir = _generate(run, splits)
     data_hash = file_hash(data_dir / "manifest.json")
-    pred_paths, map_pt = _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, pred_maps, log)
+    run = dataclasses.replace(run, data_dir=data_dir, data_hash=data_hash)
+    pred_paths, map_pt = _predicted_maps(run, pred_maps)
 
     frames = {split: load_split(data_dir, split) for split in splits}
     gt_test = [keep_classes(f.gt_map, classes) for f in frames["test"]]
@@ -130,33 +151,29 @@ def _run_benchmark(config: dict, out_dir: str | Path, seed: int, retrain: bool, 
 
     forecaster_paths: dict[str, Path] = {}
     for source in ("none", "gt", "pred"):   # gt before pred: a warm-started pred begins from it
-        forecaster_paths[source] = _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, seed,
-                                               stages, data_config, map_pt, forecaster_paths.get("gt"))
+        forecaster_paths[source] = _forecaster(run, source, frames, pred_paths, map_pt, forecaster_paths.get("gt"))
     metrics["run"]["forecasters"] = {source: file_hash(path) for source, path in forecaster_paths.items()}
     forecasters = {source: load_forecaster(path) for source, path in forecaster_paths.items()}
-    forecasting, errors, test_samples = _evaluate_forecasters(forecasters, frames["test"], pred_paths["test"],
-                                                              data_config, config, seed)
+    forecasting, errors, test_samples = _evaluate_forecasters(run, forecasters, frames["test"], pred_paths["test"])
     metrics["forecasting"] = forecasting
     metrics["gap_closure"] = {m: gap_closure(forecasting["none"][m], forecasting["pred"][m], forecasting["gt"][m])
                               for m in GAP_METRICS}
     metrics["paired"] = {name: {m: paired_comparison(errors[a][m], errors[b][m], seed=seed)
                                 for m in ("minADE", "minFDE", "MR")} for name, a, b in PAIRED}
-    metrics["sensitivity"] = _sensitivity(forecasters["gt"], frames["test"], test_samples["none"], gt_test, bench,
-                                          seed, classes, log)
+    metrics["sensitivity"] = _sensitivity(run, forecasters["gt"], frames["test"], test_samples["none"], gt_test)
     evaluate_seconds = time.perf_counter() - started
     if bench.closed_loop_episodes > 0:
         started = time.perf_counter()
         model_hashes = {"map": metrics["run"]["map_checkpoint"], **metrics["run"]["forecasters"]}
-        metrics["closed_loop"], flicker = _closed_loop(config, bench, seed, forecasters, map_pt, classes, out_dir,
-                                                       model_hashes)
+        metrics["closed_loop"], flicker = _closed_loop(run, forecasters, map_pt, model_hashes)
         if flicker is not None:
             metrics["closed_loop_flicker"] = flicker
-        metrics["closed_loop_sensitivity"] = _closed_loop_sensitivity(metrics["closed_loop"], metrics["sensitivity"],
-                                                                      bench, frames["test"], gt_test, seed, classes)
+        metrics["closed_loop_sensitivity"] = _closed_loop_sensitivity(run, metrics["closed_loop"],
+                                                                      metrics["sensitivity"], frames["test"], gt_test)
         stages.timings["closed-loop"] = time.perf_counter() - started
     stages.timings["evaluate"] = evaluate_seconds
     if bench.real_data:
-        metrics["real_data"] = _real_data(config, bench, seed, map_pt, out_dir, stages)
+        metrics["real_data"] = _real_data(run, map_pt)
     metrics["timings"] = {name: round(seconds, 1) for name, seconds in stages.timings.items()}
 
     figure_dir = out_dir / "figures"
@@ -165,7 +182,7 @@ def _run_benchmark(config: dict, out_dir: str | Path, seed: int, retrain: bool, 
     figure_dir.mkdir(parents=True)
     figures.bev_maps([dataclasses.replace(f, gt_map=gt) for f, gt in zip(frames["test"][:bench.figure_frames], gt_test)],
                      pred_test, figure_dir)
-    figures.forecasts_over_maps(test_samples, forecasters, frames["test"], pred_paths["test"], data_config,
+    figures.forecasts_over_maps(test_samples, forecasters, frames["test"], pred_paths["test"], run.forecast_data,
                                 figure_dir)
     figures.sensitivity_curves(metrics["sensitivity"], metrics["forecasting"], metrics["map"], figure_dir)
     write_json(out_dir / "metrics.json", metrics)
@@ -174,16 +191,16 @@ def _run_benchmark(config: dict, out_dir: str | Path, seed: int, retrain: bool, 
     return metrics
 
 
-def _real_data(config, bench, seed, map_pt, out_dir, stages) -> dict:
-    """The real-data section (``eval/realdata.py``) on ``bench.real_data``'s Argoverse 2 logs."""
-    key = {"root": str(Path(bench.real_data).resolve()), "seed": seed,
-           "map": file_hash(map_pt) if map_pt is not None else None, **model_tables(config, "forecast")}
-    stages.run("real-data", key, [out_dir / "real_data.json"],
-               lambda: real_data_report(bench.real_data, out_dir, config, map_pt, seed=seed))
-    return json.loads((out_dir / "real_data.json").read_text())
+def _real_data(run: RunContext, map_pt: Path | None) -> dict:
+    """The real-data section (``eval/realdata.py``) on ``benchmark.real_data``'s Argoverse 2 logs."""
+    key = {"root": str(Path(run.bench.real_data).resolve()), "seed": run.seed,
+           "map": file_hash(map_pt) if map_pt is not None else None, **model_tables(run.config, "forecast")}
+    run.stages.run("real-data", key, [run.out_dir / "real_data.json"],
+                   lambda: real_data_report(run.bench.real_data, run.out_dir, run.config, map_pt, seed=run.seed))
+    return json.loads((run.out_dir / "real_data.json").read_text())
 
 
-def _needed_splits(config: dict, bench: BenchmarkConfig, stages: Stages, pred_maps) -> tuple[str, ...]:
+def _needed_splits(run: RunContext, pred_maps) -> tuple[str, ...]:
     """("test",) when every model comes shipped or given (nothing to train), else all splits.
 
     The shipped or given map checkpoint stands in for the one this run would use, so that the
@@ -191,27 +208,28 @@ def _needed_splits(config: dict, bench: BenchmarkConfig, stages: Stages, pred_ma
     """
     map_pt = None
     if pred_maps is None:
-        map_pt = run_map(config, bench, stages)
+        map_pt = run_map(run.config, run.bench, run.stages)
         if map_pt is None:
             return SPLITS
-    if all(shipped_forecaster(source, config, bench, stages, map_pt) for source in ("none", "gt", "pred")):
+    if all(shipped_forecaster(source, run.config, run.bench, run.stages, map_pt) for source in ("none", "gt", "pred")):
         return ("test",)
     return SPLITS
 
 
-def _generate(config: dict, bench: BenchmarkConfig, seed: int, stages: Stages, splits: tuple[str, ...],
-              stage: str = "generate") -> Path:
-    """The dataset's directory, cached by config and seed; only ``splits`` are generated (more are
-    added to the same directory when a later run needs them)."""
+def _generate(run: RunContext, splits: tuple[str, ...], stage: str = "generate") -> Path:
+    """The dataset's directory, cached by ``run``'s data config and seed; only ``splits`` are
+    generated (more are added to the same directory when a later run needs them)."""
     # The kernels: fixed and native ones make other scenes (sim/dispatch.py).
-    key = {"data": config.get("data", {}), "sensors": config.get("sensors", {}), "seed": seed, "kernels": kernels()}
-    data_dir = Path(bench.data_root) / f"synthetic-{key_hash(key)}"
-    stages.run(stage, {**key, "splits": list(splits)}, [data_dir / "manifest.json"],
-               lambda: generate_dataset(config, data_dir, seed=seed, workers=bench.workers, splits=splits))
+    key = {"data": run.config.get("data", {}), "sensors": run.config.get("sensors", {}), "seed": run.seed,
+           "kernels": kernels()}
+    data_dir = Path(run.bench.data_root) / f"synthetic-{key_hash(key)}"
+    run.stages.run(stage, {**key, "splits": list(splits)}, [data_dir / "manifest.json"],
+                   lambda: generate_dataset(run.config, data_dir, seed=run.seed, workers=run.bench.workers,
+                                            splits=splits))
     return data_dir
 
 
-def _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, pred_maps, log) -> dict:
+def _predicted_maps(run: RunContext, pred_maps) -> tuple[dict, Path | None]:
     """Paths of predicted maps per split (a given file holding all splits, or VectorMapNet's), and
     the VectorMapNet checkpoint (None with ``--pred-maps``)."""
     if pred_maps is not None:
@@ -221,50 +239,54 @@ def _predicted_maps(config, bench, data_dir, data_hash, out_dir, seed, stages, p
                 raise FileNotFoundError(f"--pred-maps {path}: no such file")
         if len(given) == 1:
             return {split: given[0] for split in SPLITS}, None
-        merged = out_dir / "maps" / "pred-given.jsonl"   # the shards of predict-map --shard, as one file
+        merged = run.out_dir / "maps" / "pred-given.jsonl"   # the shards of predict-map --shard, as one file
         write_maps(merged, read_maps(*given))
         return {split: merged for split in SPLITS}, None
-    map_pt = _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, log)
+    map_pt = _map_checkpoint(run)
     # Train and val maps only feed the training of the predicted-map forecaster: with a shipped
     # one, the test split is all there is to predict.
-    needed = ("test",) if shipped_forecaster("pred", config, bench, stages, map_pt) else SPLITS
-    paths = {split: out_dir / "maps" / f"pred-{split}.jsonl" for split in needed}
-    inference = map_model_config(config.get("map_model"))   # the run's score threshold and decoding
+    needed = ("test",) if shipped_forecaster("pred", run.config, run.bench, run.stages, map_pt) else SPLITS
+    paths = {split: run.out_dir / "maps" / f"pred-{split}.jsonl" for split in needed}
+    inference = map_model_config(run.config.get("map_model"))   # the run's score threshold and decoding
+    device = run.bench.torch_device
 
     def predict():
-        model = load_map_model(map_pt, inference=inference).to(bench.torch_device)
-        workers = bench.workers if bench.torch_device.type == "cpu" else 1
+        model = load_map_model(map_pt, inference=inference).to(device)
+        workers = run.bench.workers if device.type == "cpu" else 1
         for split in needed:
-            write_maps(paths[split], predict_frames(model, open_dataset(data_dir, split), progress=True,
-                                                    workers=workers, seed=seed))
+            write_maps(paths[split], predict_frames(model, open_dataset(run.data_dir, split), progress=True,
+                                                    workers=workers, seed=run.seed))
 
-    key = {"checkpoint": file_hash(map_pt), "data": data_hash, "splits": list(needed),
-           "inference": map_inference(config)}
+    key = {"checkpoint": file_hash(map_pt), "data": run.data_hash, "splits": list(needed),
+           "inference": map_inference(run.config)}
     if inference.generator.decoding == "top_p":
-        key["seed"] = seed   # the maps are drawn with it
-    stages.run("predict-map", key, list(paths.values()), predict)
+        key["seed"] = run.seed   # the maps are drawn with it
+    run.stages.run("predict-map", key, list(paths.values()), predict)
     return paths, map_pt
 
 
-def _map_checkpoint(config, bench, data_dir, data_hash, out_dir, seed, stages, log) -> Path:
-    tables = {"map_model": config.get("map_model", {}), "map_train": config.get("map_train", {})}
-    given = run_map(config, bench, stages)
+def _map_checkpoint(run: RunContext) -> Path:
+    """The run's VectorMapNet: given, shipped for this map config, or trained here."""
+    tables = {"map_model": run.config.get("map_model", {}), "map_train": run.config.get("map_train", {})}
+    given = run_map(run.config, run.bench, run.stages)
     if given is not None:
-        log(f"[train-map] using the {'given' if bench.map_checkpoint else 'shipped'} checkpoint {given}")
+        run.log(f"[train-map] using the {'given' if run.bench.map_checkpoint else 'shipped'} checkpoint {given}")
         return given
-    run_dir = out_dir / "map"
-    stages.run("train-map", {**tables, "data": data_hash, "seed": seed}, [run_dir / "map.pt"],
-               lambda: train_map_model(map_model_config(tables["map_model"]), map_train_config(tables["map_train"]),
-                                       open_dataset(data_dir, "train"), open_dataset(data_dir, "val"), run_dir,
-                                       seed=seed, resume=True, device=bench.torch_device), work_dir=run_dir)
+    run_dir = run.out_dir / "map"
+    run.stages.run("train-map", {**tables, "data": run.data_hash, "seed": run.seed}, [run_dir / "map.pt"],
+                   lambda: train_map_model(map_model_config(tables["map_model"]), map_train_config(tables["map_train"]),
+                                           open_dataset(run.data_dir, "train"), open_dataset(run.data_dir, "val"),
+                                           run_dir, seed=run.seed, resume=True, device=run.bench.torch_device),
+                   work_dir=run_dir)
     return run_dir / "map.pt"
 
 
-def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, seed, stages, data_config,
-                map_pt, gt_model: Path | None) -> Path:
+def _forecaster(run: RunContext, source: str, frames: dict, pred_paths: dict, map_pt: Path | None,
+                gt_model: Path | None) -> Path:
     """The ``source`` forecaster's checkpoint: the shipped one if it matches this run, else
     trained (``pred`` as ``[forecast_pred]`` says: from scratch or from ``gt_model``)."""
-    shipped = shipped_forecaster(source, config, bench, stages, map_pt)
+    config, bench, seed = run.config, run.bench, run.seed
+    shipped = shipped_forecaster(source, config, bench, run.stages, map_pt)
     if shipped is not None:
         return shipped
     init_from = None
@@ -274,8 +296,8 @@ def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, s
     init_hash = file_hash(init_from) if init_from is not None else None
     tables = {"forecast_model": config.get("forecast_model", {}), "forecast_train": config.get("forecast_train", {}),
               "forecast_data": config.get("forecast_data", {})}
-    run_dir = out_dir / f"forecast-{source}"
-    key = {**tables, "source": source, "data": data_hash, "seed": seed,
+    run_dir = run.out_dir / f"forecast-{source}"
+    key = {**tables, "source": source, "data": run.data_hash, "seed": seed,
            "pred": file_hash(pred_paths["train"]) if source == "pred" else None}
     if init_hash is not None:   # a model that begins from nothing keeps the key it had before warm starts
         key["init_from"] = init_hash
@@ -290,21 +312,22 @@ def _forecaster(source, config, bench, frames, pred_paths, data_hash, out_dir, s
         val_source = forecaster_source(model_config, source, pred_maps=pred_paths["val"] if source == "pred" else None)
         train_frames = frames["train"]
         if extra is not None:
-            extra_dir = _generate(extra_scenes_config(config, extra["scenes"]), bench, extra["seed"], stages,
-                                  ("train",), stage="generate-extra")
+            extra_run = dataclasses.replace(run, config=extra_scenes_config(config, extra["scenes"]), seed=extra["seed"])
+            extra_dir = _generate(extra_run, ("train",), stage="generate-extra")
             train_frames = train_frames + load_split(extra_dir, "train")
-        train_forecaster(extract_training_samples(train_frames, map_source, data_config),
-                         extract_samples(frames["val"], val_source, data_config), model_config,
+        train_forecaster(extract_training_samples(train_frames, map_source, run.forecast_data),
+                         extract_samples(frames["val"], val_source, run.forecast_data), model_config,
                          from_dict(ForecastTrainConfig, tables["forecast_train"], "forecast_train"),
-                         data_config, run_dir, source, seed=seed, resume=True, init_from=init_from,
+                         run.forecast_data, run_dir, source, seed=seed, resume=True, init_from=init_from,
                          device=bench.torch_device)
 
-    stages.run(f"train-forecast-{source}", key, [run_dir / "model.pt"], work, work_dir=run_dir)
+    run.stages.run(f"train-forecast-{source}", key, [run_dir / "model.pt"], work, work_dir=run_dir)
     return run_dir / "model.pt"
 
 
-def _evaluate_forecasters(forecasters, test_frames, pred_test_path, data_config, config, seed):
+def _evaluate_forecasters(run: RunContext, forecasters: dict, test_frames: list, pred_test_path: Path):
     """Every model and baseline on the same test samples (same frames, same agents)."""
+    data_config, seed = run.forecast_data, run.seed
     results, errors, samples_by_source = {}, {}, {}
     # Cut once: every setting scores the same agents, only their maps differ.
     without_map = extract_samples(test_frames, NoMap(), data_config)
@@ -317,7 +340,7 @@ def _evaluate_forecasters(forecasters, test_frames, pred_test_path, data_config,
         trajs, probs = model.predict_samples(samples)
         results[source] = score(trajs, probs, gt, seed)
         errors[source] = forecast_errors(trajs, probs, gt)
-    num_modes = from_dict(ForecastModelConfig, config.get("forecast_model"), "forecast_model").num_modes
+    num_modes = from_dict(ForecastModelConfig, run.config.get("forecast_model"), "forecast_model").num_modes
     baselines = {name: score(*baseline(without_map, num_modes, data_config.dt), gt, seed)
                  for name, baseline in BASELINES.items()}
     ordered = {**baselines, **results}
@@ -326,19 +349,20 @@ def _evaluate_forecasters(forecasters, test_frames, pred_test_path, data_config,
     return ordered, errors, samples_by_source
 
 
-def _sensitivity(gt_model, test_frames, test_samples, gt_test, bench, seed, classes, log) -> dict:
+def _sensitivity(run: RunContext, gt_model, test_frames: list, test_samples: list, gt_test: list) -> dict:
     """Map quality against downstream error: the GT-map forecaster fed perturbed maps
     (on ``test_samples``, the test split's samples, each setting's maps swapped in).
-    The settings are independent, so ``bench.workers`` processes share them out."""
+    The settings are independent, so ``benchmark.workers`` processes share them out."""
+    bench = run.bench
     settings = [(family, strength) for family in bench.perturbations for strength in bench.strengths
                 if not (family in ("dropout", "class_flip", "truncation") and strength > 1)]
-    state = (gt_model, test_frames, test_samples, gt_test, seed, classes)
+    state = (gt_model, test_frames, test_samples, gt_test, run.seed, run.classes)
     curves, map_quality, downstream = {family: [] for family in bench.perturbations}, [], []
     for (family, strength), point in zip(settings, forked_imap(_sweep_point, state, settings, bench.workers)):
         curves[family].append(point)
         map_quality.append(point["mAP"])
         downstream.append(point["minFDE"])
-        log(f"[sensitivity] {family} {strength:g}: mAP {100 * point['mAP']:.1f}, minFDE {point['minFDE']:.3f}")
+        run.log(f"[sensitivity] {family} {strength:g}: mAP {100 * point['mAP']:.1f}, minFDE {point['minFDE']:.3f}")
     return {"spearman_map_vs_minFDE": spearman(map_quality, downstream), "curves": curves}
 
 
@@ -362,20 +386,21 @@ def _perturbed_quality(source, test_frames, gt_test, classes) -> float:
     return map_ap([source(f) for f in test_frames], gt_test, "chamfer", classes=classes)["mAP"]
 
 
-def _closed_loop_sensitivity(closed_loop: dict, sensitivity: dict, bench, test_frames, gt_test, seed,
-                             classes) -> dict:
+def _closed_loop_sensitivity(run: RunContext, closed_loop: dict, sensitivity: dict, test_frames: list,
+                             gt_test: list) -> dict:
     """Closed-loop score against map mAP over the perturbation levels (ground truth = level 0),
     with their Spearman correlation; a level's mAP is that of the same perturbation on the
     test split's maps (taken from the forecasting sweep when it has that level)."""
+    bench = run.bench
     family = bench.closed_loop_perturbation
     swept = {point["strength"]: point["mAP"] for point in sensitivity["curves"].get(family, [])}
     points = [{"setting": "gt", "strength": 0.0, "mAP": 1.0, "score": closed_loop["gt"]["score"]}]
     for strength in bench.closed_loop_strengths:
         quality = swept.get(strength)
         if quality is None:
-            source = build_map_source("perturbed", perturbation=family, strength=strength, seed=seed,
-                                      classes=classes)
-            quality = _perturbed_quality(source, test_frames, gt_test, classes)
+            source = build_map_source("perturbed", perturbation=family, strength=strength, seed=run.seed,
+                                      classes=run.classes)
+            quality = _perturbed_quality(source, test_frames, gt_test, run.classes)
         name = f"{family}@{strength:g}"
         points.append({"setting": name, "strength": strength, "mAP": quality,
                        "score": closed_loop[name]["score"]})
@@ -383,11 +408,12 @@ def _closed_loop_sensitivity(closed_loop: dict, sensitivity: dict, bench, test_f
             "spearman_map_vs_score": spearman([p["mAP"] for p in points], [p["score"] for p in points])}
 
 
-def _closed_loop(config, bench, seed, forecasters, map_pt, classes, out_dir: Path, model_hashes: dict) -> dict:
+def _closed_loop(run: RunContext, forecasters: dict, map_pt: Path | None, model_hashes: dict) -> tuple[dict, dict | None]:
     """gt, pred (VectorMapNet on live sensors), perturbed levels and none, on the same episodes,
     every map cut to the protocol's ``classes``: their summaries, and the coherent-vs-flickering
     comparison (``eval/flicker.py``; None when off). ``model_hashes``: the hashes of the map
     model and forecasters, which the episodes kept from an interrupted run must share."""
+    config, bench, seed, classes = run.config, run.bench, run.seed, run.classes
     table = dict(config.get("closed_loop", {}))
     table.pop("episodes", None)
     if "map_classes" in table and tuple(table["map_classes"]) != classes:
@@ -417,7 +443,7 @@ def _closed_loop(config, bench, seed, forecasters, map_pt, classes, out_dir: Pat
                       "planner": dataclasses.asdict(planner), "episodes": bench.closed_loop_episodes,
                       "seed": seed, "models": model_hashes, "sensors": config.get("sensors"),
                       "in_workers": bench.workers > 1}, sort_keys=True, default=str)
-    progress_path = out_dir / "closed-loop.progress.jsonl"
+    progress_path = run.out_dir / "closed-loop.progress.jsonl"
     kept = finished_episodes(progress_path, key)
     done = {(record["setting"], record["result"]["seed"]): record["result"] for record in kept}
     with EpisodeLog(progress_path, key, kept) as progress:
