@@ -41,6 +41,7 @@ from sim.closedloop.scenes import (
     Walkers,
     ego_route,
     idm_reference_progress,
+    lane_areas,
     make_highway,
     place_stopped_car,
 )
@@ -212,6 +213,7 @@ class MapClosedLoopEnv(gym.Env):
 
             self.perception = LivePerception(self.static, self.extractor, self.sensors, seed)
         self.drivable = self.static.drivable()
+        self.lane_areas = lane_areas(env.road.network, self.static)
         self.route = ego_route(env)
         self.reference_progress = idm_reference_progress(self.scenario, self.config, seed, self.route)
         self.step_index, self.time = 0, 0.0
@@ -252,7 +254,8 @@ class MapClosedLoopEnv(gym.Env):
         the planner saw."""
         ego, agents = self._traces()
         result = closed_loop_score(ego, agents, self.drivable, self.route, self.reference_progress,
-                                   self.speed_limit, crashed=bool(self.highway.unwrapped.vehicle.crashed))
+                                   self.speed_limit, crashed=bool(self.highway.unwrapped.vehicle.crashed),
+                                   lane_areas=self.lane_areas)
         clock = time.perf_counter()
         result["consistency"] = map_consistency(self.seen, self.config.map_classes)
         self._lap("consistency", clock)

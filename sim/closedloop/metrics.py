@@ -106,28 +106,80 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return overlap.reshape(shape)
 
 
+#: nuPlan's collision types (``CollisionType``), the first that applies, in this order.
+COLLISION_TYPES = ("stopped_ego", "stopped_track", "active_rear", "active_front", "active_lateral")
+
+
 def at_fault_collisions(ego: Trace, agents: list[Trace], cfg: ScoreConfig | None = None,
-                        crashed: bool = False) -> list[dict]:
-    """The first contact with each agent where the ego is at fault.
+                        crashed: bool = False, lane_areas: list | None = None) -> list[dict]:
+    """The collisions of ``collisions`` where the ego is at fault."""
+    return [event for event in collisions(ego, agents, cfg, crashed, lane_areas) if event["at_fault"]]
 
-    As in nuPlan, the ego is not at fault when stopped, or when the other party
-    hits it from behind (the contact lies behind the ego's rear axle region).
 
+def collisions(ego: Trace, agents: list[Trace], cfg: ScoreConfig | None = None,
+               crashed: bool = False, lane_areas: list | None = None) -> list[dict]:
+    """The first contact with each agent, and whether the ego is at fault, nuPlan's rule: each contact
+    gets a type (``collision_type``), and the ego is at fault for a collision with a stopped
+    road user, for one with its front edge, and for one with its side when it is not within
+    one lane then (changing lanes, or off the lanes). A road user running into the ego from
+    behind, or into its side while it keeps its lane, is at fault itself.
+
+    ``lane_areas``: shapely areas, each a lane with the lanes it continues into
+    (``sim.closedloop.scenes.lane_areas``); the ego keeps its lane when one of them holds its
+    whole footprint. None: lanes unknown, every side collision counts (the planner's
+    cautious reading of its proposals).
     ``crashed``: the simulator ended the trace on a collision of the ego (``foreseen_contacts``),
     which the recorded boxes need not show.
+    Each event: ``{"step", "time", "kind"}`` (the other party's kind), ``"type"`` and ``"at_fault"``.
     """
     cfg = ScoreConfig() if cfg is None else cfg
     last = len(ego.timestamps) - 1
+    ego_corners = ego.corners()
     events, touching_at_end = [], False
     for agent, touching, t, contact in first_contacts(ego, agents):
         touching_at_end |= bool(touching[last])
-        if _ego_at_fault(contact, (ego.x[t], ego.y[t]), ego.heading[t], ego.speed[t], ego.length, cfg):
-            events.append({"step": t, "time": float(ego.timestamps[t]), "kind": agent.kind})
+        kind = collision_type(contact, (ego.x[t], ego.y[t]), ego_corners[t], ego.speed[t], ego.heading[t],
+                              ego.length, agent.corners()[t], agent.speed[t], cfg)
+        events.append({"step": t, "time": float(ego.timestamps[t]), "kind": agent.kind, "type": kind,
+                       "at_fault": _at_fault(kind, ego_corners[t], lane_areas)})
     if crashed and not touching_at_end:
         for agent, contact, centre in foreseen_contacts(ego, agents):
-            if _ego_at_fault(contact, centre, ego.heading[last - 1], ego.speed[last - 1], ego.length, cfg):
-                events.append({"step": last, "time": float(ego.timestamps[last]), "kind": agent.kind})
+            t = last - 1
+            dt = float(ego.timestamps[last] - ego.timestamps[t])
+            ego_box, agent_box = _moved_box(ego, t, dt)[0], _moved_box(agent, t, dt)[0]
+            kind = collision_type(contact, centre, ego_box, ego.speed[t], ego.heading[t], ego.length, agent_box,
+                                  agent.speed[t], cfg)
+            events.append({"step": last, "time": float(ego.timestamps[last]), "kind": agent.kind, "type": kind,
+                           "at_fault": _at_fault(kind, ego_box, lane_areas)})
     return events
+
+
+def collision_type(contact: shapely.Point, centre, ego_box: np.ndarray, ego_speed: float, heading: float,
+                   length: float, other_box: np.ndarray, other_speed: float, cfg: ScoreConfig) -> str:
+    """nuPlan's type of a collision (one of ``COLLISION_TYPES``, the first that applies): the ego
+    stopped; the other party stopped; the contact behind the ego's rear axle region (the other
+    ran into it); the other's box across the ego's front edge (``ego_box`` [4, 2] corners in
+    ``box_corners`` order, front-left and front-right first); else a side collision."""
+    if ego_speed <= cfg.stopped_speed:
+        return "stopped_ego"
+    if other_speed <= cfg.stopped_speed:
+        return "stopped_track"
+    if hit_from_behind(contact, centre, heading, length):
+        return "active_rear"
+    if shapely.intersects(shapely.LineString(ego_box[:2]), shapely.Polygon(other_box)):
+        return "active_front"
+    return "active_lateral"
+
+
+def _at_fault(kind: str, ego_box: np.ndarray, lane_areas: list | None) -> bool:
+    if kind in ("stopped_track", "active_front"):
+        return True
+    if kind != "active_lateral":
+        return False
+    if lane_areas is None:
+        return True
+    footprint = shapely.Polygon(ego_box)
+    return not any(shapely.contains(area, footprint) for area in lane_areas)
 
 
 def first_contacts(ego: Trace, agents: list[Trace]):
@@ -180,13 +232,6 @@ def foreseen_contacts(ego: Trace, agents: list[Trace]) -> list[tuple[Trace, shap
         elif gap < nearest[0]:
             nearest = gap, (agent, contact, centre)
     return found or ([nearest[1]] if nearest[1] is not None else [])
-
-
-def _ego_at_fault(contact: shapely.Point, centre, heading: float, speed: float, length: float,
-                  cfg: ScoreConfig) -> bool:
-    """Whether the ego (centred at ``centre``, ``heading``, ``speed``) is at fault for a contact at
-    ``contact``: it is moving, and the contact is not behind its rear axle region."""
-    return bool(speed > cfg.stopped_speed and not hit_from_behind(contact, centre, heading, length))
 
 
 def hit_from_behind(contact: shapely.Point, centre, heading: float, length: float) -> bool:
@@ -302,7 +347,7 @@ def comfort_score(ego: Trace, cfg: ScoreConfig) -> float:
 
 def closed_loop_score(ego: Trace, agents: list[Trace], drivable_area, route: np.ndarray,
                       reference_progress: float, speed_limit, cfg: ScoreConfig | None = None,
-                      crashed: bool = False) -> dict:
+                      crashed: bool = False, lane_areas: list | None = None) -> dict:
     """All terms of the closed-loop score for one episode, and the score itself.
 
     Args:
@@ -312,13 +357,15 @@ def closed_loop_score(ego: Trace, agents: list[Trace], drivable_area, route: np.
         reference_progress: metres a reference driver makes along the route in the episode.
         speed_limit: m/s, a scalar or [T].
         crashed: the simulator ended the episode on a collision of the ego (see ``at_fault_collisions``).
+        lane_areas: the road's lanes, each with its continuations (see ``at_fault_collisions``).
     """
     cfg = ScoreConfig() if cfg is None else cfg
     if not (np.isfinite(reference_progress) and reference_progress > 0):
         raise ValueError(f"reference_progress: must be a positive distance, got {reference_progress}")
-    collisions = at_fault_collisions(ego, agents, cfg, crashed)
+    contacts = collisions(ego, agents, cfg, crashed, lane_areas)
+    at_fault = [event for event in contacts if event["at_fault"]]
     collision_multiplier = 1.0
-    for event in collisions:
+    for event in at_fault:
         collision_multiplier = min(collision_multiplier, 0.5 if event["kind"] == "static" else 0.0)
     outside = drivable_area_violation(ego, drivable_area)
     progress = route_progress(ego, route)
@@ -343,8 +390,9 @@ def closed_loop_score(ego: Trace, agents: list[Trace], drivable_area, route: np.
         "score": float(np.prod(list(multipliers.values())) * weighted),
         **multipliers,
         **terms,
-        "at_fault_collisions": len(collisions),
-        "collisions_per_km": len(collisions) / distance_km if distance_km > 0 else 0.0,
+        "at_fault_collisions": len(at_fault),
+        "other_collisions": len(contacts) - len(at_fault),   # the other party at fault (nuPlan's rule)
+        "collisions_per_km": len(at_fault) / distance_km if distance_km > 0 else 0.0,
         "off_road_time": float(np.sum(outside > cfg.drivable_tolerance) * step),
         "min_ttc": float(min(ttc.min(), cfg.ttc_horizon)),  # capped: beyond the projection nothing is known
         "max_outside_drivable": float(outside.max()),

@@ -60,6 +60,12 @@ class PlannerConfig:
     idm_delta: float = 4.0
     max_decel: float = 8.0                     # m/s^2 the rollout may brake with: scenes.EGO_ACCELERATION_RANGE
     corridor_margin: float = 0.5               # m beyond the two half-widths for an agent to count as ahead
+    # m by which the proposals keep clear of every forecast agent's box: a rollout grazing a car
+    # by less is scored as touching it. The rollout follows its path exactly and the ego does
+    # not: passing a car stopped across a lane line 0.25 m apart, the ego cut the curve that
+    # followed by more and touched it (fresh seed 8600355). 0.3 m changed 5 of 60 other
+    # episodes (seeds 6400000-6400059), the mean score by -0.001.
+    clearance: float = 0.3
     drivable_half_width: float = 2.0           # m either side of a lane centre that is drivable
     # m a proposal's footprint may leave the planner's drivable area: none, so that the metric's
     # 0.3 m tolerance is left for the controller's tracking error (planning to the tolerance's
@@ -148,7 +154,7 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
     offsets = cfg.lateral_offsets if on_lane else (0.0,)
     times = np.arange(0.0, cfg.horizon + 1e-9, cfg.step)
     agents = [AgentForecast(_padded(a.trajectory, len(times)), a.length, a.width, a.kind) for a in agents]
-    agent_traces = [_agent_trace(a, times) for a in agents]
+    agent_traces = [_agent_trace(a, times, cfg.clearance) for a in agents]
     score_cfg = ScoreConfig()
     targets = np.asarray(cfg.speed_fractions) * speed_limit
     best = None
@@ -263,11 +269,12 @@ def _padded(trajectory: np.ndarray, n: int) -> np.ndarray:
     return trajectory
 
 
-def _agent_trace(agent: AgentForecast, times: np.ndarray) -> Trace:
-    """The agent's forecast as the metrics' ``Trace``: heading and speed from its steps."""
+def _agent_trace(agent: AgentForecast, times: np.ndarray, clearance: float = 0.0) -> Trace:
+    """The agent's forecast as the metrics' ``Trace``, its box grown by ``clearance`` on every
+    side: heading and speed from its steps."""
     trajectory = agent.trajectory
     delta = np.gradient(trajectory, axis=0)
     heading = np.arctan2(delta[:, 1], delta[:, 0])
     speed = np.hypot(delta[:, 0], delta[:, 1]) / (times[1] - times[0])
-    return Trace(times, trajectory[:, 0], trajectory[:, 1], heading, speed, agent.length, agent.width,
-                 kind=agent.kind)
+    return Trace(times, trajectory[:, 0], trajectory[:, 1], heading, speed, agent.length + 2 * clearance,
+                 agent.width + 2 * clearance, kind=agent.kind)

@@ -188,6 +188,7 @@ def summarize(results: list[dict], seed: int = 0) -> dict:
     ``consistency``: the means of the episodes' map consistency (``summarize_consistency``)."""
     summary = {key: float(np.mean([r[key] for r in results])) for key in SUMMARY_KEYS}
     summary["at_fault_collisions"] = int(sum(r["at_fault_collisions"] for r in results))
+    summary["other_collisions"] = int(sum(r["other_collisions"] for r in results))
     summary["episodes"] = len(results)
     summary["consistency"] = summarize_consistency(results)
     summary["ci95"] = {key: list(bootstrap_ci([r[key] for r in results], seed=seed)) for key in ("score", "progress")}

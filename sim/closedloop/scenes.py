@@ -207,6 +207,33 @@ def place_stopped_car(env, distance: float) -> None:
                          or np.linalg.norm(v.position - car.position) > 15.0] + [car]
 
 
+LANE_JOIN = 1.0       # m between a lane's end and the start of a lane it continues into
+LANE_AREA_SLACK = 0.05   # m: the sampled lane outlines of a chain are joined without slivers
+
+
+def lane_areas(network, static) -> list:
+    """Each lane of ``network`` with the lanes it continues into and comes from (a start within
+    ``LANE_JOIN`` of an end), as one shapely area, world frame; the junction areas of ``static``
+    each on their own. The ego keeps its lane while one of them holds its footprint (nuPlan's
+    "in common or connected route objects"). ``static.surfaces`` lists the lanes' outlines in
+    ``network.lanes_list()`` order, then the junction areas."""
+    indices = [(a, b, i) for a, targets in network.graph.items() for b, lanes in targets.items()
+               for i in range(len(lanes))]
+    outlines = {index: shapely.Polygon(static.surfaces[k]) for k, index in enumerate(indices)}
+    ends = {index: network.get_lane(index).position(network.get_lane(index).length, 0.0) for index in indices}
+    starts = {index: network.get_lane(index).position(0.0, 0.0) for index in indices}
+    areas = []
+    for index in indices:
+        chain = [outlines[index]] + [outlines[other] for other in indices if other != index and (
+            np.linalg.norm(starts[other] - ends[index]) < LANE_JOIN
+            or np.linalg.norm(starts[index] - ends[other]) < LANE_JOIN)]
+        areas.append(shapely.union_all(chain).buffer(LANE_AREA_SLACK))
+    areas += [shapely.Polygon(surface) for surface in static.surfaces[len(indices):]]
+    for area in areas:
+        shapely.prepare(area)
+    return areas
+
+
 def ego_route(env) -> np.ndarray:
     """The ego's lane followed through its successors, world frame (y up)."""
     network, lane_index = env.road.network, env.vehicle.lane_index

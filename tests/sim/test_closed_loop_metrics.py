@@ -184,3 +184,65 @@ def test_comfort_derivatives_are_savitzky_golay():
     ego = drive(10.0 + np.sin(np.arange(50) * 0.3))
     expected = savgol_filter(ego.speed, 15, 2, deriv=2, delta=DT, mode="mirror")
     np.testing.assert_allclose(comfort_terms(ego)["lon_jerk"], expected, atol=1e-9)
+
+
+TWO_LANES = [shapely.box(-10, -4, 500, 0), shapely.box(-10, 0, 500, 4)]   # lane areas: right, left
+
+
+def test_collision_types_follow_nuplans_order():
+    """Golden cases of nuPlan's types: a stopped ego, a stopped other, hit from behind, the other
+    across the ego's front edge, else a side collision."""
+    from sim.closedloop.metrics import collision_type
+
+    cfg = ScoreConfig()
+    ego = box_corners(np.array(0.0), np.array(0.0), np.array(0.0), 4.0, 2.0)   # front edge at x = 2
+
+    def kind(other_x, other_y, ego_speed=5.0, other_speed=5.0):
+        other = box_corners(np.array(other_x), np.array(other_y), np.array(0.0), 4.0, 2.0)
+        overlap = shapely.intersection(shapely.Polygon(ego), shapely.Polygon(other))
+        return collision_type(shapely.centroid(overlap), (0.0, 0.0), ego, ego_speed, 0.0, 4.0, other, other_speed,
+                              cfg)
+
+    assert kind(3.5, 0.0, ego_speed=0.0) == "stopped_ego"
+    assert kind(3.5, 0.0, other_speed=0.0) == "stopped_track"
+    assert kind(-3.5, 0.0) == "active_rear"
+    assert kind(3.5, 0.5) == "active_front"
+    assert kind(-1.0, 1.8) == "active_lateral"
+    assert kind(0.5, 1.8) == "active_front"   # beside, but across the front corner: nuPlan's front
+
+
+def test_a_car_swerving_into_the_side_of_an_ego_that_keeps_its_lane_is_not_the_egos_fault():
+    """nuPlan: a side collision is the ego's fault only when it is not within one lane (fresh
+    seed 8600303, a car at the end of an acceleration lane swerved across two lanes into the
+    ego's side). Without lane areas every side collision counts, as the planner reads them."""
+    ego = drive(10.0, y=-2.0)
+    swerving = drive(10.0, y=np.linspace(-7.0, -1.0, 50), x0=-1.5)
+    keeping = closed_loop_score(ego, [swerving], ROAD, ROUTE, 50.0, LIMIT, lane_areas=TWO_LANES)
+    assert keeping["at_fault_collisions"] == 0 and keeping["other_collisions"] == 1
+    assert keeping["no_at_fault_collisions"] == 1.0
+    unknown = closed_loop_score(ego, [swerving], ROAD, ROUTE, 50.0, LIMIT)
+    assert unknown["at_fault_collisions"] == 1 and unknown["other_collisions"] == 0
+    straddling = drive(10.0, y=-0.5)   # over the lane line: changing lanes
+    beside = drive(10.0, y=np.linspace(-6.0, -0.5, 50), x0=-1.5)
+    changing = closed_loop_score(straddling, [beside], ROAD, ROUTE, 50.0, LIMIT, lane_areas=TWO_LANES)
+    assert changing["at_fault_collisions"] == 1 and changing["no_at_fault_collisions"] == 0.0
+
+
+def test_lane_areas_join_a_lane_to_the_lane_it_continues_into_and_not_to_its_neighbour():
+    from highway_env.road.lane import StraightLane
+    from highway_env.road.road import RoadNetwork
+
+    from sim.closedloop.scenes import lane_areas
+    from sim.roads import RoadScene
+    from sim.static_map import build_static_map
+
+    network = RoadNetwork()
+    for start, end, x0, x1 in (("a", "b", 0.0, 50.0), ("b", "c", 50.0, 100.0)):
+        for y in (0.0, 4.0):   # highway-env's y points down: the second lane is the right one
+            network.add_lane(start, end, StraightLane([x0, y], [x1, y], width=4.0))
+    static = build_static_map(RoadScene("test", network, 20.0), np.random.default_rng(0), 0.0, 0.0, 0.0)
+    areas = lane_areas(network, static)
+    across_join = shapely.Polygon(box_corners(np.array(50.0), np.array(0.0), np.array(0.0), 5.0, 2.0))
+    across_lanes = shapely.Polygon(box_corners(np.array(25.0), np.array(-2.0), np.array(0.0), 5.0, 2.0))
+    assert len(areas) == 4 and sum(shapely.contains(a, across_join) for a in areas) == 2
+    assert not any(shapely.contains(a, across_lanes) for a in areas)

@@ -299,3 +299,19 @@ def test_a_faster_car_just_ahead_does_not_hide_a_stopped_car_beyond_it():
     assert both.acceleration < 0.0
     assert both.acceleration == pytest.approx(alone.acceleration)
     assert both.trajectory[:, 0].max() < 24.0 - (5.0 + 4.5) / 2
+
+
+def test_proposals_keep_a_clearance_from_every_forecast_box():
+    """A rollout passing a car 0.2 m apart touches it once the car's box is grown by the
+    planner's clearance (0.3 m): the rollout follows its path exactly, the ego does not
+    (episode 8600355 grazed a car it had planned to pass 0.25 m apart)."""
+    from sim.closedloop.metrics import ScoreConfig, Trace
+    from sim.closedloop.planner import _agent_trace
+    from sim.closedloop.scoring import proposal_score
+
+    times = np.arange(41) * 0.1
+    ego = Trace(times, 10.0 * times, np.zeros_like(times), np.zeros_like(times), np.full_like(times, 10.0), 5.0, 2.0)
+    beside = AgentForecast(np.stack([2.0 + 10.0 * times, np.full_like(times, -2.15)], axis=1), 4.5, 1.9)
+    scored = [proposal_score(ego, [_agent_trace(beside, times, clearance)], None, 1.0, 0.0, ScoreConfig())
+              for clearance in (0.0, PlannerConfig().clearance)]
+    assert scored[0] > 0.5 and scored[1] == 0.0
