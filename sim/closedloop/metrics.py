@@ -9,6 +9,9 @@ score = (product of multipliers) x (weighted mean of the other terms), where
 - weighted terms: time-to-collision within bound (5), progress ratio (5),
   speed-limit compliance (4), comfort (2).
 
+At fault is nuPlan's rule (``collisions``): a collision with a stopped road user, one across
+the ego's front edge, or one with its side while no lane holds the ego's footprint.
+
 Thresholds are nuPlan's defaults, collected in ``ScoreConfig``. Everything is in
 the world frame, metres and seconds; traces are sampled at a fixed step.
 """
