@@ -49,6 +49,7 @@ def short_root(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 def test_forecast_splits_hold_the_test_log_out(short_root):
     config = ForecastDataConfig()
     splits = forecast_splits(short_root, horizon_s=config.future_steps * config.dt)
@@ -77,6 +78,7 @@ def test_forecast_splits_refuse_bad_roots(tmp_path):
         forecast_splits(one)
 
 
+@pytest.mark.slow
 def test_train_forecast_kind_av2_end_to_end(short_root, tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["train-forecast", "--kind", "av2", "--data", str(short_root), "--map-source", "gt",
@@ -125,6 +127,7 @@ def tiny_fusion_checkpoint(tmp_path):
     return path
 
 
+@pytest.mark.slow
 def test_real_data_report_writes_figures_markdown_and_finite_numbers(short_root, tmp_path,
                                                                      tiny_fusion_checkpoint, capsys):
     from eval.realdata import real_data_report

@@ -31,6 +31,7 @@ def quick_run(tmp_path_factory):
     return config, root, out, metrics, logs
 
 
+@pytest.mark.slow
 def test_run_writes_metrics_report_and_figures(quick_run):
     _, _, out, metrics, _ = quick_run
     on_disk = json.loads((out / "metrics.json").read_text())
@@ -63,6 +64,7 @@ def test_run_writes_metrics_report_and_figures(quick_run):
         "bev-pred-vs-gt.png", "forecasts-over-maps.png", "minFDE-vs-map-quality.png"}
 
 
+@pytest.mark.slow
 def test_a_second_run_skips_unchanged_stages_and_gives_the_same_numbers(quick_run):
     config, _, out, metrics, _ = quick_run
     logs = []
@@ -85,6 +87,7 @@ def perfect_maps(quick_run, tmp_path_factory):
     return path, gt
 
 
+@pytest.mark.slow
 def test_pred_maps_scores_another_mapper(quick_run, perfect_maps, tmp_path):
     config = quick_run[0]
     path, gt = perfect_maps
@@ -94,6 +97,7 @@ def test_pred_maps_scores_another_mapper(quick_run, perfect_maps, tmp_path):
     assert len(read_maps(path)) == len(gt)
 
 
+@pytest.mark.slow
 def test_the_quick_run_passes_the_committed_gate(quick_run, capsys):
     """The quick preset trains its models in the run, for a few steps, so its numbers follow
     the scenes the simulator makes. Those are the same on every x86-64 CPU (sim/dispatch.py), so
@@ -114,6 +118,7 @@ def test_the_quick_run_passes_the_committed_gate(quick_run, capsys):
     assert main(["regress", "--baseline", str(BASELINES), "--run", str(out)]) == 0, capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_the_gate_catches_a_degraded_mapper(quick_run, perfect_maps, tmp_path):
     """Baseline: the benchmark with perfect maps. Candidate: the same maps heavily perturbed."""
     from forecasting.perturb import perturb
@@ -138,6 +143,7 @@ def test_run_command_refuses_a_missing_config(tmp_path, capsys):
     assert "--config" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path):
     """scripts/ship_checkpoints.py packs a run's models with cards; a fresh run with them as
     benchmark.checkpoints trains nothing and scores the same; another config trains again."""
@@ -234,6 +240,7 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     card_path.write_text(json.dumps(card))
 
 
+@pytest.mark.slow
 def test_a_given_map_checkpoint_stands_in_for_training_one(quick_run, tmp_path):
     """benchmark.map_checkpoint: a map.pt trained elsewhere (e.g. under torchrun) is predicted
     with, and no map model is trained; one of another architecture is refused."""
@@ -275,6 +282,7 @@ def test_extra_forecaster_scenes_are_a_sensor_free_train_split():
         BenchmarkConfig(forecast_extra_scenes=-1)
 
 
+@pytest.mark.slow
 def test_the_run_records_its_test_split_fingerprint_from_the_bytes(quick_run):
     from vmn.datasets.synthetic import split_fingerprint
 
@@ -282,6 +290,7 @@ def test_the_run_records_its_test_split_fingerprint_from_the_bytes(quick_run):
     assert metrics["run"]["test_data"] == split_fingerprint(Path(metrics["run"]["data"]), "test")
 
 
+@pytest.mark.slow
 def test_the_map_ablation_script_trains_each_variant_and_resumes(quick_run, tmp_path):
     import subprocess
     import sys
@@ -306,6 +315,7 @@ def test_the_map_ablation_script_trains_each_variant_and_resumes(quick_run, tmp_
     assert (out / "table.md").read_text() == text and text in again.stdout
 
 
+@pytest.mark.slow
 def test_a_warm_started_pred_forecaster_begins_from_the_runs_gt_one(quick_run, tmp_path):
     """``[forecast_pred] init = "gt"``: the predicted-map forecaster starts from the GT-map one
     with its own [forecast_train] fields; its file and card record which model it began from,
@@ -416,6 +426,7 @@ def test_bad_benchmark_settings_are_refused_when_the_config_is_read(table, messa
         from_dict(BenchmarkConfig, table, "benchmark")
 
 
+@pytest.mark.slow
 def test_every_forecaster_of_a_run_records_the_protocols_classes(quick_run):
     from forecasting.checkpoint import load
 
@@ -448,6 +459,7 @@ def test_a_forecaster_class_set_other_than_the_protocols_is_refused(tmp_path):
         run_benchmark(config, tmp_path / "run", log=lambda _: None)
 
 
+@pytest.mark.slow
 def test_pred_maps_that_never_draw_a_class_of_the_protocol_are_refused(quick_run, perfect_maps, tmp_path):
     from vmn.types import VectorMap
 

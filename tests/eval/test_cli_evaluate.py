@@ -58,6 +58,7 @@ def test_bad_input_gives_a_one_line_error(tmp_path, capsys, case):
     assert not (tmp_path / "out" / "metrics.json").exists()
 
 
+@pytest.mark.slow
 def test_console_script_help():
     result = subprocess.run([sys.executable, "-m", "eval.cli", "--help"], capture_output=True, text=True)
     assert result.returncode == 0 and "evaluate" in result.stdout
@@ -93,6 +94,7 @@ def test_unknown_config_key_is_reported(tmp_path, capsys):
     assert "not a UTF-8 text file" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_gt_may_be_a_dataset_folder_and_its_split(tmp_path, capsys):
     from sim.dataset import generate_dataset, quick_config
     from vmn.datasets import open_dataset
@@ -131,6 +133,7 @@ def test_counts_below_one_are_refused_before_any_work(argv, capsys):
     assert "expected at least 1" in err or "expected an integer, got 'two'" in err
 
 
+@pytest.mark.slow
 def test_consistency_option_scores_the_maps_over_consecutive_frames(tmp_path, capsys):
     from sim.dataset import generate_dataset, quick_config
     from vmn.consistency import temporal_consistency
@@ -206,6 +209,7 @@ def many_frames(num_frames, per_class=12, seed=0):
     return preds, gts
 
 
+@pytest.mark.slow
 def test_a_file_of_many_frames_is_streamed_and_scores_as_map_ap(tmp_path, capsys):
     preds, gts = many_frames(60)
     shards = [write(tmp_path / "pred-a.jsonl", preds[::2]), write(tmp_path / "pred-b.jsonl", preds[1::2])]
@@ -230,6 +234,7 @@ def test_frames_missing_from_a_streamed_file_are_counted_in_one_line(tmp_path, c
     assert not (tmp_path / "out" / "metrics.json").exists()
 
 
+@pytest.mark.slow
 def test_evaluate_time_grows_as_the_file(tmp_path, capsys):
     """``evaluate`` on a file of 4N elements takes under 6 times what it takes on N elements
     (a quadratic step would make it 16): the least of two runs each, against noise."""

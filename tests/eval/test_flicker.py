@@ -45,6 +45,7 @@ def test_bad_pairs_are_refused_when_the_config_is_read(table, message):
         _bench(**table)
 
 
+@pytest.mark.slow
 def test_the_comparison_pairs_the_episodes_of_a_real_closed_loop():
     """Through the runner the benchmark uses: the names match, the differences are per episode."""
     from sim.closedloop.env import ClosedLoopConfig
@@ -69,6 +70,7 @@ def test_the_comparison_pairs_the_episodes_of_a_real_closed_loop():
         flicker_comparison(bench, {**results, "lateral_shift@1": reordered})
 
 
+@pytest.mark.slow
 def test_a_run_closed_loop_with_the_pair_drives_it_and_reports_it(tmp_path):
     """``eval.benchmark._closed_loop`` with the pair on: the flickering row beside the coherent one."""
     from eval.benchmark import RunContext, _closed_loop

@@ -25,6 +25,7 @@ def _task(index: int, count: int, *args: str, program: str | None = None, **env)
                           cwd=ROOT)
 
 
+@pytest.mark.slow
 def test_the_array_tasks_together_generate_the_dataset_of_one_command(tmp_path):
     from sim.dataset import generate_dataset, quick_config
 

@@ -129,6 +129,7 @@ def test_train_forecast_on_scenarios_tests_on_the_loose_one(layout, tmp_path):
     assert FOCAL in {r["track_id"] for r in records}
 
 
+@pytest.mark.slow
 @needs_sample
 def test_train_on_sensor_logs_and_score_on_a_scenario(tmp_path):
     """``--kind av2`` trains on the sample's sensor logs (cut short here), ``--test-kind`` scores a scenario."""

@@ -29,6 +29,7 @@ def test_frames_round_trip(dataset):
     assert (frames[3].agents[2].x == again[3].agents[2].x).all()
 
 
+@pytest.mark.slow
 def test_train_forecast_gt_then_perturbed(dataset, tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["train-forecast", "--map-source", "gt", "--data", str(dataset), "--out", str(out),
@@ -54,6 +55,7 @@ def test_train_forecast_gt_then_perturbed(dataset, tmp_path, capsys):
     assert json.loads((warm / "metrics.json").read_text())["init_from"] == str(out / "model.pt")
 
 
+@pytest.mark.slow
 def test_extra_data_joins_the_training_scenes_only(dataset, tmp_path, capsys):
     extra = tmp_path / "extra"
     write_frames(extra / "train" / "frames.jsonl", make_frames(2, 4, "train"))
@@ -166,6 +168,7 @@ def _script(name):
     return module
 
 
+@pytest.mark.slow
 def test_score_forecasters_rescores_what_train_forecast_reported(dataset, tmp_path, capsys):
     out, short = tmp_path / "run", tmp_path / "short"
     assert main(["train-forecast", "--map-source", "gt", "--data", str(dataset), "--out", str(out),
@@ -203,6 +206,7 @@ def test_window_reach_by_hand():
     assert reach(window, np.array([40.0, 0.0]), 0.0) == 0.0                         # past the front edge
 
 
+@pytest.mark.slow
 def test_map_gain_breakdown_groups_cover_every_agent(dataset, tmp_path, capsys):
     runs = {}
     for source in ("none", "gt"):

@@ -71,6 +71,7 @@ element = st.builds(
 maps = st.lists(st.lists(element, max_size=7).map(lambda e: VectorMap("s/1", e)), min_size=1, max_size=5)
 
 
+@pytest.mark.slow
 @settings(max_examples=60, deadline=None)
 @given(maps, st.integers(1, 5), st.integers(2, 6))
 def test_batched_map_encoding_equals_one_element_at_a_time(batch, max_polylines, n):
@@ -169,6 +170,7 @@ def inference_batch(model, samples):
     (True, {"num_heads": 4, "map_layers": 1, "motion_layers": 3}),
     (True, {"num_regions": 3, "proposals_per_region": 2, "num_modes": 3}),   # 6 proposals: fewer rows
 ])
+@pytest.mark.slow
 def test_modes_are_forward_then_select_modes_to_the_bit(many_samples, threads, n_threads, use_map, options):
     # modes() runs lean decoders, the first layer's query projection once and the regression head
     # on the chosen proposals only: the same numbers, bit for bit, at every batch size (one sample

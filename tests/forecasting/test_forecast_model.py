@@ -177,6 +177,7 @@ def test_region_centres_fit_is_seeded_and_ordered():
         fit_region_centers(endpoints[:2], 3)
 
 
+@pytest.mark.slow
 def test_overfits_a_small_batch(samples):
     torch.manual_seed(0)
     torch.set_num_threads(1)

@@ -224,6 +224,7 @@ def consistency_of(source, frames):
     return temporal_consistency([source(f) for f in frames], {f.frame_id: f.ego_pose for f in frames}, truth)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name, strength", [("lateral_shift", 0.6), ("vertex_jitter", 0.3), ("dropout", 0.3),
                                             ("class_flip", 0.3)])
 def test_coherent_perturbations_of_a_static_scene_do_not_flicker(name, strength):

@@ -40,6 +40,7 @@ def test_training_writes_safe_checkpoints_and_a_log(synthetic_frames, tmp_path):
     assert not list(tmp_path.glob(".*"))  # no temporary files left behind
 
 
+@pytest.mark.slow
 def test_same_seed_same_numbers_and_resume_matches(synthetic_frames, tmp_path, monkeypatch):
     straight = fit(synthetic_frames, tmp_path / "a", epochs=2)
     again = fit(synthetic_frames, tmp_path / "b", epochs=2)
@@ -71,6 +72,7 @@ def test_same_seed_same_numbers_and_resume_matches(synthetic_frames, tmp_path, m
     assert other["last"]["minFDE"] != straight["last"]["minFDE"]
 
 
+@pytest.mark.slow
 def test_init_from_starts_from_the_given_weights_and_regions(synthetic_frames, tmp_path):
     fit(synthetic_frames, tmp_path / "gt", seed=1)
     start = checkpoint.load(tmp_path / "gt" / "model.pt")["model"]
@@ -242,6 +244,7 @@ def ddp_fit(out, batch_size):
     return train(train_samples, val_samples, TINY, config, DATA, out, "gt", seed=0, progress=False)
 
 
+@pytest.mark.slow
 def test_ddp_with_two_gloo_processes_equals_one_process_with_twice_the_batch(tmp_path):
     import os
     import subprocess

@@ -8,6 +8,7 @@ from sim.dataset import REPO_ROOT
 QUICK = str(REPO_ROOT / "configs" / "quick.toml")
 
 
+@pytest.mark.slow
 def test_generate_and_viz_commands(tmp_path, capsys):
     out = tmp_path / "data"
     code = main(["generate", "--config", QUICK, "--out", str(out),
@@ -21,6 +22,7 @@ def test_generate_and_viz_commands(tmp_path, capsys):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_generate_only_some_splits(tmp_path, capsys):
     out = tmp_path / "data"
     sizes = ["--set", "data.train_scenes=1", "--set", "data.val_scenes=0", "--set", "data.test_scenes=1"]
@@ -43,6 +45,7 @@ def test_bad_input_is_one_line_and_status_2(tmp_path, capsys):
     assert main(["viz", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "a.png")]) == 2
 
 
+@pytest.mark.slow
 def test_generate_again_rebuilds_the_damaged_shard_the_reader_refuses(tmp_path, capsys):
     from vmn.datasets import open_dataset
 

@@ -12,6 +12,7 @@ from sim.closedloop.runner import drive_episode, drive_episodes
 SHORT = dict(scenarios=("highway",), duration_s=8.0, vehicles_count=4, lanes=2)
 
 
+@pytest.mark.slow
 def test_brakes_for_a_stopped_car_with_the_ground_truth_map():
     env = MapClosedLoopEnv(ClosedLoopConfig(map_source="gt", **SHORT))
     result = drive_episode(env, seed=3, options={"stopped_car_ahead": 90.0})
@@ -20,6 +21,7 @@ def test_brakes_for_a_stopped_car_with_the_ground_truth_map():
     assert result["used_map"] == 1.0 and result["drivable_area_compliance"] == 1.0
 
 
+@pytest.mark.slow
 def test_a_map_without_the_ego_lane_is_recorded():
     # Dropout of every element: the planner gets an empty map and must fall back.
     env = MapClosedLoopEnv(ClosedLoopConfig(map_source="perturbed", perturbation="dropout", strength=1.0, **SHORT))
@@ -29,6 +31,7 @@ def test_a_map_without_the_ego_lane_is_recorded():
         assert key in result
 
 
+@pytest.mark.slow
 def test_episodes_are_deterministic_under_a_seed():
     config = ClosedLoopConfig(map_source="gt", **{**SHORT, "duration_s": 3.0})
     first = drive_episode(MapClosedLoopEnv(config), seed=5)
@@ -37,6 +40,7 @@ def test_episodes_are_deterministic_under_a_seed():
     assert first == second
 
 
+@pytest.mark.slow
 def test_parallel_episodes_equal_sequential_ones():
     """Two worker processes drive the same episodes, in the same order, as one process does."""
     config = ClosedLoopConfig(map_source="gt", **{**SHORT, "duration_s": 2.0})
@@ -49,6 +53,7 @@ def test_parallel_episodes_equal_sequential_ones():
     np.testing.assert_allclose(runs[0][1][1]["ego"], runs[1][1][1]["ego"])
 
 
+@pytest.mark.slow
 def test_settings_in_one_pool_equal_one_run_per_setting():
     """The benchmark drives every map setting's episodes in one pool; each setting's episodes
     must come out as a run of that setting alone gives them."""
@@ -70,6 +75,7 @@ def test_settings_in_one_pool_equal_one_run_per_setting():
     assert [e["used_map"] for e in pooled["dropout"]["episodes"]] == [0.0] * 3
 
 
+@pytest.mark.slow
 def test_settings_keep_the_episodes_an_interrupted_run_drove_and_drive_the_rest(tmp_path):
     """``done`` episodes are kept, not driven again, and each episode driven reaches
     ``on_result``; through a progress file (sim/closedloop/progress.py) the results are those
@@ -131,6 +137,7 @@ class OracleMapper:
         return frame.gt_map
 
 
+@pytest.mark.slow
 def test_pred_maps_come_from_live_sensor_frames():
     from sim.config import SensorConfig
 
@@ -185,6 +192,7 @@ def test_hitting_a_walker_is_an_at_fault_collision():
     assert info["metrics"]["at_fault_collisions"] >= 1 and info["metrics"]["score"] == 0.0
 
 
+@pytest.mark.slow
 def test_procedural_ego_starts_on_a_lane_that_runs_to_the_roads_end():
     """The planner follows its lane and does not change lanes, so a generated road puts the ego
     on a lane that survives every lane drop and on-ramp merge."""
@@ -203,6 +211,7 @@ def test_procedural_ego_starts_on_a_lane_that_runs_to_the_roads_end():
     assert narrowing > 0  # some of these roads lose lanes, so the check means something
 
 
+@pytest.mark.slow
 def test_an_episode_animates_into_a_gif(tmp_path):
     from PIL import Image
 
@@ -224,6 +233,7 @@ def test_an_episode_animates_into_a_gif(tmp_path):
         animate_trace({**trace, "frames": []}, result, tmp_path / "empty.gif")
 
 
+@pytest.mark.slow
 def test_closed_loop_command_writes_the_trace_plot_and_the_gif(tmp_path):
     from eval.cli import main
 

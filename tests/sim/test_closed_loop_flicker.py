@@ -137,6 +137,7 @@ def test_map_consistency_of_a_steady_and_a_flickering_sequence():
 SHORT = dict(scenarios=("highway",), duration_s=2.0, vehicles_count=4, lanes=2, perception_every=5)
 
 
+@pytest.mark.slow
 def test_an_episode_records_the_consistency_of_the_maps_the_planner_saw():
     def run(**overrides):
         return drive_episode(MapClosedLoopEnv(ClosedLoopConfig(**{**SHORT, **overrides})), seed=3)

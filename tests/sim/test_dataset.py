@@ -21,6 +21,7 @@ def _hashes(root):
             for p in sorted(root.rglob("*.npz"))}
 
 
+@pytest.mark.slow
 def test_manifest_records_config_seed_counts_and_checksums(quick_dataset):
     root, manifest = quick_dataset
     on_disk = json.loads((root / "manifest.json").read_text())
@@ -42,6 +43,7 @@ def test_splits_are_disjoint_by_scene(quick_dataset):
         assert {f.frame_id.split("/")[0] for f in frames} == scenes[split]
 
 
+@pytest.mark.slow
 def test_same_config_and_seed_give_identical_bytes_and_workers_do_not_matter(quick_dataset, quick, tmp_path):
     root, _ = quick_dataset
     generate_dataset(quick, tmp_path / "two", seed=0, workers=2)
@@ -49,6 +51,7 @@ def test_same_config_and_seed_give_identical_bytes_and_workers_do_not_matter(qui
     assert (tmp_path / "two" / "manifest.json").read_bytes() == (root / "manifest.json").read_bytes()
 
 
+@pytest.mark.slow
 def test_another_seed_gives_another_dataset(quick_dataset, quick, tmp_path):
     root, _ = quick_dataset
     small = {**quick, "data": {**quick["data"], "train_scenes": 1, "val_scenes": 0, "test_scenes": 0}}
@@ -56,6 +59,7 @@ def test_another_seed_gives_another_dataset(quick_dataset, quick, tmp_path):
     assert _hashes(tmp_path / "s1")["train/scene-0000.npz"] != _hashes(root)["train/scene-0000.npz"]
 
 
+@pytest.mark.slow
 def test_resume_after_a_killed_run_gives_the_same_dataset(quick_dataset, quick, tmp_path):
     root, _ = quick_dataset
     partial = tmp_path / "partial"
@@ -70,6 +74,7 @@ def test_resume_after_a_killed_run_gives_the_same_dataset(quick_dataset, quick, 
     assert (partial / "manifest.json").read_bytes() == (root / "manifest.json").read_bytes()
 
 
+@pytest.mark.slow
 def test_a_test_split_alone_is_the_whole_datasets_and_completes_to_it(quick_dataset, quick, tmp_path):
     root, _ = quick_dataset
     alone = tmp_path / "test-only"
@@ -85,6 +90,7 @@ def test_a_test_split_alone_is_the_whole_datasets_and_completes_to_it(quick_data
         generate_dataset(quick, alone, seed=0, splits=("tset",))
 
 
+@pytest.mark.slow
 def test_killed_subprocess_then_resume(quick_dataset, quick, tmp_path):
     """Kill a real generating process after its first shard, resume, compare with the clean run.
     The process runs under the fixed dispatch, as `vmnbench` does, so it generates in itself
@@ -145,6 +151,7 @@ def test_generate_rebuilds_a_truncated_shard_in_place(quick_dataset, quick, tmp_
     assert len(open_dataset(copy, "test")) == len(open_dataset(root, "test"))
 
 
+@pytest.mark.slow
 def test_generate_rebuilds_a_shard_of_another_dataset_in_place(quick_dataset, quick, other_config_shard, tmp_path):
     root, _ = quick_dataset
     copy = tmp_path / "copy"
@@ -157,6 +164,7 @@ def test_generate_rebuilds_a_shard_of_another_dataset_in_place(quick_dataset, qu
     assert generate_dataset(quick, copy, seed=0)["rebuilt"] == {}
 
 
+@pytest.mark.slow
 def test_generate_rebuilds_bad_shards_of_an_unfinished_run(quick_dataset, quick, foreign_shard, tmp_path):
     """No manifest yet, so no hash to hold a shard to: a shard that is no whole zip, or whose
     scene is not the one its name says, is rebuilt."""
@@ -202,6 +210,7 @@ def test_bad_config_is_a_clear_error(tmp_path):
         generate_dataset({"data": {"layouts": ["moon"], "layout_weights": [1.0]}}, tmp_path)
 
 
+@pytest.mark.slow
 def test_classes_present_across_the_test_split_in_sensible_proportions(tmp_path, quick):
     config = {**quick, "data": {**quick["data"], "train_scenes": 0, "val_scenes": 0, "test_scenes": 4,
                                 "layouts": ["proc_junction", "proc_road", "intersection", "roundabout"],
@@ -257,6 +266,7 @@ def test_stratified_splits_take_their_layouts_and_train_scenes_do_not_change():
         data_config({"data": {**base, "stratify_layouts": ["dev"]}})
 
 
+@pytest.mark.slow
 def test_a_stratified_test_split_leaves_the_train_scenes_byte_identical(tmp_path, quick):
     config = {**quick, "data": {**quick["data"], "train_scenes": 1, "val_scenes": 0, "test_scenes": 2},
               "sensors": {**quick["sensors"], "lidar": False, "cameras": False}}
@@ -268,6 +278,7 @@ def test_a_stratified_test_split_leaves_the_train_scenes_byte_identical(tmp_path
     assert [shard["layout"] for shard in strat["splits"]["test"]] == wanted
 
 
+@pytest.mark.slow
 def test_a_scene_does_not_depend_on_the_scenes_its_process_made_before(make_scene):
     """highway-env's intersection-v0 sets IDMVehicle class attributes (jam distance, comfort
     accelerations) on reset, which changed the traffic of every later scene in the process: a

@@ -61,6 +61,7 @@ def _generate(tmp_path: Path, name: str, **env) -> tuple[dict[str, bytes], list[
     return shards, [json.loads(line) for line in log.read_text().splitlines()]
 
 
+@pytest.mark.slow
 @pinned_here
 def test_generate_makes_the_same_bytes_whatever_kernels_its_environment_picks(tmp_path):
     plain, plain_log = _generate(tmp_path, "plain")
@@ -77,6 +78,7 @@ def test_generate_makes_the_same_bytes_whatever_kernels_its_environment_picks(tm
     assert manifest["splits"]["test"][0]["sha256"]
 
 
+@pytest.mark.slow
 @pinned_here
 def test_the_settings_it_overrides_change_the_scenes_when_not_pinned(tmp_path):
     """The check above is not vacuous: with the CPU's own dispatch (VMNBENCH_NATIVE_DISPATCH=1)

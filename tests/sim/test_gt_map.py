@@ -25,6 +25,7 @@ def _poses(static, count, rng):
     return poses
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("layout", LAYOUTS)
 def test_elements_inside_window_closed_crossings_no_duplicate_dividers(layout):
     rng = np.random.default_rng(4)

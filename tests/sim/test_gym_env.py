@@ -14,6 +14,7 @@ from sim.closedloop.env import ClosedLoopConfig, MapClosedLoopEnv
 SHORT = dict(scenarios=("highway",), duration_s=0.5, vehicles_count=4, lanes=2)
 
 
+@pytest.mark.slow
 def test_import_sim_registers_the_environment_without_loading_it():
     code = ("import sys, gymnasium, sim; assert 'sim.closedloop.env' not in sys.modules; "
             "env = gymnasium.make('vmnbench/MapClosedLoop-v0'); print(type(env.unwrapped).__name__)")
@@ -22,6 +23,7 @@ def test_import_sim_registers_the_environment_without_loading_it():
     assert done.stdout.strip() == "MapClosedLoopEnv"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("source", ["gt", "none", "perturbed"])
 def test_every_observation_lies_in_the_declared_space(source):
     config = ClosedLoopConfig(map_source=source, perturbation="dropout", strength=0.5, **SHORT)
@@ -42,6 +44,7 @@ def test_every_observation_lies_in_the_declared_space(source):
     assert not env.observation_space.contains({**observation, "tracks": ["veh-0"]})
 
 
+@pytest.mark.slow
 def test_a_seed_gives_the_same_track_ids():
     ids = []
     for _ in range(2):
@@ -52,6 +55,7 @@ def test_a_seed_gives_the_same_track_ids():
     assert ids[0] == ids[1] and ids[0][0]
 
 
+@pytest.mark.slow
 def test_the_environment_passes_gymnasiums_check_env():
     env = gym.make("vmnbench/MapClosedLoop-v0", config=ClosedLoopConfig(**SHORT))
     with warnings.catch_warnings(record=True) as caught:

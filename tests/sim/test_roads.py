@@ -15,6 +15,7 @@ def _build(layout, seed):
                                    clutter_per_100m=8.0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("layout", LAYOUTS)
 def test_every_layout_builds_a_consistent_map(layout):
     scene, static = _build(layout, 1)
@@ -32,6 +33,7 @@ def test_every_layout_builds_a_consistent_map(layout):
         assert polygon.difference(drivable).area < 0.05 * polygon.area
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", range(6))
 def test_procedural_road_parameters(seed):
     scene, static = _build("proc_road", seed)

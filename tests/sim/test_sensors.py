@@ -34,6 +34,7 @@ def scene(request, make_scene):
     return make_scene(request.param, sensors={"image_width": 320, "image_height": 180})
 
 
+@pytest.mark.slow
 def test_high_intensity_ground_returns_lie_on_paint(scene):
     near, total = 0, 0
     for _, vector_map, lidar, _ in _frames(scene):
@@ -115,6 +116,7 @@ def test_rig_layout_and_calibration():
     np.testing.assert_allclose(front[:3, 2], [1, 0, 0], atol=1e-12)  # CAM_FRONT looks along ego x
 
 
+@pytest.mark.slow
 def test_static_map_is_saved_with_the_scene(make_scene):
     arrays = make_scene("proc_junction", sensors={"lidar": False, "cameras": False})
     static = StaticMap.from_arrays(arrays)

@@ -16,6 +16,7 @@ def _record(layout, seed=0, **overrides):
     return simulate(scene, static, rng, **{**SETTINGS, **overrides}), static
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("layout", ["proc_road", "proc_junction", "highway"])
 def test_recording_is_10hz_with_ego_first_and_plausible_agents(layout):
     rec, _ = _record(layout)
@@ -41,6 +42,7 @@ def test_recording_is_10hz_with_ego_first_and_plausible_agents(layout):
     assert np.median(counts) >= 2
 
 
+@pytest.mark.slow
 def test_pedestrians_walk_across_crossings():
     rec, static = _record("proc_junction", seed=1, duration_s=12.0, pedestrian_rate=12.0)
     walkers = [i for i, t in enumerate(rec.agent_types) if t == "pedestrian"]
@@ -54,6 +56,7 @@ def test_pedestrians_walk_across_crossings():
         assert np.all(rec.speed[i, valid] <= 1.6 + 1e-9)
 
 
+@pytest.mark.slow
 def test_crashed_tracks_are_invalid_from_the_crash_on():
     rec, _ = _record("proc_junction", seed=3, duration_s=12.0)
     for i in np.flatnonzero(rec.crashed):
@@ -62,6 +65,7 @@ def test_crashed_tracks_are_invalid_from_the_crash_on():
             assert not rec.valid[i, valid[-1] + 1:].any()
 
 
+@pytest.mark.slow
 def test_fast_roads_give_the_stock_highway_env_result():
     fast, _ = _record("proc_road", seed=2)
     stock, _ = _record("proc_road", seed=2, fast=False)
@@ -71,6 +75,7 @@ def test_fast_roads_give_the_stock_highway_env_result():
     np.testing.assert_array_equal(fast.heading, stock.heading)
 
 
+@pytest.mark.slow
 def test_same_seed_same_traffic():
     a, _ = _record("proc_roundabout", seed=4)
     b, _ = _record("proc_roundabout", seed=4)

@@ -229,6 +229,7 @@ angle = st.floats(-np.pi, np.pi, allow_nan=False)
 shift = st.floats(-1e3, 1e3, allow_nan=False)
 
 
+@pytest.mark.slow
 @given(st.integers(0, 10_000), angle, shift, shift)
 def test_a_rigid_motion_of_the_world_changes_nothing(seed, yaw, dx, dy):
     """Moving every pose by one rigid motion (the world moved, the maps in their ego frames the same)."""
@@ -243,6 +244,7 @@ def test_a_rigid_motion_of_the_world_changes_nothing(seed, yaw, dx, dy):
         assert after["displacement"] == pytest.approx(before["displacement"], abs=1e-6)
 
 
+@pytest.mark.slow
 @given(st.integers(0, 10_000))
 def test_c_ap_never_exceeds_ap_and_ap_is_map_aps(seed):
     poses = {**drive(4, turn=0.03), **drive(3, "scene-0001")}

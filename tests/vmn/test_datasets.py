@@ -16,6 +16,7 @@ def tiny(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 def test_frames_follow_the_contract(tiny):
     frames = open_dataset(tiny, "train")
     assert len(frames) > 0
@@ -148,6 +149,7 @@ def _copy(tiny, tmp_path):
     return copy
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sensors", [True, False])
 def test_a_valid_shard_of_another_dataset_is_refused_in_one_line_naming_it(tiny, other, tmp_path, sensors):
     copy = _copy(tiny, tmp_path)

@@ -28,6 +28,7 @@ def default_device_meta():
     torch.set_default_device("cpu")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("modality, memory", [("fusion", "box"), ("camera", "full")])
 def test_the_map_model_makes_no_tensor_off_its_device(modality, memory, default_device_meta):
     torch.set_default_device("cpu")

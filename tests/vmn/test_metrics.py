@@ -213,6 +213,7 @@ def test_false_positives_of_a_class_without_ground_truth_are_reported_not_droppe
     assert clean["unscored_classes"] == {} and clean["warnings"] == []
 
 
+@pytest.mark.slow
 def test_rings_score_as_the_per_pair_reference_scores_them():
     rng = np.random.default_rng(5)
     big = np.array([[-6.0, -2.0], [6.0, -2.0], [6.0, 2.0], [-6.0, 2.0], [-6.0, -2.0]])
@@ -251,6 +252,7 @@ def frechet_over_starts(a, b):
     return min(frechet_distance(x[::step], y) for x in starts_a for y in starts_b for step in (1, -1))
 
 
+@pytest.mark.slow
 @settings(max_examples=40, deadline=None)
 @given(ring_vertices, st.one_of(ring_vertices, polyline), st.integers(0, 18), st.booleans())
 def test_a_rings_start_never_changes_its_frechet_distance(vertices, other, k, other_is_ring):
@@ -321,6 +323,7 @@ def all_pairs_nearest(pred_frames, pred_lines, gt_frames, gt_lines, metric):
     return nearest, distance
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("metric", ["chamfer", "frechet"])
 def test_the_pruned_nearest_search_finds_what_computing_every_pair_finds(metric):
     preds, gts = mixed_maps(np.random.default_rng(11), 30)
@@ -363,6 +366,7 @@ def test_predictions_whose_every_candidate_is_pruned_are_false_positives():
         assert result["per_class"]["ped_crossing"]["AP"] == 0.0
 
 
+@pytest.mark.slow
 def test_streaming_in_blocks_in_any_frame_order_gives_map_ap_exactly():
     preds, gts = mixed_maps(np.random.default_rng(4), 40)
     expected = {metric: map_ap(preds, gts, metric) for metric in ("chamfer", "frechet")}
@@ -420,6 +424,7 @@ def road_maps(length, frames=2, seed=0):
     return preds, gts
 
 
+@pytest.mark.slow
 def test_scoring_time_grows_as_the_number_of_elements(tmp_path):
     """A file of 4N elements (frames of a road 4 times as long: more than _TREE_MIN_GT ground truths
     of a class in a frame) scores in under 6 times the time of N; quadratic growth would take 16."""
@@ -462,6 +467,7 @@ def repeated_frame_files(tmp_path, num_frames):
     return paths
 
 
+@pytest.mark.slow
 def test_streamed_scoring_memory_does_not_grow_with_the_file(tmp_path):
     """Peak traced memory of reading and scoring a file of 4N elements against one of N: the
     difference is what is kept per prediction (about 50 bytes), not the maps (reading the files

@@ -342,6 +342,7 @@ def test_train_forecast_on_nuscenes(forecast_root, tmp_path, capsys):
     assert FORECAST_SETTINGS in error and "\n" not in error
 
 
+@pytest.mark.slow
 def test_the_devkit_import_stays_lazy():
     code = ("import sys, vmn.datasets.nuscenes, vmn.datasets, forecasting.datasets.nuscenes, "
             "eval.commands.train_forecast; "

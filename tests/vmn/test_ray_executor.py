@@ -32,6 +32,7 @@ def _draw(state, item):
     return item, (draws + offsets[item % len(offsets)]).tolist(), os.getpid(), torch.get_num_threads()
 
 
+@pytest.mark.slow
 def test_a_work_list_gives_the_local_executors_results_in_order(ray_cluster):
     items = list(range(10))
     local = list(forked_imap(_draw, (np.zeros(4), None), items, workers=2))
@@ -53,6 +54,7 @@ def _dies_on_its_first_try(state, item):
     return item * item
 
 
+@pytest.mark.slow
 def test_a_worker_that_dies_is_retried_and_the_result_is_unchanged(ray_cluster, tmp_path):
     with use_executor("ray"):
         assert list(imap(_dies_on_its_first_try, str(tmp_path), range(5), workers=2)) == [0, 1, 4, 9, 16]
@@ -67,6 +69,7 @@ def _refuses_one(state, item):
     return item
 
 
+@pytest.mark.slow
 def test_an_exception_of_the_work_is_raised_as_itself_and_not_retried(ray_cluster, tmp_path):
     with use_executor("ray"), pytest.raises(ValueError, match="item 1: refused"):
         list(imap(_refuses_one, str(tmp_path), range(3), workers=2))
@@ -86,6 +89,7 @@ def _files(root: Path) -> dict[str, bytes]:
         "manifest.json": (root / "manifest.json").read_bytes()}
 
 
+@pytest.mark.slow
 def test_generation_on_ray_writes_the_same_shards_byte_for_byte(ray_cluster, tmp_path):
     """The tasks start under the fixed SIMD dispatch of sim/dispatch.py (runtime_env env_vars), as
     the local pinned pool does: this unpinned test process's own kernels would give other bytes."""
@@ -131,6 +135,7 @@ def test_a_bad_executor_setting_is_refused_when_the_config_is_read(table, messag
     (["--ray-address", "ray://head:10001"], {"executor": "ray", "ray_address": "ray://head:10001"}),
     ([], {}),
 ])
+@pytest.mark.slow
 def test_run_sets_the_executor_from_its_flags(monkeypatch, tmp_path, flags, expected):
     import eval.benchmark
     from eval.cli import main

@@ -41,6 +41,7 @@ def test_map_files_of_shards_read_as_one_and_duplicates_are_refused(tmp_path):
         read_maps(tmp_path / "a.jsonl", tmp_path / "a.jsonl")
 
 
+@pytest.mark.slow
 def test_sharded_generation_merges_into_the_unsharded_dataset(tmp_path):
     from sim.dataset import generate_dataset, quick_config
 
@@ -53,6 +54,7 @@ def test_sharded_generation_merges_into_the_unsharded_dataset(tmp_path):
     assert (tmp_path / "sharded" / "manifest.json").read_bytes() == (tmp_path / "plain" / "manifest.json").read_bytes()
 
 
+@pytest.mark.slow
 def test_closed_loop_shards_merge_into_the_unsharded_episodes(tmp_path, capsys):
     from eval.cli import main
 
@@ -78,6 +80,7 @@ def test_closed_loop_shards_merge_into_the_unsharded_episodes(tmp_path, capsys):
     assert "--shard '2/2'" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_an_interrupted_closed_loop_run_resumes_without_redriving(tmp_path, capsys, monkeypatch):
     """Episodes reach disk as they end; --resume keeps them and drives the rest, and the
     result equals an uninterrupted run. A changed config starts afresh."""

@@ -38,6 +38,7 @@ def _state(path):
     return torch.load(path, weights_only=True)["model"]
 
 
+@pytest.mark.slow
 def test_tiny_model_overfits_two_frames(frames, overfit_run):
     out, summary = overfit_run
     first, last = summary["history"][0]["train"], summary["history"][-1]["train"]
@@ -58,6 +59,7 @@ def test_tiny_model_overfits_two_frames(frames, overfit_run):
     assert map_ap(predictions, [f.gt_map for f in frames], metric="chamfer")["mAP"] > 0.9
 
 
+@pytest.mark.slow
 def test_same_seed_same_weights_other_seed_different(frames, tmp_path):
     runs = {}
     for name, seed in (("a", 1), ("b", 1), ("c", 2)):
@@ -67,6 +69,7 @@ def test_same_seed_same_weights_other_seed_different(frames, tmp_path):
     assert not all(torch.equal(runs["a"][k], runs["c"][k]) for k in runs["a"])
 
 
+@pytest.mark.slow
 def test_resume_continues_exactly(frames, tmp_path):
     config, train_config = tiny_model_config("lidar"), tiny_train_config(4, finetune_epochs=1)
     train(config, train_config, frames, frames, tmp_path / "straight", seed=3, **QUIET)
@@ -88,6 +91,7 @@ def test_resume_with_another_config_is_refused(frames, tmp_path):
         train(tiny_model_config("fusion"), tiny_train_config(2), frames, [], tmp_path, resume=True, **QUIET)
 
 
+@pytest.mark.slow
 def test_resume_with_a_shortened_schedule_equals_a_fresh_short_run(frames, tmp_path):
     """A long run cut short on resume (decay moved, but after the epochs done) is exactly the
     short run; moving the decay before the finished epochs is refused."""
@@ -105,6 +109,7 @@ def test_resume_with_a_shortened_schedule_equals_a_fresh_short_run(frames, tmp_p
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+@pytest.mark.slow
 def test_init_from_is_a_recorded_warm_restart(frames, tmp_path):
     """--init-from starts from the given weights (not a fresh init), records where they came
     from, keeps that record across --resume, and refuses a model of another [map_model]."""
@@ -179,6 +184,7 @@ def test_ranks_get_disjoint_equal_shards():
     assert len(odd[0]) == len(odd[1]) == 2
 
 
+@pytest.mark.slow
 def test_corrupt_missing_and_mismatched_checkpoints_fail_clearly(overfit_run, tmp_path):
     out, _ = overfit_run
     with pytest.raises(CheckpointError, match="no such checkpoint"):
@@ -203,6 +209,7 @@ def test_corrupt_missing_and_mismatched_checkpoints_fail_clearly(overfit_run, tm
         load_model(other)
 
 
+@pytest.mark.slow
 def test_saved_and_loaded_models_predict_identically(frames, overfit_run):
     out, _ = overfit_run
     a, b = load_model(out / "map.pt"), load_model(out / "map.pt")
@@ -211,6 +218,7 @@ def test_saved_and_loaded_models_predict_identically(frames, overfit_run):
     assert (out / "map.json").is_file() and (out / "last.json").is_file()
 
 
+@pytest.mark.slow
 def test_a_run_may_set_a_trained_models_inference_settings(frames, overfit_run):
     """load_model(inference=...) replaces the score threshold, element cap, vertex window and extent
     rescoring the model was trained with (and nothing it learnt): a threshold of 1 keeps no element,
@@ -247,6 +255,7 @@ def test_a_run_may_set_a_trained_models_inference_settings(frames, overfit_run):
     assert any(r.score < p.score for r, p in zip(rescored, plain))
 
 
+@pytest.mark.slow
 def test_a_command_changes_only_the_inference_settings_it_names(frames, overfit_run, tmp_path):
     """``predict-map --set map_model.detector.max_elements=1`` changes the cap alone: the
     checkpoint's other inference settings stay, rather than falling back to the defaults."""
@@ -329,6 +338,7 @@ with open(os.path.join({out!r}, "rank" + os.environ["RANK"] + ".txt"), "w") as h
 """
 
 
+@pytest.mark.slow
 def test_ddp_with_two_gloo_processes(tmp_path):
     script = tmp_path / "ddp_train.py"
     script.write_text(DDP_SCRIPT.format(helpers=str(Path(__file__).parent), out=str(tmp_path / "run")))
@@ -343,6 +353,7 @@ def test_ddp_with_two_gloo_processes(tmp_path):
     assert load_checkpoint(tmp_path / "run" / "map.pt")["model"]
 
 
+@pytest.mark.slow
 def test_predicting_in_two_processes_gives_the_maps_of_one(frames, overfit_run):
     """``workers=2`` shares the same batches out to two forked processes of one thread each:
     greedy maps equal those of one process with one thread (this module's setting), in order."""
@@ -355,6 +366,7 @@ def test_predicting_in_two_processes_gives_the_maps_of_one(frames, overfit_run):
     assert [m.elements for m in shared] == [m.elements for m in alone]
 
 
+@pytest.mark.slow
 def test_top_p_maps_depend_on_the_seed_alone_not_on_workers_or_earlier_draws(frames, overfit_run):
     """Each batch draws from a generator seeded by ``seed`` and the batch: the same maps from one
     process or two, whatever drew random numbers before."""
