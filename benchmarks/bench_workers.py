@@ -87,8 +87,8 @@ def bench_sweep(frame_count: int, setting_count: int, workers: int, data: Path |
     gt = [f.gt_map for f in frames]
     families = ("vertex_jitter", "lateral_shift", "dropout", "false_positive", "class_flip", "truncation")
     bench = BenchmarkConfig(perturbations=families[:setting_count], strengths=(0.5,))
-    scratch = Path(tempfile.mkdtemp())
-    run = RunContext({}, bench, model.data_config, model.model.config.map_classes, 0, scratch, Stages(scratch),
+    unused = Path(tempfile.gettempdir())   # the sweep writes no file and runs no stage
+    run = RunContext({}, bench, model.data_config, model.model.config.map_classes, 0, unused, Stages(unused),
                      log=lambda line: None)
     first = {f.frame_id for f in frames[:2]}
     warm_up = dataclasses.replace(run, bench=BenchmarkConfig(perturbations=families[:1], strengths=(0.5,)))

@@ -22,10 +22,6 @@ LEVEL = 0.95
 BATCH_VALUES = 4_000_000
 
 
-def _mean(values: np.ndarray, axis: int = -1) -> np.ndarray:
-    return np.mean(values, axis=axis)
-
-
 def _mean_difference(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
     return np.mean(b - a, axis=axis)
 
@@ -47,7 +43,7 @@ def bootstrap_ci(values, resamples: int = RESAMPLES, seed: int = 0, level: float
     values = _checked(values, "values")
     if np.ptp(values) == 0:
         return float(values[0]), float(values[0])
-    result = stats.bootstrap((values,), _mean, n_resamples=resamples, confidence_level=level, method="BCa",
+    result = stats.bootstrap((values,), np.mean, n_resamples=resamples, confidence_level=level, method="BCa",
                              vectorized=True, batch=max(1, BATCH_VALUES // len(values)),
                              random_state=np.random.default_rng(seed))
     low, high = result.confidence_interval
@@ -62,10 +58,13 @@ def paired_comparison(a, b, resamples: int = RESAMPLES, seed: int = 0) -> dict:
     if a.shape != b.shape:
         raise ValueError(f"a, b: expected two 1-D arrays over the same samples, got {a.shape} and {b.shape}")
     difference = b - a
-    if np.ptp(difference) == 0 and difference[0] == 0:
-        return {"mean_diff": 0.0, "ci95": [0.0, 0.0], "p_value": 1.0}
-    test = stats.permutation_test((a, b), _mean_difference, permutation_type="samples", vectorized=True,
-                                  n_resamples=resamples, alternative="two-sided",
-                                  batch=max(1, BATCH_VALUES // len(a)), random_state=np.random.default_rng(seed))
+    # One sample: swapping its pair gives the same |mean difference|, so the exact p-value is 1
+    # (scipy's test needs two samples).
+    p_value = 1.0
+    if len(a) > 1:
+        p_value = stats.permutation_test((a, b), _mean_difference, permutation_type="samples", vectorized=True,
+                                         n_resamples=resamples, alternative="two-sided",
+                                         batch=max(1, BATCH_VALUES // len(a)),
+                                         random_state=np.random.default_rng(seed)).pvalue
     low, high = bootstrap_ci(difference, resamples, seed)
-    return {"mean_diff": float(difference.mean()), "ci95": [low, high], "p_value": float(test.pvalue)}
+    return {"mean_diff": float(difference.mean()), "ci95": [low, high], "p_value": float(p_value)}

@@ -109,10 +109,6 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return overlap.reshape(shape)
 
 
-#: nuPlan's collision types (``CollisionType``), the first that applies, in this order.
-COLLISION_TYPES = ("stopped_ego", "stopped_track", "active_rear", "active_front", "active_lateral")
-
-
 def at_fault_collisions(ego: Trace, agents: list[Trace], cfg: ScoreConfig | None = None,
                         crashed: bool = False, lane_areas: list | None = None) -> list[dict]:
     """The collisions of ``collisions`` where the ego is at fault."""
@@ -146,10 +142,11 @@ def collisions(ego: Trace, agents: list[Trace], cfg: ScoreConfig | None = None,
         events.append({"step": t, "time": float(ego.timestamps[t]), "kind": agent.kind, "type": kind,
                        "at_fault": _at_fault(kind, ego_corners[t], lane_areas)})
     if crashed and not touching_at_end:
+        t = last - 1
+        dt = float(ego.timestamps[last] - ego.timestamps[t])
+        ego_box = _moved_box(ego, t, dt)[0]   # where foreseen_contacts tests the ego's box
         for agent, contact, centre in foreseen_contacts(ego, agents):
-            t = last - 1
-            dt = float(ego.timestamps[last] - ego.timestamps[t])
-            ego_box, agent_box = _moved_box(ego, t, dt)[0], _moved_box(agent, t, dt)[0]
+            agent_box = _moved_box(agent, t, dt)[0]
             kind = collision_type(contact, centre, ego_box, ego.speed[t], ego.heading[t], ego.length, agent_box,
                                   agent.speed[t], cfg)
             events.append({"step": last, "time": float(ego.timestamps[last]), "kind": agent.kind, "type": kind,
@@ -159,7 +156,7 @@ def collisions(ego: Trace, agents: list[Trace], cfg: ScoreConfig | None = None,
 
 def collision_type(contact: shapely.Point, centre, ego_box: np.ndarray, ego_speed: float, heading: float,
                    length: float, other_box: np.ndarray, other_speed: float, cfg: ScoreConfig) -> str:
-    """nuPlan's type of a collision (one of ``COLLISION_TYPES``, the first that applies): the ego
+    """nuPlan's type of a collision (its ``CollisionType``), the first that applies: the ego
     stopped; the other party stopped; the contact behind the ego's rear axle region (the other
     ran into it); the other's box across the ego's front edge (``ego_box`` [4, 2] corners in
     ``box_corners`` order, front-left and front-right first); else a side collision."""

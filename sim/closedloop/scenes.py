@@ -217,11 +217,11 @@ def lane_areas(network, static) -> list:
     each on their own. The ego keeps its lane while one of them holds its footprint (nuPlan's
     "in common or connected route objects"). ``static.surfaces`` lists the lanes' outlines in
     ``network.lanes_list()`` order, then the junction areas."""
-    indices = [(a, b, i) for a, targets in network.graph.items() for b, lanes in targets.items()
-               for i in range(len(lanes))]
+    lanes = network.lanes_dict()   # in lanes_list() order
+    indices = list(lanes)
     outlines = {index: shapely.Polygon(static.surfaces[k]) for k, index in enumerate(indices)}
-    ends = {index: network.get_lane(index).position(network.get_lane(index).length, 0.0) for index in indices}
-    starts = {index: network.get_lane(index).position(0.0, 0.0) for index in indices}
+    ends = {index: lane.position(lane.length, 0.0) for index, lane in lanes.items()}
+    starts = {index: lane.position(0.0, 0.0) for index, lane in lanes.items()}
     areas = []
     for index in indices:
         chain = [outlines[index]] + [outlines[other] for other in indices if other != index and (

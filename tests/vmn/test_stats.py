@@ -43,6 +43,8 @@ def test_constant_values_give_a_point_interval():
     assert bootstrap_ci([1.5]) == (1.5, 1.5)
     same = paired_comparison(np.ones(5), np.ones(5))
     assert same == {"mean_diff": 0.0, "ci95": [0.0, 0.0], "p_value": 1.0}
+    one = paired_comparison([2.0], [1.5])   # one episode: its only swap is as far from 0
+    assert one == {"mean_diff": -0.5, "ci95": [-0.5, -0.5], "p_value": 1.0}
 
 
 def test_the_paired_p_value_is_exact_on_few_samples():
