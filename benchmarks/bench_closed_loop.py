@@ -14,10 +14,8 @@ import time
 from dataclasses import replace
 
 from eval.config import load_config
-from sim.closedloop.env import ClosedLoopConfig, MapClosedLoopEnv
+from sim.closedloop.env import MapClosedLoopEnv
 from sim.closedloop.runner import drive_episode
-from sim.config import sensor_config
-from vmn.config import from_dict
 
 
 def main() -> None:
@@ -29,22 +27,20 @@ def main() -> None:
     parser.add_argument("--sources", default="gt,none,pred")
     args = parser.parse_args()
     config = load_config(args.config)
-    table = {k: v for k, v in config.get("closed_loop", {}).items() if k != "episodes"}
-    base = replace(from_dict(ClosedLoopConfig, table, "closed_loop"), duration_s=args.duration)
+    base = replace(config.closed_loop, duration_s=args.duration)
     if args.map_model:
         from vmn.model.checkpoint import load_model
 
         model = load_model(args.map_model)
     else:
-        from vmn.model.config import model_config
         from vmn.model.vectormapnet import VectorMapNet
 
-        model = VectorMapNet(model_config(config.get("map_model"))).eval()
+        model = VectorMapNet(config.map_model).eval()
     print(f"{args.config}, {args.episodes} episodes of {args.duration:g} s per source; "
           f"{platform.machine()}, python {platform.python_version()}")
     for source in args.sources.split(","):
         env = MapClosedLoopEnv(replace(base, map_source=source), map_model=model,
-                               sensors=sensor_config(config.get("sensors")))
+                               sensors=config.sensors)
         totals, steps, wall = {}, 0, 0.0
         for k in range(args.episodes):
             started = time.perf_counter()

@@ -17,12 +17,11 @@ import argparse
 import hashlib
 import tempfile
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
-from sim.config import data_config
+from eval.config import load_config
 from sim.dataset import STAGES, generate_dataset
 from sim.roads import build_road
 from sim.static_map import build_static_map
@@ -34,13 +33,12 @@ def main() -> None:
     parser.add_argument("--config", default="configs/default.toml")
     parser.add_argument("--scenes", type=int, default=4)
     args = parser.parse_args()
-    config = tomllib.loads(Path(args.config).read_text(encoding="utf-8"))
-    config["data"] = {**config.get("data", {}), "train_scenes": args.scenes, "val_scenes": 0, "test_scenes": 0}
+    config = load_config(args.config).with_table("data", train_scenes=args.scenes, val_scenes=0, test_scenes=0)
     results = {}
     for workers in (1, 2):
         with tempfile.TemporaryDirectory() as tmp:
             start = time.perf_counter()
-            manifest = generate_dataset(config, tmp, seed=0, workers=workers)
+            manifest = generate_dataset(config.tables, tmp, seed=0, workers=workers)
             elapsed = time.perf_counter() - start
             digest = hashlib.sha256(b"".join(p.read_bytes() for p in sorted(Path(tmp).rglob("*.npz")))).hexdigest()
             size = sum(p.stat().st_size for p in Path(tmp).rglob("*.npz"))
@@ -60,7 +58,7 @@ def main() -> None:
     print(f"  {'sensors':<11s} {1000 * sensors / frames:7.1f}  (LiDAR + cameras)")
     for sensors, (count, seconds) in reading.items():
         print(f"reading the split with open_dataset(sensors={sensors}): {count / seconds:.0f} frames/s")
-    simulation_baseline(data_config(config))
+    simulation_baseline(config.data)
 
 
 def read_speed(root) -> dict:

@@ -19,13 +19,12 @@ import dataclasses
 import platform
 import statistics
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from vmn.model.config import model_config
+from eval.config import load_config
 from vmn.model.synthetic import toy_frames
 from vmn.model.vectormapnet import VectorMapNet
 from vmn.tokens import EOS
@@ -35,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def default_config(**generator):
-    config = model_config(tomllib.loads((ROOT / "configs" / "default.toml").read_text())["map_model"])
+    config = load_config(ROOT / "configs" / "default.toml").map_model
     config.generator = dataclasses.replace(config.generator, **generator)
     return config
 

@@ -26,7 +26,6 @@ import dataclasses
 import os
 import platform
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -42,14 +41,13 @@ def timed(function):
 
 
 def bench_prediction(frame_count: int, workers: int) -> tuple[float, float]:
-    from vmn.model.config import model_config
+    from eval.config import load_config
     from vmn.model.predict import predict_frames
     from vmn.model.synthetic import toy_frames
     from vmn.model.vectormapnet import VectorMapNet
 
-    config = tomllib.loads((ROOT / "configs" / "default.toml").read_text())
     torch.manual_seed(0)
-    model = VectorMapNet(model_config(config["map_model"])).eval()
+    model = VectorMapNet(load_config(ROOT / "configs" / "default.toml").map_model).eval()
     frames = toy_frames(frame_count, seed=0)
     predict_frames(model, frames[:2])   # warm-up
     alone, maps_alone = timed(lambda: predict_frames(model, frames))
@@ -66,7 +64,7 @@ def bench_sweep(frame_count: int, setting_count: int, workers: int, data: Path |
     import tempfile
 
     from eval.benchmark import RunContext, _sensitivity
-    from eval.benchmark_config import BenchmarkConfig
+    from eval.run_config import RunConfig
     from eval.stages import Stages
     from forecasting.frames_io import load_split
     from forecasting.inference import load_model
@@ -86,19 +84,19 @@ def bench_sweep(frame_count: int, setting_count: int, workers: int, data: Path |
     samples = extract_samples(frames, build_map_source("none"), model.data_config)
     gt = [f.gt_map for f in frames]
     families = ("vertex_jitter", "lateral_shift", "dropout", "false_positive", "class_flip", "truncation")
-    bench = BenchmarkConfig(perturbations=families[:setting_count], strengths=(0.5,))
+    run_config = RunConfig({"benchmark": {"perturbations": list(families[:setting_count]), "strengths": [0.5]},
+                            "forecast_data": dataclasses.asdict(model.data_config)})
     unused = Path(tempfile.gettempdir())   # the sweep writes no file and runs no stage
-    run = RunContext({}, bench, model.data_config, model.model.config.map_classes, 0, unused, Stages(unused),
-                     log=lambda line: None)
+    run = RunContext(run_config, model.model.config.map_classes, 0, unused, Stages(unused), log=lambda line: None)
     first = {f.frame_id for f in frames[:2]}
-    warm_up = dataclasses.replace(run, bench=BenchmarkConfig(perturbations=families[:1], strengths=(0.5,)))
+    warm_up = dataclasses.replace(run, config=run_config.with_table("benchmark", perturbations=list(families[:1])))
     _sensitivity(warm_up, model, frames[:2], [s for s in samples if s.frame_id in first], gt[:2])
     alone, one = timed(lambda: _sensitivity(run, model, frames, samples, gt))
-    fanned_out = dataclasses.replace(run, bench=dataclasses.replace(bench, workers=workers))
+    fanned_out = dataclasses.replace(run, config=run_config.with_table("benchmark", workers=workers))
     shared, many = timed(lambda: _sensitivity(fanned_out, model, frames, samples, gt))
     close = np.allclose([p["minFDE"] for c in one["curves"].values() for p in c],
                         [p["minFDE"] for c in many["curves"].values() for p in c], atol=1e-5)
-    print(f"sensitivity sweep, {len(bench.perturbations)} settings x {len(frames)} frames ({len(samples)} samples): "
+    print(f"sensitivity sweep, {setting_count} settings x {len(frames)} frames ({len(samples)} samples): "
           f"{alone:.1f} s with 1 process, {shared:.1f} s with {workers}: {alone / shared:.2f}x"
           f"{'' if close else '  (results differ!)'}")
     return alone, shared

@@ -27,13 +27,14 @@ from typing import Callable
 import numpy as np
 
 from eval import figures
-from eval.benchmark_config import BenchmarkConfig, PredForecastConfig, extra_scenes_config, pred_forecast_setup
-from eval.config import preset_config, write_run_info
+from eval.benchmark_config import BenchmarkConfig, extra_scenes_config, pred_forecast_setup
+from eval.config import write_run_info
 from eval.flicker import flicker_comparison, flicker_settings
 from eval.map_protocol import check_given_classes, protocol_classes, protocol_summary, with_protocol
 from eval.provenance import map_inference, model_tables, run_map, shipped_forecaster
 from eval.realdata import real_data_report
 from eval.report import render_report
+from eval.run_config import RunConfig
 from eval.stages import Stages, key_hash
 from eval.stats import gap_closure, spearman
 from forecasting.baselines import BASELINES
@@ -42,26 +43,19 @@ from forecasting.frames_io import load_split
 from forecasting.inference import load_model as load_forecaster
 from forecasting.map_sources import ForecasterMap, NoMap, build_map_source, forecaster_source
 from forecasting.metrics import forecast_errors
-from forecasting.model import ForecastModelConfig
 from forecasting.samples import ForecastDataConfig, extract_samples, extract_training_samples, with_maps
-from forecasting.train import ForecastTrainConfig
 from forecasting.train import train as train_forecaster
-from sim.closedloop.env import ClosedLoopConfig
-from sim.closedloop.planner import PlannerConfig
 from sim.closedloop.progress import EpisodeLog, finished_episodes
 from sim.closedloop.runner import run_closed_loop_settings
-from sim.config import sensor_config
 from sim.dataset import generate_dataset
 from sim.dispatch import kernels, worker_environment
-from vmn.config import ConfigError, from_dict
+from vmn.config import ConfigError
 from vmn.consistency import temporal_consistency
 from vmn.datasets import open_dataset
 from vmn.datasets.synthetic import split_fingerprint
 from vmn.io import atomic_output, file_hash, read_maps, write_json, write_maps
 from vmn.metrics import map_ap
 from vmn.model.checkpoint import load_model as load_map_model
-from vmn.model.config import model_config as map_model_config
-from vmn.model.config import train_config as map_train_config
 from vmn.model.predict import predict_frames
 from vmn.model.train import train as train_map_model
 from vmn.parallel import forked_imap, use_executor
@@ -79,9 +73,7 @@ class RunContext:
     """What the stages of one ``vmnbench run`` share; each stage takes it instead of a list of
     its parts. ``data_dir`` and ``data_hash`` are set once the dataset is generated."""
 
-    config: dict                       # the run's config tables, its class protocol applied
-    bench: BenchmarkConfig
-    forecast_data: ForecastDataConfig
+    config: RunConfig                  # the run's config, its class protocol applied
     classes: tuple[str, ...]           # the class protocol (eval/map_protocol.py)
     seed: int
     out_dir: Path
@@ -90,8 +82,16 @@ class RunContext:
     data_dir: Path | None = None
     data_hash: str | None = None       # sha256 of the dataset's manifest
 
+    @property
+    def bench(self) -> BenchmarkConfig:
+        return self.config.benchmark
 
-def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: bool = False,
+    @property
+    def forecast_data(self) -> ForecastDataConfig:
+        return self.config.forecast_data
+
+
+def run_benchmark(config: RunConfig, out_dir: str | Path, seed: int = 0, retrain: bool = False,
                   pred_maps: str | Path | list | None = None, config_path: str | None = None,
                   log=print, command: str | None = None) -> dict:
     """Run every stage and return the metrics written to ``out_dir/metrics.json``.
@@ -101,21 +101,20 @@ def run_benchmark(config: dict, out_dir: str | Path, seed: int = 0, retrain: boo
 
     The stages' work runs on ``benchmark.executor`` (``vmn/parallel.py``): local processes or Ray
     tasks, with the same files and numbers."""
-    bench = from_dict(BenchmarkConfig, config.get("benchmark"), "benchmark")
+    bench = config.benchmark
     # Ray tasks compute under this process's SIMD dispatch, as its forked workers do (sim/dispatch.py).
     with use_executor(bench.executor, bench.ray_address, env=worker_environment()):
         return _run_benchmark(config, out_dir, seed, retrain, pred_maps, config_path, log, command)
 
 
-def _run_benchmark(config: dict, out_dir: str | Path, seed: int, retrain: bool, pred_maps, config_path: str | None,
-                   log, command: str | None) -> dict:
+def _run_benchmark(config: RunConfig, out_dir: str | Path, seed: int, retrain: bool, pred_maps,
+                   config_path: str | None, log, command: str | None) -> dict:
     out_dir = Path(out_dir)
-    bench = from_dict(BenchmarkConfig, config.get("benchmark"), "benchmark")
-    classes = protocol_classes(config, bench, pred_maps)
+    bench = config.benchmark
+    classes = protocol_classes(config, pred_maps)
     config = with_protocol(config, classes)
     stages = Stages(out_dir, force=retrain, log=log)
-    run = RunContext(config, bench, from_dict(ForecastDataConfig, config.get("forecast_data"), "forecast_data"),
-                     classes, seed, out_dir, stages, log)
+    run = RunContext(config, classes, seed, out_dir, stages, log)
     write_run_info(out_dir, config, seed, command or f"vmnbench run --config {config_path}")
 
     splits = _needed_splits(run, pred_maps)
@@ -137,11 +136,9 @@ def _run_benchmark(config: dict, out_dir: str | Path, seed: int, retrain: bool, 
                              "pred_maps": _paths_text(pred_maps),
                              "map_checkpoint": file_hash(map_pt) if map_pt is not None else None,
                              "map_inference": map_inference(config) if map_pt is not None else None,
-                             "forecast_pred": dataclasses.asdict(from_dict(PredForecastConfig,
-                                                                           config.get("forecast_pred"),
-                                                                           "forecast_pred")),
+                             "forecast_pred": dataclasses.asdict(config.forecast_pred),
                              "git_commit": run_info["git_commit"], "vmnbench_version": run_info["vmnbench_version"],
-                             "smoke_test": preset_config(config).smoke_test}}
+                             "smoke_test": config.preset.smoke_test}}
     started = time.perf_counter()
     metrics["protocol"] = protocol_summary(config, classes)
     metrics["map"] = {m: map_ap(pred_test, gt_test, m, classes=classes) for m in ("chamfer", "frechet")}
@@ -208,10 +205,10 @@ def _needed_splits(run: RunContext, pred_maps) -> tuple[str, ...]:
     """
     map_pt = None
     if pred_maps is None:
-        map_pt = run_map(run.config, run.bench, run.stages)
+        map_pt = run_map(run.config, run.stages)
         if map_pt is None:
             return SPLITS
-    if all(shipped_forecaster(source, run.config, run.bench, run.stages, map_pt) for source in ("none", "gt", "pred")):
+    if all(shipped_forecaster(source, run.config, run.stages, map_pt) for source in ("none", "gt", "pred")):
         return ("test",)
     return SPLITS
 
@@ -220,11 +217,11 @@ def _generate(run: RunContext, splits: tuple[str, ...], stage: str = "generate")
     """The dataset's directory, cached by ``run``'s data config and seed; only ``splits`` are
     generated (more are added to the same directory when a later run needs them)."""
     # The kernels: fixed and native ones make other scenes (sim/dispatch.py).
-    key = {"data": run.config.get("data", {}), "sensors": run.config.get("sensors", {}), "seed": run.seed,
+    key = {"data": run.config.table("data"), "sensors": run.config.table("sensors"), "seed": run.seed,
            "kernels": kernels()}
     data_dir = Path(run.bench.data_root) / f"synthetic-{key_hash(key)}"
     run.stages.run(stage, {**key, "splits": list(splits)}, [data_dir / "manifest.json"],
-                   lambda: generate_dataset(run.config, data_dir, seed=run.seed, workers=run.bench.workers,
+                   lambda: generate_dataset(run.config.tables, data_dir, seed=run.seed, workers=run.bench.workers,
                                             splits=splits))
     return data_dir
 
@@ -245,9 +242,9 @@ def _predicted_maps(run: RunContext, pred_maps) -> tuple[dict, Path | None]:
     map_pt = _map_checkpoint(run)
     # Train and val maps only feed the training of the predicted-map forecaster: with a shipped
     # one, the test split is all there is to predict.
-    needed = ("test",) if shipped_forecaster("pred", run.config, run.bench, run.stages, map_pt) else SPLITS
+    needed = ("test",) if shipped_forecaster("pred", run.config, run.stages, map_pt) else SPLITS
     paths = {split: run.out_dir / "maps" / f"pred-{split}.jsonl" for split in needed}
-    inference = map_model_config(run.config.get("map_model"))   # the run's score threshold and decoding
+    inference = run.config.map_model   # the run's score threshold and decoding
     device = run.bench.torch_device
 
     def predict():
@@ -267,14 +264,14 @@ def _predicted_maps(run: RunContext, pred_maps) -> tuple[dict, Path | None]:
 
 def _map_checkpoint(run: RunContext) -> Path:
     """The run's VectorMapNet: given, shipped for this map config, or trained here."""
-    tables = {"map_model": run.config.get("map_model", {}), "map_train": run.config.get("map_train", {})}
-    given = run_map(run.config, run.bench, run.stages)
+    tables = {"map_model": run.config.table("map_model"), "map_train": run.config.table("map_train")}
+    given = run_map(run.config, run.stages)
     if given is not None:
         run.log(f"[train-map] using the {'given' if run.bench.map_checkpoint else 'shipped'} checkpoint {given}")
         return given
     run_dir = run.out_dir / "map"
     run.stages.run("train-map", {**tables, "data": run.data_hash, "seed": run.seed}, [run_dir / "map.pt"],
-                   lambda: train_map_model(map_model_config(tables["map_model"]), map_train_config(tables["map_train"]),
+                   lambda: train_map_model(run.config.map_model, run.config.map_train,
                                            open_dataset(run.data_dir, "train"), open_dataset(run.data_dir, "val"),
                                            run_dir, seed=run.seed, resume=True, device=run.bench.torch_device),
                    work_dir=run_dir)
@@ -286,7 +283,7 @@ def _forecaster(run: RunContext, source: str, frames: dict, pred_paths: dict, ma
     """The ``source`` forecaster's checkpoint: the shipped one if it matches this run, else
     trained (``pred`` as ``[forecast_pred]`` says: from scratch or from ``gt_model``)."""
     config, bench, seed = run.config, run.bench, run.seed
-    shipped = shipped_forecaster(source, config, bench, run.stages, map_pt)
+    shipped = shipped_forecaster(source, config, run.stages, map_pt)
     if shipped is not None:
         return shipped
     init_from = None
@@ -294,8 +291,7 @@ def _forecaster(run: RunContext, source: str, frames: dict, pred_paths: dict, ma
         config, init = pred_forecast_setup(config)
         init_from = gt_model if init == "gt" else None
     init_hash = file_hash(init_from) if init_from is not None else None
-    tables = {"forecast_model": config.get("forecast_model", {}), "forecast_train": config.get("forecast_train", {}),
-              "forecast_data": config.get("forecast_data", {})}
+    tables = {name: config.table(name) for name in ("forecast_model", "forecast_train", "forecast_data")}
     run_dir = run.out_dir / f"forecast-{source}"
     key = {**tables, "source": source, "data": run.data_hash, "seed": seed,
            "pred": file_hash(pred_paths["train"]) if source == "pred" else None}
@@ -306,7 +302,7 @@ def _forecaster(run: RunContext, source: str, frames: dict, pred_paths: dict, ma
         key["extra_scenes"] = extra
 
     def work():
-        model_config = from_dict(ForecastModelConfig, tables["forecast_model"], "forecast_model")
+        model_config = config.forecast_model
         map_source = forecaster_source(model_config, source,
                                        pred_maps=pred_paths["train"] if source == "pred" else None)
         val_source = forecaster_source(model_config, source, pred_maps=pred_paths["val"] if source == "pred" else None)
@@ -317,7 +313,7 @@ def _forecaster(run: RunContext, source: str, frames: dict, pred_paths: dict, ma
             train_frames = train_frames + load_split(extra_dir, "train")
         train_forecaster(extract_training_samples(train_frames, map_source, run.forecast_data),
                          extract_samples(frames["val"], val_source, run.forecast_data), model_config,
-                         from_dict(ForecastTrainConfig, tables["forecast_train"], "forecast_train"),
+                         config.forecast_train,
                          run.forecast_data, run_dir, source, seed=seed, resume=True, init_from=init_from,
                          device=bench.torch_device)
 
@@ -340,7 +336,7 @@ def _evaluate_forecasters(run: RunContext, forecasters: dict, test_frames: list,
         trajs, probs = model.predict_samples(samples)
         results[source] = score(trajs, probs, gt, seed)
         errors[source] = forecast_errors(trajs, probs, gt)
-    num_modes = from_dict(ForecastModelConfig, run.config.get("forecast_model"), "forecast_model").num_modes
+    num_modes = run.config.forecast_model.num_modes
     baselines = {name: score(*baseline(without_map, num_modes, data_config.dt), gt, seed)
                  for name, baseline in BASELINES.items()}
     ordered = {**baselines, **results}
@@ -414,14 +410,11 @@ def _closed_loop(run: RunContext, forecasters: dict, map_pt: Path | None, model_
     comparison (``eval/flicker.py``; None when off). ``model_hashes``: the hashes of the map
     model and forecasters, which the episodes kept from an interrupted run must share."""
     config, bench, seed, classes = run.config, run.bench, run.seed, run.classes
-    table = dict(config.get("closed_loop", {}))
-    table.pop("episodes", None)
-    if "map_classes" in table and tuple(table["map_classes"]) != classes:
+    if "map_classes" in config.table("closed_loop") and config.closed_loop.map_classes != classes:
         raise ConfigError(f"closed_loop.map_classes: a benchmark run drives on the protocol's classes "
                           f"({', '.join(classes)}, benchmark.map_classes); leave it out")
-    table["map_classes"] = list(classes)
-    base = from_dict(ClosedLoopConfig, table, "closed_loop")
-    planner = from_dict(PlannerConfig, config.get("planner"), "planner")
+    base = dataclasses.replace(config.closed_loop, map_classes=tuple(classes))
+    planner = config.planner
     settings = {"gt": {"map_source": "gt"}, "none": {"map_source": "none"}}
     if map_pt is not None:
         settings["pred"] = {"map_source": "pred"}
@@ -431,7 +424,7 @@ def _closed_loop(run: RunContext, forecasters: dict, map_pt: Path | None, model_
     settings.update(flicker_settings(bench))   # the coherent-vs-flickering pair, when on
     map_model = None
     if map_pt is not None:
-        map_model = load_map_model(map_pt, inference=map_model_config(config.get("map_model")))
+        map_model = load_map_model(map_pt, inference=config.map_model)
     runs = {}
     for name, overrides in settings.items():
         loop = dataclasses.replace(base, **overrides)
@@ -441,14 +434,14 @@ def _closed_loop(run: RunContext, forecasters: dict, map_pt: Path | None, model_
     # rest when run again (the file is removed once every episode is in).
     key = json.dumps({"settings": {name: dataclasses.asdict(loop) for name, (loop, _) in runs.items()},
                       "planner": dataclasses.asdict(planner), "episodes": bench.closed_loop_episodes,
-                      "seed": seed, "models": model_hashes, "sensors": config.get("sensors"),
+                      "seed": seed, "models": model_hashes, "sensors": config.tables.get("sensors"),
                       "in_workers": bench.workers > 1}, sort_keys=True, default=str)
     progress_path = run.out_dir / "closed-loop.progress.jsonl"
     kept = finished_episodes(progress_path, key)
     done = {(record["setting"], record["result"]["seed"]): record["result"] for record in kept}
     with EpisodeLog(progress_path, key, kept) as progress:
         results = run_closed_loop_settings(runs, bench.closed_loop_episodes, seed, planner, map_model=map_model,
-                                           sensors=sensor_config(config.get("sensors")), workers=bench.workers,
+                                           sensors=config.sensors, workers=bench.workers,
                                            done=done, on_result=lambda name, result: progress.append(
                                                {"setting": name, "result": result}))
     progress_path.unlink()

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from vmn.config import ConfigError, from_dict
+
+if TYPE_CHECKING:
+    from eval.run_config import RunConfig
 
 
 @dataclass
@@ -130,19 +133,19 @@ class PredForecastConfig:
             raise ConfigError(f"forecast_pred.train: expected a table of [forecast_train] fields, got {self.train!r}")
 
 
-def extra_scenes_config(config: dict, scenes: int) -> dict:
+def extra_scenes_config(config: RunConfig, scenes: int) -> RunConfig:
     """``config`` for the forecasters' extra training scenes: ``scenes`` train scenes, no val or
     test, no sensors; every other [data] and [sensors] setting is the run's."""
-    data = {**config.get("data", {}), "train_scenes": scenes, "val_scenes": 0, "test_scenes": 0}
-    return {**config, "data": data, "sensors": {**config.get("sensors", {}), "cameras": False, "lidar": False}}
+    return config.with_table("data", train_scenes=scenes, val_scenes=0, test_scenes=0).with_table(
+        "sensors", cameras=False, lidar=False)
 
 
-def pred_forecast_setup(config: dict) -> tuple[dict, str]:
+def pred_forecast_setup(config: RunConfig) -> tuple[RunConfig, str]:
     """The config the ``pred`` forecaster trains with (``[forecast_train]`` updated by
     ``[forecast_pred.train]``) and how it starts (``PredForecastConfig.init``)."""
     from forecasting.train import ForecastTrainConfig
 
-    pred = from_dict(PredForecastConfig, config.get("forecast_pred"), "forecast_pred")
-    train = {**config.get("forecast_train", {}), **pred.train}
+    pred = config.forecast_pred
+    train = {**config.table("forecast_train"), **pred.train}
     from_dict(ForecastTrainConfig, train, "forecast_pred.train")   # refuses a key [forecast_train] lacks
-    return {**config, "forecast_train": train}, pred.init
+    return config.with_tables(forecast_train=train), pred.init

@@ -11,7 +11,8 @@ from pathlib import Path
 from typing import Any
 
 from eval.resources import presets, resolve_config
-from vmn.config import ConfigError, from_dict
+from eval.run_config import RunConfig
+from vmn.config import ConfigError
 
 try:
     import tomllib
@@ -19,8 +20,8 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
 
-#: The config's tables, each read by the package that owns it; the keys inside a table are
-#: checked by its dataclass (``vmn.config.from_dict``) where it is read.
+#: The config's tables, each parsed into its section of ``RunConfig`` (``eval/run_config.py``) by
+#: the dataclass of the package that owns it.
 TABLES = ("data", "sensors", "map_model", "map_train", "forecast_data", "forecast_model", "forecast_train",
           "forecast_pred", "benchmark", "closed_loop", "planner", "preset")
 
@@ -37,13 +38,9 @@ class PresetConfig:
     base: str | None = None
 
 
-def preset_config(config: dict[str, Any]) -> PresetConfig:
-    return from_dict(PresetConfig, config.get("preset"), "preset")
-
-
-def load_config(path: str | Path | None, overrides: list[str] = ()) -> dict[str, Any]:
-    """The config as nested dicts. ``path`` is a TOML file or a shipped preset's name
-    (``eval.resources.resolve_config``). ``overrides`` are ``section.key=value`` with TOML values.
+def load_config(path: str | Path | None, overrides: list[str] = ()) -> RunConfig:
+    """The config (``RunConfig``: its tables and their typed sections). ``path`` is a TOML file or a
+    shipped preset's name (``eval.resources.resolve_config``). ``overrides`` are ``section.key=value`` with TOML values.
     A table outside ``TABLES`` (a typo such as ``map_trian``) is refused, whichever command runs."""
     config = _read_config(path, chain=()) if path is not None else {}
     for override in overrides:
@@ -60,7 +57,7 @@ def load_config(path: str | Path | None, overrides: list[str] = ()) -> dict[str,
     unknown = sorted(name for name in config if name not in TABLES or not isinstance(config[name], dict))
     if unknown:
         raise ConfigError(f"[{unknown[0]}]: not a config table (a typo?); the tables are {', '.join(TABLES)}")
-    return config
+    return RunConfig(config)
 
 
 def _read_config(path: str | Path, chain: tuple[Path, ...]) -> dict[str, Any]:
@@ -110,7 +107,7 @@ def _parse_value(raw: str):
         return raw  # a bare word is taken as a string
 
 
-def write_run_info(out_dir: Path, config: dict[str, Any], seed: int, command: str) -> None:
+def write_run_info(out_dir: Path, config: RunConfig, seed: int, command: str) -> None:
     """Record what produced a run: resolved config, seed, versions, git commit."""
     from importlib.metadata import PackageNotFoundError, version
 
@@ -122,7 +119,7 @@ def write_run_info(out_dir: Path, config: dict[str, Any], seed: int, command: st
     info = {
         "command": command,
         "seed": seed,
-        "config": config,
+        "config": config.tables,
         "vmnbench_version": package_version,
         "git_commit": git_commit(),
         "python": sys.version.split()[0],

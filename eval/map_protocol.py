@@ -10,21 +10,21 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from eval.benchmark_config import BenchmarkConfig
-from vmn.config import ConfigError, from_dict
+from eval.run_config import RunConfig
+from vmn.config import ConfigError
 from vmn.protocol import protocol_name
 
 
-def protocol_classes(config: dict, bench: BenchmarkConfig, pred_maps) -> tuple[str, ...]:
+def protocol_classes(config: RunConfig, pred_maps) -> tuple[str, ...]:
     """The run's class set: ``benchmark.map_classes``, or with "auto" the classes the map model
     under test predicts (``map_model.classes``; the paper's three for ``--pred-maps``). A set the
     map model cannot produce is refused."""
-    from vmn.model.config import model_config
     from vmn.types import MAP_CLASSES
 
+    bench = config.benchmark
     if pred_maps is not None:
         return MAP_CLASSES if bench.map_classes == "auto" else bench.map_classes
-    predicted = tuple(model_config(config.get("map_model")).classes)
+    predicted = tuple(config.map_model.classes)
     if bench.map_classes == "auto":
         return predicted
     missing = [label for label in bench.map_classes if label not in predicted]
@@ -34,27 +34,21 @@ def protocol_classes(config: dict, bench: BenchmarkConfig, pred_maps) -> tuple[s
     return bench.map_classes
 
 
-def with_protocol(config: dict, classes: tuple[str, ...]) -> dict:
+def with_protocol(config: RunConfig, classes: tuple[str, ...]) -> RunConfig:
     """``config`` with ``forecast_model.map_classes`` set to the run's class set, which decides
     what every forecaster of the run reads; a config that sets it otherwise is refused."""
-    from forecasting.model import ForecastModelConfig
-
-    table = dict(config.get("forecast_model", {}))
-    if "map_classes" in table:
-        own = from_dict(ForecastModelConfig, {"map_classes": table["map_classes"]}, "forecast_model").map_classes
+    if "map_classes" in config.table("forecast_model"):
+        own = config.forecast_model.map_classes
         if own != classes:
             raise ConfigError(f"forecast_model.map_classes: a benchmark run's forecasters read the protocol's "
                               f"classes ({', '.join(classes)}, benchmark.map_classes), not {', '.join(own)}; "
                               f"leave it out")
-    table["map_classes"] = list(classes)
-    return {**config, "forecast_model": table}
+    return config.with_table("forecast_model", map_classes=list(classes))
 
 
-def protocol_summary(config: dict, classes: tuple[str, ...]) -> dict:
+def protocol_summary(config: RunConfig, classes: tuple[str, ...]) -> dict:
     """What ``metrics.json`` says of the protocol: its name, classes, and what each setting reads."""
-    from forecasting.model import ForecastModelConfig
-
-    lanes = from_dict(ForecastModelConfig, config.get("forecast_model"), "forecast_model").lane_centres
+    lanes = config.forecast_model.lane_centres
     return {"name": protocol_name(classes), "classes": list(classes), "lane_centres": lanes,
             "settings": {"none": [], "gt": list(classes), "pred": list(classes), "perturbed": list(classes)}}
 

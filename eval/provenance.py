@@ -14,33 +14,23 @@ import json
 from pathlib import Path
 
 from eval.benchmark_config import pred_forecast_setup
-from vmn.config import ConfigError, from_dict
+from eval.run_config import RunConfig
+from vmn.config import ConfigError
 from vmn.io import file_hash
 
+#: The config tables that define a trained model, by the model.
+MODEL_TABLES = {"map": ("map_model", "map_train"), "forecast": ("forecast_model", "forecast_train", "forecast_data")}
 
-def model_tables(config: dict, model: str) -> dict:
+
+def model_tables(config: RunConfig, model: str) -> dict:
     """The config tables that define a trained model (``model`` = "map" or "forecast"), with
     every default filled in and in JSON's types (lists, not tuples), so that a card and a run
     compare equal however each spelt them."""
-    from dataclasses import asdict
-
-    if model == "map":
-        from vmn.model.config import model_config, train_config
-
-        tables = {"map_model": asdict(model_config(config.get("map_model"))),
-                  "map_train": asdict(train_config(config.get("map_train")))}
-    else:
-        from forecasting.model import ForecastModelConfig
-        from forecasting.samples import ForecastDataConfig
-        from forecasting.train import ForecastTrainConfig
-
-        tables = {name: asdict(from_dict(cls, config.get(name), name))
-                  for name, cls in (("forecast_model", ForecastModelConfig), ("forecast_train", ForecastTrainConfig),
-                                    ("forecast_data", ForecastDataConfig))}
+    tables = {name: dataclasses.asdict(getattr(config, name)) for name in MODEL_TABLES[model]}
     return json.loads(json.dumps(tables))
 
 
-def card_matches(checkpoint: Path, config: dict, model: str, source: str | None = None) -> bool:
+def card_matches(checkpoint: Path, config: RunConfig, model: str, source: str | None = None) -> bool:
     """Whether a shipped checkpoint's card records the same (resolved) config tables as this run.
 
     The card's tables are resolved like the run's: a field the card predates takes its default,
@@ -52,7 +42,7 @@ def card_matches(checkpoint: Path, config: dict, model: str, source: str | None 
     if not card.is_file():
         return False
     try:
-        recorded = model_tables(json.loads(card.read_text()).get("config", {}), model)
+        recorded = model_tables(RunConfig(json.loads(card.read_text()).get("config", {})), model)
     except (ValueError, TypeError):
         return False
     tables = model_tables(config, model)
@@ -70,20 +60,21 @@ def card_matches(checkpoint: Path, config: dict, model: str, source: str | None 
     return all(recorded.get(name) == value for name, value in tables.items())
 
 
-def run_map(config, bench, stages) -> Path | None:
+def run_map(config: RunConfig, stages) -> Path | None:
     """The map model a run uses without training one: ``benchmark.map_checkpoint`` (trained
     elsewhere; refused unless it has the run's [map_model] architecture, since the report
     describes that model), else the shipped one if its card matches, else None."""
+    bench = config.benchmark
     if not bench.map_checkpoint:
-        return shipped_map(config, bench, stages)
+        return shipped_map(config, stages)
     from vmn.model.checkpoint import load_model
-    from vmn.model.config import model_config, without_inference
+    from vmn.model.config import without_inference
 
     given = Path(bench.map_checkpoint)
     if not given.is_file():
         raise FileNotFoundError(f"benchmark.map_checkpoint {given}: no such file")
     trained = json.loads(json.dumps(dataclasses.asdict(load_model(given).config)))
-    wanted = json.loads(json.dumps(dataclasses.asdict(model_config(config.get("map_model")))))
+    wanted = json.loads(json.dumps(dataclasses.asdict(config.map_model)))
     trained, wanted = without_inference(trained), without_inference(wanted)
     if trained != wanted:
         section = next(name for name in wanted if trained.get(name) != wanted[name])
@@ -92,15 +83,15 @@ def run_map(config, bench, stages) -> Path | None:
     return given
 
 
-def shipped_map(config, bench, stages) -> Path | None:
+def shipped_map(config: RunConfig, stages) -> Path | None:
     """The shipped ``map.pt`` if its card records this run's map tables (and no ``--retrain``), else None."""
-    shipped = Path(bench.checkpoints) / "map.pt"
+    shipped = Path(config.benchmark.checkpoints) / "map.pt"
     if shipped.is_file() and not stages.force and card_matches(shipped, config, "map"):
         return shipped
     return None
 
 
-def shipped_forecaster(source, config, bench, stages, map_pt) -> Path | None:
+def shipped_forecaster(source: str, config: RunConfig, stages, map_pt: Path | None) -> Path | None:
     """The shipped ``forecast-<source>.pt`` if its card records this run's config tables (for
     ``pred``, those of ``pred_forecast_setup``) and start, else None.
 
@@ -110,13 +101,13 @@ def shipped_forecaster(source, config, bench, stages, map_pt) -> Path | None:
     predictions of this run's map checkpoint (a new map model makes the old predicted-map
     forecaster stale), so none is shipped for another mapper's maps (``--pred-maps``).
     """
-    init_hash = None
+    bench, init_hash = config.benchmark, None
     if source == "pred":
         if map_pt is None:   # --pred-maps: another mapper's maps, which no shipped model learnt on
             return None
         pred_config, init = pred_forecast_setup(config)
         if init == "gt":
-            shipped_gt = shipped_forecaster("gt", config, bench, stages, map_pt)
+            shipped_gt = shipped_forecaster("gt", config, stages, map_pt)
             if shipped_gt is None:   # this run trains its GT-map forecaster: pred must begin from that one
                 return None
             init_hash = file_hash(shipped_gt)
@@ -139,9 +130,9 @@ def shipped_forecaster(source, config, bench, stages, map_pt) -> Path | None:
     return shipped
 
 
-def map_inference(config: dict) -> dict:
+def map_inference(config: RunConfig) -> dict:
     """The run's map inference settings (score threshold, decoding; plain JSON values): with the
     map checkpoint they decide the predicted maps a ``pred`` forecaster learnt on."""
-    from vmn.model.config import inference_settings, model_config
+    from vmn.model.config import inference_settings
 
-    return inference_settings(model_config(config.get("map_model")))
+    return inference_settings(config.map_model)

@@ -31,6 +31,7 @@ from matplotlib.figure import Figure
 
 from eval.figures import COLOURS, bev_maps
 from eval.metrics import map_ap
+from eval.run_config import RunConfig
 from forecasting.baselines import constant_velocity
 from forecasting.datasets.av2 import find_scenarios, forecast_splits, scenario_splits
 from forecasting.evaluate import score
@@ -39,7 +40,6 @@ from forecasting.map_sources import forecaster_source
 from forecasting.model import ForecastModelConfig
 from forecasting.samples import ForecastDataConfig, ForecastSample, extract_samples
 from forecasting.train import ForecastTrainConfig, train
-from vmn.config import from_dict
 from vmn.datasets.av2 import find_logs, log_frames
 from vmn.io import write_json
 from vmn.types import Camera, Frame, Window
@@ -52,21 +52,20 @@ STATIONARY_M = 1.0          # a test agent whose future ends this close to where
 FORECASTERS = {"none": "trajectories only, no map", "gt": "with the logs' ground-truth map"}
 
 
-def real_data_report(av2_root: str | Path, out_dir: str | Path, config: dict, map_checkpoint: str | Path | None = None,
-                     seed: int = 0, epochs: int = REAL_EPOCHS, progress: bool = False) -> dict:
+def real_data_report(av2_root: str | Path, out_dir: str | Path, config: RunConfig,
+                     map_checkpoint: str | Path | None = None, seed: int = 0, epochs: int = REAL_EPOCHS,
+                     progress: bool = False) -> dict:
     """Run the real-data section on ``av2_root``; returns the metrics dict (see the module docstring)."""
-    from eval.benchmark_config import BenchmarkConfig
     from eval.map_protocol import protocol_classes, with_protocol
 
     av2_root, out_dir = Path(av2_root), Path(out_dir)
-    classes = protocol_classes(config, from_dict(BenchmarkConfig, config.get("benchmark"), "benchmark"), None)
+    classes = protocol_classes(config, None)
     config = with_protocol(config, classes)   # the forecasters read the protocol's classes, as in the benchmark
     logs = find_logs(av2_root)
     if not logs:
         raise ValueError(f"{av2_root}: no Argoverse 2 sensor logs (folders with annotations.feather "
                          "and city_SE3_egovehicle.feather)")
-    train_config = from_dict(ForecastTrainConfig, {**(config.get("forecast_train") or {}), "epochs": epochs},
-                             "forecast_train")
+    train_config = config.with_table("forecast_train", epochs=epochs).forecast_train
     torch.set_num_threads(train_config.num_threads)
     timing = {}
 
@@ -144,11 +143,10 @@ def lidar_summary(frames: list[Frame]) -> dict:
             "intensity_p99": float(np.percentile(points[:, 3], 99))}
 
 
-def real_forecasting(av2_root: Path, out_dir: Path, config: dict, train_config: ForecastTrainConfig, seed: int,
+def real_forecasting(av2_root: Path, out_dir: Path, config: RunConfig, train_config: ForecastTrainConfig, seed: int,
                      progress: bool) -> tuple[dict, dict]:
     """Train on the train logs with no map and with the GT map, score both and CV on the test log."""
-    data_config = from_dict(ForecastDataConfig, config.get("forecast_data"), "forecast_data")
-    model_config = from_dict(ForecastModelConfig, config.get("forecast_model"), "forecast_model")
+    data_config, model_config = config.forecast_data, config.forecast_model
     horizon_s = data_config.future_steps * data_config.dt
     frames = forecast_splits(av2_root, horizon_s=horizon_s)
     # Cut once with the GT map; trajectories-only samples are the same samples without it.

@@ -37,7 +37,7 @@ def main() -> int:
     if tuple(presets()) != EXPECTED_PRESETS:
         return _fail(f"shipped presets {presets()}, expected {list(EXPECTED_PRESETS)}")
     configs = {name: load_config(name) for name in EXPECTED_PRESETS}
-    checkpoints = resolve_path(configs["default"]["benchmark"]["checkpoints"])
+    checkpoints = resolve_path(configs["default"].benchmark.checkpoints)
     if not (checkpoints / "map.pt").is_file():
         return _fail(f"the default config's checkpoints {checkpoints} hold no map.pt")
     card = json.loads((checkpoints / "map.json").read_text(encoding="utf-8"))

@@ -50,9 +50,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from eval.benchmark_config import BenchmarkConfig, pred_forecast_setup  # noqa: E402
+from eval.benchmark_config import pred_forecast_setup  # noqa: E402
 from eval.provenance import model_tables  # noqa: E402
-from vmn.config import from_dict  # noqa: E402
+from eval.run_config import RunConfig  # noqa: E402
 from vmn.io import file_hash, write_json  # noqa: E402
 
 SOURCES = ("none", "gt", "pred")
@@ -85,8 +85,8 @@ def ship_map(bench_run: Path, map_run: Path | None, metrics: dict, out: Path) ->
     run_dir = map_run or bench_run / "map"
     summary = _json(run_dir / "map.json")
     info = _json((map_run or bench_run) / "run.json")
-    tables = model_tables(info["config"], "map")
-    if model_tables(summary["config"], "map") != tables:   # defaults filled in on both sides
+    tables = model_tables(RunConfig(info["config"]), "map")
+    if model_tables(RunConfig(summary["config"]), "map") != tables:   # defaults filled in on both sides
         raise SystemExit(f"error: {run_dir}/map.json: the model was trained with other tables than run.json records")
     card = {"model": "VectorMapNet", "config": tables, "seed": summary["seed"],
             "data_manifest": metrics["run"]["data_manifest"],
@@ -131,7 +131,7 @@ def _extra_scenes(source: str, info: dict, forecast_run: Path | None) -> dict | 
     if forecast_run is None:
         if source == "pred":   # learns on the run's own scenes only
             return None
-        bench = from_dict(BenchmarkConfig, info["config"].get("benchmark"), "benchmark")
+        bench = RunConfig(info["config"]).benchmark
         return bench.extra_scenes(info.get("seed") or 0)
     options = argparse.ArgumentParser(add_help=False)
     options.add_argument("--extra-data", action="append", default=[])
@@ -155,7 +155,7 @@ def ship_forecaster(source: str, bench_run: Path, forecast_run: Path | None, met
 
     run_dir = forecast_run or bench_run / f"forecast-{source}"
     info = _json((forecast_run or bench_run) / "run.json")
-    config = info["config"]
+    config = RunConfig(info["config"])
     if source == "pred" and forecast_run is None:   # the benchmark trained it with [forecast_pred]
         config, _ = pred_forecast_setup(config)
     log_path = run_dir / "log.jsonl"

@@ -9,11 +9,12 @@ from pathlib import Path
 
 from eval.commands import positive_int
 from eval.config import write_run_info
+from eval.run_config import RunConfig
 from forecasting.perturb import PERTURBATIONS
-from vmn.config import from_dict
 from vmn.io import atomic_output, write_json
 
 NAME = "closed-loop"
+DEFAULT_EPISODES = 10   # without --episodes or closed_loop.episodes
 HELP = "drive highway-env episodes on a map source (gt, perturbed, pred, none) and score them like nuPlan"
 
 
@@ -48,18 +49,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "the merged episodes.jsonl and metrics.json")
 
 
-def run(args: argparse.Namespace, config: dict) -> int:
-    from sim.closedloop.env import ClosedLoopConfig, perturbed_setting_name
-    from sim.closedloop.planner import PlannerConfig
+def run(args: argparse.Namespace, config: RunConfig) -> int:
+    from sim.closedloop.env import perturbed_setting_name
     from sim.closedloop.plots import animate_trace, plot_trace
     from sim.closedloop.progress import EpisodeLog, finished_episodes
     from sim.closedloop.runner import drive_episodes, summarize
     from vmn.shards import parse_shard, shard_items, shard_suffix
 
-    table = dict(config.get("closed_loop", {}))
-    episodes = args.episodes if args.episodes is not None else int(table.pop("episodes", 10))
-    table.pop("episodes", None)
-    loop_config = from_dict(ClosedLoopConfig, table, "closed_loop")
+    episodes = args.episodes if args.episodes is not None else (config.closed_loop_episodes or DEFAULT_EPISODES)
+    loop_config = config.closed_loop
     if args.map_source:
         loop_config = replace(loop_config, map_source=args.map_source)
     if args.perturbation is not None or args.strength is not None or args.draws is not None:
@@ -68,7 +66,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
         loop_config = replace(loop_config, perturbation=args.perturbation or loop_config.perturbation,
                               strength=loop_config.strength if args.strength is None else args.strength,
                               perturbation_draws=args.draws or loop_config.perturbation_draws)
-    planner = from_dict(PlannerConfig, config.get("planner"), "planner")
+    planner = config.planner
     if episodes < 1:
         raise ValueError(f"--episodes: need at least 1, got {episodes}")
     forecaster = None
@@ -81,10 +79,8 @@ def run(args: argparse.Namespace, config: dict) -> int:
         if args.map_model is None:
             raise ValueError("--map-source pred needs --map-model map.pt")
         from vmn.model.checkpoint import load_model
-        from vmn.model.config import inference_source
 
-        map_model = load_model(args.map_model, inference=inference_source(config))
-    from sim.config import sensor_config
+        map_model = load_model(args.map_model, inference=config.map_inference)
 
     write_run_info(args.out, config, args.seed, " ".join(["vmnbench"] + sys.argv[1:]))
     (args.out / "figures").mkdir(parents=True, exist_ok=True)
@@ -97,7 +93,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
         print(f"resuming: {len(done)} of {len(seeds)} episodes already driven ({progress_path})")
     with EpisodeLog(progress_path, key, [done[seed] for seed in seeds if seed in done]) as progress:
         for result, trace in drive_episodes(loop_config, [s for s in seeds if s not in done], forecaster, planner,
-                                            map_model, sensor_config(config.get("sensors")), args.workers,
+                                            map_model, config.sensors, args.workers,
                                             trace_seeds=range(args.seed, args.seed + max(args.plots,
                                                                                          int(args.gif)))):
             done[result["seed"]] = result
@@ -130,7 +126,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
     return 0
 
 
-def _run_key(config: dict, loop_config, args: argparse.Namespace) -> str:
+def _run_key(config: RunConfig, loop_config, args: argparse.Namespace) -> str:
     """What decides an episode's result: the config, the map source, the models, the seed."""
     from dataclasses import asdict
 
@@ -138,7 +134,7 @@ def _run_key(config: dict, loop_config, args: argparse.Namespace) -> str:
 
     models = {name: file_hash(path) if path is not None and Path(path).is_file() else None
               for name, path in (("map_model", args.map_model), ("forecaster", args.forecaster))}
-    return json.dumps({"config": config, "loop": asdict(loop_config), "seed": args.seed, **models},
+    return json.dumps({"config": config.tables, "loop": asdict(loop_config), "seed": args.seed, **models},
                       sort_keys=True, default=str)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from eval.run_config import RunConfig
 from vmn.consistency import DEFAULT_THRESHOLD, temporal_consistency
 from vmn.io import iter_map_arrays, read_maps, write_json
 from vmn.metrics import DEFAULT_THRESHOLDS, METRICS, MapAP
@@ -39,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"metres (default: {DEFAULT_THRESHOLD})")
 
 
-def run(args: argparse.Namespace, config: dict) -> int:
+def run(args: argparse.Namespace, config: RunConfig) -> int:
     if args.consistency and not args.gt.is_dir():
         raise ValueError(f"--consistency needs the frames' ego poses, which a maps file lacks: give --gt the "
                          f"dataset folder (and --split) instead of {args.gt}")

@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 from eval.commands import positive_int
+from eval.run_config import RunConfig
 from vmn.datasets.synthetic import SPLITS
 
 NAME = "generate"
@@ -23,13 +24,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "the manifest is written when every shard's scenes are on disk")
 
 
-def run(args: argparse.Namespace, config: dict) -> int:
-    from sim.config import data_config
+def run(args: argparse.Namespace, config: RunConfig) -> int:
     from sim.dataset import generate_dataset, scene_plan
     from vmn.shards import parse_shard, shard_items
 
     shard = parse_shard(args.shard)
-    plan = [item for item in scene_plan(data_config(config)) if item[0] in args.splits]
+    plan = [item for item in scene_plan(config.data) if item[0] in args.splits]
     total = len(shard_items(plan, shard))
     start = time.perf_counter()
     done = []
@@ -40,7 +40,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
         print(f"\r[{len(done)}/{total} new scenes] {scene_id}: {timings.get('frames', 0)} frames, "
               f"{rate:.1f} frames/s", end="", file=sys.stderr, flush=True)
 
-    manifest = generate_dataset(config, args.out, seed=args.seed, workers=args.workers, progress=progress,
+    manifest = generate_dataset(config.tables, args.out, seed=args.seed, workers=args.workers, progress=progress,
                                 shard=shard, splits=args.splits)
     if done:
         print(file=sys.stderr)

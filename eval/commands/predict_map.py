@@ -7,6 +7,7 @@ from pathlib import Path
 import torch
 
 from eval.commands import positive_int
+from eval.run_config import RunConfig
 from vmn.device import add_device_argument
 
 NAME = "predict-map"
@@ -34,11 +35,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "`vmnbench evaluate --pred` take them all")
 
 
-def run(args: argparse.Namespace, config: dict) -> int:
+def run(args: argparse.Namespace, config: RunConfig) -> int:
     from vmn.datasets import open_dataset
     from vmn.io import write_maps
     from vmn.model import load_model, predict_frames
-    from vmn.model.config import inference_source
     from vmn.shards import ShardView, parse_shard
 
     if args.threads is not None:
@@ -46,7 +46,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
     # The inference settings that --config and --set name (vmn.model.config.INFERENCE_FIELDS: score
     # threshold, element cap, decoding, top-p, vertex window, extent rescoring) replace the
     # checkpoint's own; the others keep the checkpoint's.
-    model = load_model(args.checkpoint, inference=inference_source(config)).to(args.device)
+    model = load_model(args.checkpoint, inference=config.map_inference).to(args.device)
     shard = parse_shard(args.shard)
     frames = open_dataset(args.data, split=args.split, kind=args.kind)
     if len(frames) == 0:

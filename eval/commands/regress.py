@@ -8,6 +8,7 @@ from pathlib import Path
 from eval.regress import (check_run_values, compare_files, data_note, format_table, new_baseline, read_baseline,
                           read_run_metrics, read_run_test_data, resolve_baseline, template_baseline,
                           write_baseline)
+from eval.run_config import RunConfig
 
 NAME = "regress"
 HELP = "compare a run's metrics.json with a baseline file; exit 1 on a regression"
@@ -24,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write the run's values as the new baseline (keeping its metrics and tolerances)")
 
 
-def run(args: argparse.Namespace, config: dict) -> int:
+def run(args: argparse.Namespace, config: RunConfig) -> int:
     if not (math.isfinite(args.tolerance) and args.tolerance >= 0):   # an infinite scale passes everything
         raise ValueError(f"--tolerance: must be a finite number >= 0, got {args.tolerance}")
     baseline_path = resolve_baseline(args.baseline, args.run, for_update=args.update)

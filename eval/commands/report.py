@@ -12,6 +12,7 @@ import json
 from pathlib import Path
 
 from eval.report import render_report
+from eval.run_config import RunConfig
 from vmn.io import atomic_output
 
 NAME = "report"
@@ -34,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --real-data: a VectorMapNet map.pt to run on the real sweeps")
 
 
-def run(args: argparse.Namespace, config: dict) -> int:
+def run(args: argparse.Namespace, config: RunConfig) -> int:
     if args.real_data is not None:
         return _real_data(args, config)
     if args.out is not None or args.map_checkpoint is not None:
@@ -58,7 +59,7 @@ def run(args: argparse.Namespace, config: dict) -> int:
     return 0
 
 
-def _real_data(args: argparse.Namespace, config: dict) -> int:
+def _real_data(args: argparse.Namespace, config: RunConfig) -> int:
     from eval.realdata import real_data_report
 
     if args.out is None:

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from eval.commands import positive_int
+from eval.run_config import RunConfig
 from vmn.device import add_device_argument
 
 NAME = "run"
@@ -39,29 +40,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(sets benchmark.real_data)")
 
 
-def run(args: argparse.Namespace, config: dict) -> int:
+def run(args: argparse.Namespace, config: RunConfig) -> int:
     # Here, not at the top: eval.benchmark loads every stage (torch, highway-env), which --help need not.
     from eval.benchmark import run_benchmark
-    from eval.config import preset_config
 
-    smoke_test = preset_config(config).smoke_test   # checked before the work, printed after it
+    smoke_test = config.preset.smoke_test   # checked before the work, printed after it
     if args.config is None:
         raise ValueError("--config: a benchmark needs a config, e.g. --config default (the shipped "
                          "configs/default.toml) or a TOML file of your own")
     if args.workers is not None:
-        config.setdefault("benchmark", {})["workers"] = args.workers
+        config = config.with_table("benchmark", workers=args.workers)
     if args.executor is not None:
-        config.setdefault("benchmark", {})["executor"] = args.executor
+        config = config.with_table("benchmark", executor=args.executor)
     if args.ray_address is not None:
         if args.executor == "local":
             raise ValueError("--ray-address: a Ray cluster's address is for --executor ray")
-        config.setdefault("benchmark", {}).update(executor="ray", ray_address=args.ray_address)
+        config = config.with_table("benchmark", executor="ray", ray_address=args.ray_address)
     if args.device is not None:
-        config.setdefault("benchmark", {})["device"] = str(args.device)
+        config = config.with_table("benchmark", device=str(args.device))
     if args.real_data is not None:
         if not args.real_data.is_dir():
             raise FileNotFoundError(f"--real-data {args.real_data}: no such folder")
-        config.setdefault("benchmark", {})["real_data"] = str(args.real_data)
+        config = config.with_table("benchmark", real_data=str(args.real_data))
     metrics = run_benchmark(config, args.out, seed=args.seed, retrain=args.retrain, pred_maps=args.pred_maps,
                             config_path=args.config, command=shlex.join(["vmnbench"] + sys.argv[1:]))
     f = metrics["forecasting"]

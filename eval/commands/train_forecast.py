@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from eval.run_config import RunConfig
 from forecasting.baselines import BASELINES
 from forecasting.evaluate import score
 from forecasting.frames_io import load_split
@@ -46,8 +47,7 @@ from forecasting.map_sources import MAP_SOURCES, forecaster_source
 from forecasting.model import ForecastModelConfig
 from forecasting.perturb import PERTURBATIONS
 from forecasting.samples import ForecastDataConfig, extract_samples, extract_training_samples
-from forecasting.train import ForecastTrainConfig, train
-from vmn.config import from_dict
+from forecasting.train import train
 from vmn.device import add_device_argument
 from vmn.io import write_json
 from vmn.types import Frame
@@ -105,16 +105,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
-def run(args: argparse.Namespace, config: dict) -> int:
-    from eval.benchmark_config import BenchmarkConfig
+def run(args: argparse.Namespace, config: RunConfig) -> int:
     from eval.map_protocol import protocol_classes, with_protocol
 
     # The forecaster reads the protocol's classes, as in a benchmark run (benchmark.map_classes).
-    bench = from_dict(BenchmarkConfig, config.get("benchmark"), "benchmark")
-    config = with_protocol(config, protocol_classes(config, bench, args.pred_maps))
-    data_config = from_dict(ForecastDataConfig, config.get("forecast_data"), "forecast_data")
-    model_config = from_dict(ForecastModelConfig, config.get("forecast_model"), "forecast_model")
-    train_config = from_dict(ForecastTrainConfig, config.get("forecast_train"), "forecast_train")
+    config = with_protocol(config, protocol_classes(config, args.pred_maps))
+    data_config, model_config, train_config = config.forecast_data, config.forecast_model, config.forecast_train
     eval_source_name = args.eval_map_source or args.map_source
     if (args.map_source == "none") != (eval_source_name == "none"):
         raise ValueError(f"--eval-map-source {eval_source_name}: a model trained with map source "

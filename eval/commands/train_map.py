@@ -10,6 +10,7 @@ import torch
 from torch.utils.data import ConcatDataset
 
 from eval.commands import positive_int
+from eval.run_config import RunConfig
 from vmn.datasets import KINDS
 from vmn.device import add_device_argument
 
@@ -39,15 +40,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def run(args: argparse.Namespace, config: dict) -> int:
+def run(args: argparse.Namespace, config: RunConfig) -> int:
     from eval.config import git_commit, write_run_info
     from vmn.datasets import open_dataset
-    from vmn.model.config import model_config, train_config
     from vmn.model.train import train
 
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    model_cfg, train_cfg = model_config(config.get("map_model")), train_config(config.get("map_train"))
+    model_cfg, train_cfg = config.map_model, config.map_train
     roots = [args.data, *args.extra_data]
     splits = [open_dataset(root, split="train", kind=args.kind) for root in roots]
     for root, frames in zip(roots, splits):

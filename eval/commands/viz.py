@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from eval.run_config import RunConfig
+
 NAME = "viz"
 HELP = "draw one frame of a generated dataset: six cameras with ground truth projected, LiDAR bird's-eye view"
 
@@ -18,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dpi", type=int, default=110, help="resolution of the PNG (default: 110)")
 
 
-def run(args: argparse.Namespace, config: dict) -> int:
+def run(args: argparse.Namespace, config: RunConfig) -> int:
     from sim.viz import frame_figure
     from vmn.datasets import open_dataset
 

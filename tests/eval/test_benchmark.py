@@ -9,6 +9,7 @@ import pytest
 from eval.benchmark import run_benchmark
 from eval.cli import main
 from eval.config import load_config
+from eval.run_config import RunConfig
 from vmn.io import read_maps, write_maps
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -155,6 +156,7 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
                               capture_output=True, text=True)
 
     config, root, out, metrics, _ = quick_run
+    tables = config.tables
     shipped = tmp_path / "shipped"
     done = ship("--run", out, "--out", shipped)
     assert done.returncode == 0, done.stderr
@@ -165,8 +167,7 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     assert "vertex_window" in card["test_inference"]["generator"]
     logs = []
     # A fresh data root: with every model shipped, only the test split is generated.
-    with_shipped = {**config, "benchmark": {**config["benchmark"], "checkpoints": str(shipped),
-                                            "data_root": str(tmp_path / "data")}}
+    with_shipped = config.with_table("benchmark", checkpoints=str(shipped), data_root=str(tmp_path / "data"))
     again = run_benchmark(with_shipped, tmp_path / "run", seed=0, config_path=str(QUICK), log=logs.append)
     assert any("using the shipped checkpoint" in line for line in logs)
     assert not any(line.startswith("[train-") and "running" in line for line in logs)
@@ -191,8 +192,7 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     assert done.returncode != 0 and "the run did not use" in done.stderr
     manifest = json.loads((Path(again["run"]["data"]) / "manifest.json").read_text())
     assert manifest["generated_splits"] == ["test"] and not (Path(again["run"]["data"]) / "train").exists()
-    other = {**with_shipped, "forecast_train": {**config["forecast_train"], "lr": 0.001}}
-    from eval.benchmark_config import BenchmarkConfig
+    other = with_shipped.with_table("forecast_train", lr=0.001)
     from eval.provenance import card_matches, shipped_forecaster
     from eval.stages import Stages
     assert not card_matches(shipped / "forecast-gt.pt", other, "forecast")
@@ -204,7 +204,7 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     older = json.loads(json.dumps(card))
     del older["config"]["forecast_model"]["velocity_anchor"]
     card_path.write_text(json.dumps(older))
-    anchored = {**with_shipped, "forecast_model": {**config["forecast_model"], "velocity_anchor": True}}
+    anchored = with_shipped.with_table("forecast_model", velocity_anchor=True)
     assert card_matches(shipped / "forecast-gt.pt", with_shipped, "forecast")
     assert not card_matches(shipped / "forecast-gt.pt", anchored, "forecast")
     older["config"]["forecast_model"]["lane_graph"] = True
@@ -212,31 +212,31 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     assert not card_matches(shipped / "forecast-gt.pt", with_shipped, "forecast")
     card_path.write_text(json.dumps(card))
     # The map aggregator's fields decide a map forecaster, not a no-map one (which has none).
-    more_elements = {**with_shipped, "forecast_model": {**config["forecast_model"], "max_polylines": 40}}
+    more_elements = with_shipped.with_table("forecast_model", max_polylines=40)
     assert not card_matches(shipped / "forecast-gt.pt", more_elements, "forecast", "gt")
     assert card_matches(shipped / "forecast-none.pt", more_elements, "forecast", "none")
     assert not card_matches(shipped / "forecast-none.pt", anchored, "forecast", "none")
     # A map model's inference settings are the run's to choose; what it learnt is not.
-    detector = config["map_model"].get("detector", {})
-    lower = {**with_shipped, "map_model": {**config["map_model"], "detector": {**detector, "score_threshold": 0.02}}}
-    wider = {**with_shipped, "map_model": {**config["map_model"], "detector": {**detector, "num_queries": 7}}}
+    detector = tables["map_model"].get("detector", {})
+    lower = with_shipped.with_table("map_model", detector={**detector, "score_threshold": 0.02})
+    wider = with_shipped.with_table("map_model", detector={**detector, "num_queries": 7})
     assert card_matches(shipped / "map.pt", lower, "map") and not card_matches(shipped / "map.pt", wider, "map")
     # The predicted-map forecaster is only reused with the map model whose predictions it learnt on.
-    bench, stages = BenchmarkConfig(checkpoints=str(shipped)), Stages(tmp_path / "stages")
-    assert shipped_forecaster("pred", with_shipped, bench, stages, shipped / "map.pt") == shipped / "forecast-pred.pt"
+    stages = Stages(tmp_path / "stages")
+    assert shipped_forecaster("pred", with_shipped, stages, shipped / "map.pt") == shipped / "forecast-pred.pt"
     other_map = tmp_path / "other-map.pt"
     other_map.write_bytes((shipped / "map.pt").read_bytes() + b"\0")
-    assert shipped_forecaster("pred", with_shipped, bench, stages, other_map) is None
-    assert shipped_forecaster("gt", with_shipped, bench, stages, other_map) == shipped / "forecast-gt.pt"
+    assert shipped_forecaster("pred", with_shipped, stages, other_map) is None
+    assert shipped_forecaster("gt", with_shipped, stages, other_map) == shipped / "forecast-gt.pt"
     # Another mapper's maps (--pred-maps, no map checkpoint): no shipped model learnt on them.
-    assert shipped_forecaster("pred", with_shipped, bench, stages, None) is None
+    assert shipped_forecaster("pred", with_shipped, stages, None) is None
     # Extra sensor-free training scenes are part of what a no-map or GT-map forecaster learnt from.
     assert json.loads(card_path.read_text())["extra_training_scenes"] is None
-    more_scenes = BenchmarkConfig(checkpoints=str(shipped), forecast_extra_scenes=4)
-    assert shipped_forecaster("gt", with_shipped, more_scenes, stages, shipped / "map.pt") is None
+    more_scenes = with_shipped.with_table("benchmark", forecast_extra_scenes=4)
+    assert shipped_forecaster("gt", more_scenes, stages, shipped / "map.pt") is None
     card_path.write_text(json.dumps({**card, "extra_training_scenes": {"scenes": 4, "seed": 19, "manifest": "x"}}))
-    assert shipped_forecaster("gt", with_shipped, more_scenes, stages, shipped / "map.pt") == shipped / "forecast-gt.pt"
-    assert shipped_forecaster("gt", with_shipped, bench, stages, shipped / "map.pt") is None
+    assert shipped_forecaster("gt", more_scenes, stages, shipped / "map.pt") == shipped / "forecast-gt.pt"
+    assert shipped_forecaster("gt", with_shipped, stages, shipped / "map.pt") is None
     card_path.write_text(json.dumps(card))
 
 
@@ -244,38 +244,36 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
 def test_a_given_map_checkpoint_stands_in_for_training_one(quick_run, tmp_path):
     """benchmark.map_checkpoint: a map.pt trained elsewhere (e.g. under torchrun) is predicted
     with, and no map model is trained; one of another architecture is refused."""
-    from eval.benchmark_config import BenchmarkConfig
     from eval.provenance import run_map
     from eval.stages import Stages
-    from vmn.config import ConfigError, from_dict
+    from vmn.config import ConfigError
 
     config, _, out, metrics, _ = quick_run
     given = tmp_path / "trained-elsewhere.pt"
     shutil.copy(out / "map" / "map.pt", given)
-    table = {**config["benchmark"], "map_checkpoint": str(given), "closed_loop_episodes": 0}
+    with_given = config.with_table("benchmark", map_checkpoint=str(given), closed_loop_episodes=0)
     logs = []
-    again = run_benchmark({**config, "benchmark": table}, tmp_path / "run", seed=0, config_path=str(QUICK),
-                          log=logs.append)
+    again = run_benchmark(with_given, tmp_path / "run", seed=0, config_path=str(QUICK), log=logs.append)
     assert f"[train-map] using the given checkpoint {given}" in logs
     assert "[train-map] running" not in logs
     assert again["run"]["map_checkpoint"] == metrics["run"]["map_checkpoint"] and again["map"] == metrics["map"]
-    wider = {**config, "map_model": {**config["map_model"], "d_model": 2 * config["map_model"]["d_model"]}}
+    wider = with_given.with_table("map_model", d_model=2 * config.map_model.d_model)
     with pytest.raises(ConfigError, match="trained with another \\[map_model\\] than this run's"):
-        run_map(wider, from_dict(BenchmarkConfig, table, "benchmark"), Stages(tmp_path / "refused"))
-    missing = {**table, "map_checkpoint": str(tmp_path / "nosuch.pt")}
+        run_map(wider, Stages(tmp_path / "refused"))
+    missing = with_given.with_table("benchmark", map_checkpoint=str(tmp_path / "nosuch.pt"))
     with pytest.raises(FileNotFoundError, match="benchmark.map_checkpoint .*nosuch.pt: no such file"):
-        run_map(config, from_dict(BenchmarkConfig, missing, "benchmark"), Stages(tmp_path / "refused"))
+        run_map(missing, Stages(tmp_path / "refused"))
 
 
 def test_extra_forecaster_scenes_are_a_sensor_free_train_split():
     from eval.benchmark_config import BenchmarkConfig, extra_scenes_config
 
-    config = {"data": {"train_scenes": 8, "val_scenes": 2, "test_scenes": 2, "duration_s": 6.0},
-              "sensors": {"lidar_beams": 16}}
+    config = RunConfig({"data": {"train_scenes": 8, "val_scenes": 2, "test_scenes": 2, "duration_s": 6.0},
+                        "sensors": {"lidar_beams": 16}})
     extra = extra_scenes_config(config, 5)
-    assert extra["data"] == {"train_scenes": 5, "val_scenes": 0, "test_scenes": 0, "duration_s": 6.0}
-    assert extra["sensors"] == {"lidar_beams": 16, "cameras": False, "lidar": False}
-    assert config["data"]["train_scenes"] == 8                       # the run's own config is untouched
+    assert extra.table("data") == {"train_scenes": 5, "val_scenes": 0, "test_scenes": 0, "duration_s": 6.0}
+    assert extra.table("sensors") == {"lidar_beams": 16, "cameras": False, "lidar": False}
+    assert config.data.train_scenes == 8                       # the run's own config is untouched
     assert BenchmarkConfig().extra_scenes(3) is None
     assert BenchmarkConfig(forecast_extra_scenes=5, forecast_extra_seed=19).extra_scenes(3) == {"scenes": 5, "seed": 22}
     with pytest.raises(ValueError, match="forecast_extra_scenes"):
@@ -323,14 +321,14 @@ def test_a_warm_started_pred_forecaster_begins_from_the_runs_gt_one(quick_run, t
     import subprocess
     import sys
 
-    from eval.benchmark_config import BenchmarkConfig, pred_forecast_setup
+    from eval.benchmark_config import pred_forecast_setup
     from eval.provenance import shipped_forecaster
     from eval.stages import Stages
     from forecasting.checkpoint import load
     from vmn.io import file_hash
 
     config, _, out, metrics, _ = quick_run
-    warm = {**config, "forecast_pred": {"init": "gt", "train": {"epochs": 1, "lr": 0.0005}}}
+    warm = config.with_tables(forecast_pred={"init": "gt", "train": {"epochs": 1, "lr": 0.0005}})
     run = tmp_path / "run"
     shutil.copytree(out, run)
     logs = []
@@ -344,7 +342,7 @@ def test_a_warm_started_pred_forecaster_begins_from_the_runs_gt_one(quick_run, t
     assert model["meta"]["init_from"] == gt_hash
     assert len((run / "forecast-pred" / "log.jsonl").read_text().splitlines()) == 1   # its own epochs
     assert load(out / "forecast-pred" / "model.pt")["meta"]["init_from"] is None
-    assert result["run"]["forecast_pred"] == warm["forecast_pred"]
+    assert result["run"]["forecast_pred"] == warm.table("forecast_pred")
     assert metrics["run"]["forecast_pred"] == {"init": "scratch", "train": {}}
     assert "began from the ground-truth-map one" in (run / "report.md").read_text()
     assert "began from" not in (out / "report.md").read_text()
@@ -368,19 +366,21 @@ def test_a_warm_started_pred_forecaster_begins_from_the_runs_gt_one(quick_run, t
     refused = subprocess.run([sys.executable, str(ROOT / "scripts" / "ship_checkpoints.py"), "--run", str(moved),
                               "--out", str(tmp_path / "refused")], capture_output=True, text=True)
     assert refused.returncode != 0 and "not from the GT-map forecaster the run used" in refused.stderr
-    bench, stages = BenchmarkConfig(checkpoints=str(shipped)), Stages(tmp_path / "stages")
+    stages = Stages(tmp_path / "stages")
     map_pt = shipped / "map.pt"
-    assert pred_forecast_setup(warm)[0]["forecast_train"] == {**config["forecast_train"], "epochs": 1, "lr": 0.0005}
-    assert shipped_forecaster("pred", warm, bench, stages, map_pt) == shipped / "forecast-pred.pt"
-    assert shipped_forecaster("pred", config, bench, stages, map_pt) is None        # a scratch run's pred
-    other_schedule = {**warm, "forecast_pred": {**warm["forecast_pred"], "train": {"epochs": 1}}}
-    assert shipped_forecaster("pred", other_schedule, bench, stages, map_pt) is None      # other pred epochs / lr
+    warm, config = (c.with_table("benchmark", checkpoints=str(shipped)) for c in (warm, config))
+    assert pred_forecast_setup(warm)[0].table("forecast_train") == {**config.table("forecast_train"), "epochs": 1,
+                                                                    "lr": 0.0005}
+    assert shipped_forecaster("pred", warm, stages, map_pt) == shipped / "forecast-pred.pt"
+    assert shipped_forecaster("pred", config, stages, map_pt) is None        # a scratch run's pred
+    other_schedule = warm.with_table("forecast_pred", train={"epochs": 1})
+    assert shipped_forecaster("pred", other_schedule, stages, map_pt) is None      # other pred epochs / lr
     gt_file = shipped / "forecast-gt.pt"
     gt_file.write_bytes(gt_file.read_bytes() + b"\0")   # another GT-map model than the one it began from
-    assert shipped_forecaster("gt", warm, bench, stages, map_pt) == gt_file
-    assert shipped_forecaster("pred", warm, bench, stages, map_pt) is None
-    other_gt = {**warm, "forecast_train": {**config["forecast_train"], "lr": 0.01}}
-    assert shipped_forecaster("pred", other_gt, bench, stages, map_pt) is None      # the GT model is retrained
+    assert shipped_forecaster("gt", warm, stages, map_pt) == gt_file
+    assert shipped_forecaster("pred", warm, stages, map_pt) is None
+    other_gt = warm.with_table("forecast_train", lr=0.01)
+    assert shipped_forecaster("pred", other_gt, stages, map_pt) is None      # the GT model is retrained
 
 
 @pytest.mark.parametrize("table, message", [
@@ -394,7 +394,7 @@ def test_a_bad_forecast_pred_table_is_refused(table, message):
     from vmn.config import ConfigError
 
     with pytest.raises(ConfigError, match=message):
-        pred_forecast_setup({"forecast_train": {}, "forecast_pred": table})
+        pred_forecast_setup(RunConfig({"forecast_train": {}, "forecast_pred": table}))
 
 
 def test_the_pred_forecaster_trains_like_the_others_by_default():
@@ -444,16 +444,14 @@ def test_every_forecaster_of_a_run_records_the_protocols_classes(quick_run):
                                "not 'centerline'"),
 ])
 def test_a_class_set_the_map_model_cannot_produce_is_refused_before_any_stage(tmp_path, benchmark, message):
-    config = load_config(QUICK)
-    config["benchmark"] = {**config["benchmark"], **benchmark, "data_root": str(tmp_path / "data")}
+    config = load_config(QUICK).with_table("benchmark", **benchmark, data_root=str(tmp_path / "data"))
     with pytest.raises(ValueError, match=message):
         run_benchmark(config, tmp_path / "run", log=lambda _: None)
     assert not (tmp_path / "data").exists()
 
 
 def test_a_forecaster_class_set_other_than_the_protocols_is_refused(tmp_path):
-    config = load_config(QUICK)
-    config["forecast_model"] = {**config["forecast_model"], "map_classes": "lanes"}
+    config = load_config(QUICK).with_table("forecast_model", map_classes="lanes")
     with pytest.raises(ValueError, match="forecast_model.map_classes: a benchmark run's forecasters read the "
                                          "protocol's classes"):
         run_benchmark(config, tmp_path / "run", log=lambda _: None)
@@ -477,8 +475,7 @@ def test_a_shipped_forecaster_is_reused_only_for_its_own_class_set(tmp_path):
     from eval.provenance import card_matches, model_tables
     from vmn.types import LABELS, MAP_CLASSES
 
-    config = load_config(QUICK)
-    config["forecast_model"] = {**config["forecast_model"], "lane_centres": "none"}
+    config = load_config(QUICK).with_table("forecast_model", lane_centres="none")
     four = with_protocol(config, LABELS)
     for source in ("gt", "none"):
         (tmp_path / f"{source}.pt").write_bytes(b"")

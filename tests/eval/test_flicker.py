@@ -74,18 +74,18 @@ def test_the_comparison_pairs_the_episodes_of_a_real_closed_loop():
 def test_a_run_closed_loop_with_the_pair_drives_it_and_reports_it(tmp_path):
     """``eval.benchmark._closed_loop`` with the pair on: the flickering row beside the coherent one."""
     from eval.benchmark import RunContext, _closed_loop
+    from eval.run_config import RunConfig
     from eval.stages import Stages
-    from forecasting.samples import ForecastDataConfig
 
-    config = {"closed_loop": {"scenarios": ["highway"], "duration_s": 1.0, "vehicles_count": 3, "lanes": 2}}
-    bench = _bench(closed_loop_strengths=[1.0], closed_loop_episodes=1)
-    run = RunContext(config, bench, ForecastDataConfig(), ("ped_crossing", "divider", "boundary"), 0, tmp_path,
-                     Stages(tmp_path), print)
+    config = RunConfig({"closed_loop": {"scenarios": ["highway"], "duration_s": 1.0, "vehicles_count": 3, "lanes": 2},
+                        "benchmark": {"closed_loop_flicker": True, "closed_loop_strengths": [1.0],
+                                      "closed_loop_episodes": 1}})
+    run = RunContext(config, ("ped_crossing", "divider", "boundary"), 0, tmp_path, Stages(tmp_path), print)
     summaries, flicker = _closed_loop(run, {"none": None, "gt": None}, None, {})
     assert list(summaries) == ["gt", "none", "lateral_shift@1", "lateral_shift@1 flickering"]
     assert flicker["coherent"] == "lateral_shift@1" and flicker["episodes"] == 1
     assert summaries["gt"]["consistency"]["persistence"] > 0.9
     assert summaries["none"]["consistency"]["persistence"] is None
-    off = _closed_loop(dataclasses.replace(run, bench=dataclasses.replace(bench, closed_loop_flicker=False)),
+    off = _closed_loop(dataclasses.replace(run, config=config.with_table("benchmark", closed_loop_flicker=False)),
                        {"none": None, "gt": None}, None, {})
     assert off[1] is None and list(off[0]) == ["gt", "none", "lateral_shift@1"]

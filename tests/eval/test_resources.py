@@ -4,7 +4,7 @@ from pathlib import Path
 import pytest
 
 from eval.cli import main
-from eval.config import load_config, preset_config
+from eval.config import load_config
 from eval.resources import presets, resolve_config, resolve_path, shipped_dir
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -38,18 +38,18 @@ def test_a_bare_preset_name_is_the_shipped_preset_unless_a_file_has_that_name(tm
     assert resolve_config("nosuch") == Path("nosuch")
     (tmp_path / "quick").write_text("[data]\ntrain_scenes = 7\n")
     assert resolve_config("quick") == Path("quick")
-    assert load_config("quick")["data"]["train_scenes"] == 7
+    assert load_config("quick").data.train_scenes == 7
 
 
 def test_load_config_reads_a_preset_by_name_and_names_the_presets_when_it_finds_none(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    assert preset_config(load_config("quick")).smoke_test
-    assert not preset_config(load_config("default")).smoke_test
+    assert load_config("quick").preset.smoke_test
+    assert not load_config("default").preset.smoke_test
     with pytest.raises(ValueError,
                        match=r"nosuch: no such config file \(the shipped presets: default, large, paper, quick\)"):
         load_config("nosuch")
     with pytest.raises(ValueError, match=r"\[preset\] unknown key 'smoke'"):
-        preset_config(load_config("quick", ["preset.smoke=true"]))
+        load_config("quick", ["preset.smoke=true"]).preset
 
 
 def test_the_command_line_takes_a_preset_by_name_from_any_folder(tmp_path, monkeypatch, capsys):
@@ -65,13 +65,11 @@ def test_a_config_with_a_base_overrides_the_base_key_by_key(tmp_path):
     (tmp_path / "parent.toml").write_text("[data]\ntrain_scenes = 7\ntest_scenes = 3\n[sensors]\nlidar = false\n")
     (tmp_path / "child.toml").write_text("[preset]\nbase = 'parent.toml'\n[data]\ntest_scenes = 30\n")
     config = load_config(tmp_path / "child.toml", ["data.train_scenes=8"])
-    assert config["data"] == {"train_scenes": 8, "test_scenes": 30}
-    assert config["sensors"] == {"lidar": False}
-    assert config["preset"] == {}
+    assert config.tables == {"data": {"train_scenes": 8, "test_scenes": 30}, "sensors": {"lidar": False}, "preset": {}}
 
 
 def test_the_large_preset_is_the_default_with_more_test_scenes_and_episodes():
-    default, large = load_config("default"), load_config("large")
+    default, large = load_config("default").tables, load_config("large").tables
     assert large["data"].pop("test_scenes") > default["data"].pop("test_scenes")
     assert large["benchmark"].pop("closed_loop_episodes") >= 100
     default["benchmark"].pop("closed_loop_episodes")

@@ -71,9 +71,10 @@ def test_a_config_error_is_a_value_error():
 @pytest.mark.parametrize("preset", sorted(p.stem for p in (REPO / "configs").glob("*.toml")))
 def test_every_shipped_preset_parses(preset):
     """Each table of each preset in configs/ (the installed package's copies are these files:
-    pyproject.toml maps vmnbench_resources.configs onto configs/) fills its dataclass."""
+    pyproject.toml maps vmnbench_resources.configs onto configs/) fills its section of RunConfig,
+    the dataclass of the package that owns it."""
     from eval.benchmark_config import BenchmarkConfig, PredForecastConfig
-    from eval.config import PresetConfig, load_config
+    from eval.config import TABLES, PresetConfig, load_config
     from eval.resources import resolve_config
     from forecasting.model import ForecastModelConfig
     from forecasting.samples import ForecastDataConfig
@@ -83,13 +84,14 @@ def test_every_shipped_preset_parses(preset):
     from sim.config import DataConfig, SensorConfig
     from vmn.model.config import MapModelConfig, MapTrainConfig
 
-    tables = {"data": DataConfig, "sensors": SensorConfig, "map_model": MapModelConfig,
-              "map_train": MapTrainConfig, "forecast_data": ForecastDataConfig,
-              "forecast_model": ForecastModelConfig, "forecast_train": ForecastTrainConfig,
-              "forecast_pred": PredForecastConfig, "benchmark": BenchmarkConfig,
-              "closed_loop": ClosedLoopConfig, "planner": PlannerConfig, "preset": PresetConfig}
+    sections = {"data": DataConfig, "sensors": SensorConfig, "map_model": MapModelConfig,
+                "map_train": MapTrainConfig, "forecast_data": ForecastDataConfig,
+                "forecast_model": ForecastModelConfig, "forecast_train": ForecastTrainConfig,
+                "forecast_pred": PredForecastConfig, "benchmark": BenchmarkConfig,
+                "closed_loop": ClosedLoopConfig, "planner": PlannerConfig, "preset": PresetConfig}
+    assert set(sections) == set(TABLES)
     for path in {REPO / "configs" / f"{preset}.toml", resolve_config(preset)}:
         config = load_config(path)
-        assert set(config) <= set(tables)
-        for name, cls in tables.items():
-            from_dict(cls, config.get(name), name)
+        assert set(config.tables) <= set(sections)
+        for name, cls in sections.items():
+            assert isinstance(getattr(config, name), cls)

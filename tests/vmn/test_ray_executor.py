@@ -143,7 +143,7 @@ def test_run_sets_the_executor_from_its_flags(monkeypatch, tmp_path, flags, expe
     seen = {}
 
     def run_benchmark(config, out_dir, **_):
-        seen.update(config.get("benchmark", {}))
+        seen.update(config.table("benchmark"))
         raise ValueError("stopped here")
 
     monkeypatch.setattr(eval.benchmark, "run_benchmark", run_benchmark)
