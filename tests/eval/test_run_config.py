@@ -48,3 +48,34 @@ def test_map_inference_names_only_the_inference_settings_the_config_sets():
     assert RunConfig().map_inference is None
     named = RunConfig({"map_model": {"detector": {"score_threshold": 0.2}}}).map_inference
     assert named == {"detector": {"score_threshold": 0.2}, "generator": {}}
+
+
+def test_the_closed_loops_render_the_sensors_of_the_config(tmp_path, monkeypatch):
+    """`vmnbench run` and `vmnbench closed-loop` hand the live map model the [sensors] the config
+    names (they used to be handed the defaults whatever the table said)."""
+    import sim.closedloop.runner
+    from eval import benchmark
+    from eval.benchmark import RunContext, _closed_loop
+    from eval.cli import main
+    from eval.stages import Stages
+
+    seen = []
+
+    def stop(*args, sensors, **kwargs):
+        seen.append(sensors)
+        raise ValueError("stopped here")
+
+    config = RunConfig({"sensors": {"image_width": 64, "image_height": 36}})
+    monkeypatch.setattr(benchmark, "run_closed_loop_settings", stop)
+    run = RunContext(config, ("ped_crossing", "divider", "boundary"), 0, tmp_path, Stages(tmp_path), print)
+    with pytest.raises(ValueError, match="stopped here"):
+        _closed_loop(run, {"none": None, "gt": None}, None, {})
+
+    def drive(loop_config, seeds, forecaster, planner, map_model, sensors, *args, **kwargs):
+        seen.append(sensors)
+        raise ValueError("stopped here")
+
+    monkeypatch.setattr(sim.closedloop.runner, "drive_episodes", drive)
+    assert main(["closed-loop", "--map-source", "gt", "--episodes", "1", "--out", str(tmp_path / "cl"),
+                 "--set", "sensors.image_width=64", "--set", "sensors.image_height=36"]) == 2
+    assert [(s.image_width, s.image_height) for s in seen] == [(64, 36), (64, 36)]
