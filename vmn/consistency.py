@@ -22,7 +22,7 @@ splits into several parts counts each part.
 
 **Matching**, per class, by the map AP rule (``vmn.metrics``): a's parts ranked by score
 (ties in frame and element order); each part's nearest part of b (Chamfer distance by default,
-on the protocol's 100 resampled points, ``vmn.metrics.nearest_ground_truth``) is fixed first; it
+on the protocol's 100 resampled points, ``vmn.nearest_gt.nearest_ground_truth``) is fixed first; it
 is a match when that distance is within ``threshold`` (1.0 m) and that part of b is not yet
 matched.
 
@@ -69,7 +69,9 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from vmn.geometry import clip_polyline, polyline_length
-from vmn.metrics import DEFAULT_THRESHOLDS, METRICS, nearest_ground_truth, precision_envelope_ap
+from vmn.metrics import DEFAULT_THRESHOLDS, precision_envelope_ap
+from vmn.nearest_gt import nearest_ground_truth
+from vmn.polyline_distance import METRICS
 from vmn.types import MAP_CLASSES, VectorMap
 
 #: Metres: the matching distance of persistence, displacement and the C-AP's tracks.

@@ -2,15 +2,8 @@
 
 Protocol (README.md, "Map AP protocol"):
 - every polyline is resampled to 100 points evenly spaced along its length;
-- Chamfer = mean of the two directed mean nearest-point distances; Fréchet =
-  discrete Fréchet distance (the paper's Algorithm 1), minimum over the two
-  traversal directions;
-- closed polylines (a crossing: the last point repeats the first) have no start: when
-  either polyline of a pair is closed, Fréchet is also the minimum over every starting
-  sample of the closed one (the 99 cyclic shifts of its resampled ring), so neither where
-  a ring starts nor which way it runs changes its distance. Shifting one ring is enough
-  when both are closed: a coupling of two rings pairs the other's first sample with some
-  sample of this one, and cut there it is a coupling that one of these shifts tries;
+- the distances are Chamfer and Fréchet, a closed polyline's Fréchet taken from every start and in
+  both directions (``vmn.polyline_distance``);
 - a class with no ground truth in the split has no AP and is left out of mAP, but its
   predictions (all false positives) are reported under ``unscored_classes`` and
   ``warnings``, never dropped silently;
@@ -27,112 +20,30 @@ Speed and memory (``MapAP``; ``map_ap`` is it over lists). Frames come one at a 
 ``BLOCK_ELEMENTS`` predictions; the block is scored and dropped, and of each prediction only its
 score, frame, nearest ground truth and distance stay (48 bytes with both metrics). Each frame's
 polylines are resampled together, so their samples do not depend on the blocks. In a block, per
-class, a prediction's nearest ground truth is found in four steps, each pruning what the next
-must compute:
-
-1. candidates: ground truth of the same frame whose bounding box (of the resampled points, the very
-   points the distances use) is within the cutoff, the largest threshold: the gap between two boxes
-   bounds both distances from below, so a pair farther apart can never be a true positive. A frame
-   with more than ``_TREE_MIN_GT`` ground truths of the class queries an R-tree of their boxes
-   (shapely ``STRtree``) instead of testing every pair;
-2. a lower bound of each candidate's distance, O(n) per pair for n = 100 samples: each sample's
-   distance to the other polyline's box bounds its distance to the polyline, so the means of those
-   bound Chamfer and their maxima the Hausdorff distance, hence Fréchet; a Fréchet coupling also pairs
-   first with first and last with last (or, for a ring, both ends with the ring's start). A
-   candidate whose bound exceeds the cutoff is dropped;
-3. the candidate of least bound is computed exactly, O(n^2) per pair ([pairs, 100, 100] distance
-   tables; the Fréchet dynamic programme runs over anti-diagonals, vectorized across pairs, and only
-   for pairs whose Hausdorff distance is within the cutoff);
-4. then only the candidates whose bound does not exceed that distance (ties kept, for the lower
-   index), nor the cutoff: the others can neither be nearer nor within the threshold.
-
-Cost, for P predictions and G ground truths: O((P + G) log(P + G)) to sort and index them by frame; box
-tests against the G_f ground truths of the prediction's frame and class, at most ``_TREE_MIN_GT``, or
-O(log G_f + k) for k candidates with the R-tree beyond that; O(n) per candidate for the bounds; and
-O(n^2) per pair computed exactly (times the starts tried where a ring is involved). On the
-large-file benchmark (``benchmarks/bench_map_ap.py --large``: 300 predictions, 15 ground truths a
-frame) there are 0.43 box candidates per prediction, of which 0.13 per prediction are computed for
-Chamfer and 0.04 for Fréchet (computing every candidate was 0.43 each); AP is a sort, O(P log P).
-So time grows as the number of predictions (for a bounded number of ground truths within reach of
-each: not with the square of a frame's size), and memory as one block plus 48 bytes a prediction.
-Every distance within the cutoff is exact and every pruned pair lies beyond it or behind a nearer
-one, so the APs are those of computing every pair, bit for bit.
-
-A ring's starts are bounded the same way: a coupling pairs the other polyline's first
-and last points with the ring's start, so a start farther than the threshold from either
-can never bring the pair within it, nor beat a start already computed whose distance is
-below that gap. The start nearest to both ends goes first, and only the few starts that
-could still do better follow it (about 3 of the 99, on 300 frames of noisy synthetic crossings; 9 on
-the large-file benchmark's noisy ellipses).
+class, each prediction's nearest ground truth is found by ``vmn.nearest_gt``: ground truth whose
+bounding box is within the cutoff, the largest threshold (an R-tree of their boxes in a frame with
+many), then lower bounds of the distances, and exact distances only where they can still matter.
+Every distance within the cutoff is exact, so the APs are those of computing every pair, bit for
+bit; AP is a sort, O(P log P). So time grows as the number of predictions (for a bounded number
+of ground truths within reach of each: not with the square of a frame's size), and memory as one
+block plus 48 bytes a prediction.
 """
 from __future__ import annotations
 
 from typing import Iterable, Sequence
 
 import numpy as np
-import torch
 
 from vmn.geometry import resample_polylines
 from vmn.io import MapArrays
+from vmn.nearest_gt import nearest_resampled
+from vmn.polyline_distance import METRICS, NUM_SAMPLES, check_metric
 from vmn.types import LABELS, MAP_CLASSES, VectorMap
 
-METRICS = ("chamfer", "frechet")
 DEFAULT_THRESHOLDS = (0.5, 1.0, 1.5)
-NUM_SAMPLES = 100
-_CHUNK_PAIRS = 256  # pairs per distance block: 256 x 100 x 100 float64 = 20 MB
-_BOUND_CHUNK = 4096  # pairs per lower-bound block: 2 x 4096 x 100 x 2 float64 = 13 MB
 BLOCK_ELEMENTS = 16384  # predictions scored together by MapAP: their resampled points take 26 MB
 _BLOCK_FRAMES = 1024  # and at most this many frames, so that the progress bar moves
-_TREE_MIN_GT = 64  # a frame with more ground truth of a class than this finds its candidates with an R-tree
 _LABEL_CODE = {label: code for code, label in enumerate(LABELS)}
-
-
-def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
-    """Chamfer distance between two point sets [N, 2] and [M, 2] (no resampling)."""
-    return float(_chamfer(_pairwise(a[None], b[None]))[0])
-
-
-def frechet_distance(a: np.ndarray, b: np.ndarray) -> float:
-    """Discrete Fréchet distance of two polylines [N, 2], [N, 2] in the given directions and
-    from the given starts (``polyline_distances`` takes the protocol's minimum over them)."""
-    return float(_frechet(_pairwise(a[None], b[None]))[0])
-
-
-def polyline_distances(preds: np.ndarray, gts: np.ndarray, metric: str, cutoff: float = np.inf) -> np.ndarray:
-    """Distances between paired resampled polylines [P, n, 2] and [P, n, 2] -> [P].
-
-    Fréchet takes the better of the two directions of the prediction and, where either
-    polyline is closed (its first and last points are equal), of every start of the
-    closed one (the module docstring). A pair farther apart than ``cutoff`` gets a lower
-    bound of its Fréchet distance that exceeds ``cutoff`` instead of the distance: any value
-    above the cutoff serves the AP equally.
-    """
-    if metric not in METRICS:
-        raise ValueError(f"metric: unknown metric {metric!r}; expected chamfer or frechet")
-    out = np.empty(len(preds))
-    for start in range(0, len(preds), _CHUNK_PAIRS):
-        block = _pairwise(preds[start:start + _CHUNK_PAIRS], gts[start:start + _CHUNK_PAIRS])
-        rows = slice(start, start + len(block))
-        if metric == "chamfer":
-            out[rows] = _chamfer(block)
-            continue
-        # Hausdorff, a lower bound of Fréchet from any start in either direction.
-        bound = np.maximum(_nearest_of_each(block, 2).max(axis=1), _nearest_of_each(block, 1).max(axis=1))
-        near = bound <= cutoff
-        gt_ring, pred_ring = _is_closed(gts[rows]), _is_closed(preds[rows])
-        linear = near & ~gt_ring & ~pred_ring
-        if linear.any():
-            close = block[linear]
-            bound[linear] = np.minimum(_frechet(close), _frechet(close[:, ::-1, :]))
-        # The closed polyline's samples are the columns that get shifted: a table with only
-        # the prediction closed is transposed (Fréchet is symmetric).
-        gt_shifted, pred_shifted = near & gt_ring, near & pred_ring & ~gt_ring
-        if gt_shifted.any():
-            bound[gt_shifted] = _ring_frechet(block[gt_shifted], cutoff)
-        if pred_shifted.any():
-            bound[pred_shifted] = _ring_frechet(block[pred_shifted].transpose(0, 2, 1), cutoff)
-        out[rows] = bound
-    return out
 
 
 def map_ap(preds: Sequence[VectorMap], gts: Sequence[VectorMap], metric: str = "chamfer",
@@ -158,7 +69,7 @@ def map_ap(preds: Sequence[VectorMap], gts: Sequence[VectorMap], metric: str = "
 
     ``MapAP`` computes the same from frames given one at a time, e.g. read from a file as it goes.
     """
-    _check_metric(metric)
+    check_metric(metric)
     thresholds = _checked_thresholds(thresholds)
     _paired_frame_ids(preds, gts)
     with MapAP(gts, (metric,), thresholds, classes, progress=progress) as scorer:
@@ -187,7 +98,7 @@ class MapAP:
                  progress: bool | None = False, block_elements: int = BLOCK_ELEMENTS):
         self.metrics = tuple(metrics)
         for metric in self.metrics:
-            _check_metric(metric)
+            check_metric(metric)
         self.thresholds = _checked_thresholds(thresholds)
         self.cutoff = max(self.thresholds)
         self.classes = tuple(classes)
@@ -313,7 +224,7 @@ class MapAP:
             kept = self._kept[label]
             kept["frame"].append(pred_frames)
             kept["score"].append(scores)
-            found = _nearest(pred_frames, pred_points, gt_frames, gt_points, self.metrics, self.cutoff)
+            found = nearest_resampled(pred_frames, pred_points, gt_frames, gt_points, self.metrics, self.cutoff)
             for metric, (nearest, distance) in found.items():
                 kept[metric][0].append(np.where(nearest >= 0, gt_ids[np.maximum(nearest, 0)], -1)
                                        if len(gt_ids) else nearest)
@@ -352,23 +263,6 @@ def unscored_warnings(unscored: dict) -> list[str]:
             "in the split, so it has no AP)" for label, entry in unscored.items()]
 
 
-def nearest_ground_truth(pred_frames: np.ndarray, pred_lines: list[np.ndarray], gt_frames: np.ndarray,
-                         gt_lines: list[np.ndarray], metric: str, cutoff: float = np.inf
-                         ) -> tuple[np.ndarray, np.ndarray]:
-    """For each prediction, the index of its nearest ground truth in the same frame and the distance.
-
-    Returns ``(index [P] int, distance [P] float)``; index -1 and distance inf when the
-    frame has no ground truth within ``cutoff`` (pairs further apart are not computed).
-    """
-    _check_metric(metric)
-    if len(pred_lines) == 0 or not gt_lines:
-        return np.full(len(pred_lines), -1, dtype=np.int64), np.full(len(pred_lines), np.inf)
-    pred_points = resample_polylines(pred_lines, NUM_SAMPLES)
-    gt_points = resample_polylines(gt_lines, NUM_SAMPLES)
-    return _nearest(np.asarray(pred_frames, dtype=np.int64), pred_points, np.asarray(gt_frames, dtype=np.int64),
-                    gt_points, (metric,), cutoff)[metric]
-
-
 def average_precision(scores: np.ndarray, nearest: np.ndarray, distance: np.ndarray, num_gt: int,
                       threshold: float) -> float:
     """AP for one class and threshold from each prediction's nearest ground truth.
@@ -395,11 +289,6 @@ def precision_envelope_ap(true_positive: np.ndarray, num_gt: int) -> float:
     precision = np.maximum.accumulate(precision[::-1])[::-1]
     steps = np.flatnonzero(recall[1:] != recall[:-1])
     return float(np.sum((recall[steps + 1] - recall[steps]) * precision[steps + 1]))
-
-
-def _check_metric(metric: str) -> None:
-    if metric not in METRICS:
-        raise ValueError(f"metric: unknown metric {metric!r}; expected chamfer or frechet")
 
 
 def _checked_thresholds(thresholds: Sequence[float]) -> tuple[float, ...]:
@@ -438,229 +327,3 @@ def _label_codes(labels: Sequence[str]) -> np.ndarray:
 
 def _joined(chunks: list[np.ndarray], dtype) -> np.ndarray:
     return np.concatenate(chunks) if chunks else np.zeros(0, dtype=dtype)
-
-
-def _loosened(limit):
-    """``limit`` plus a margin for rounding: a bound computed in floating point may come out a few
-    ulps above the distance it bounds, and must not prune a pair whose distance equals the limit."""
-    return limit * (1 + 1e-9) + 1e-12
-
-
-def _nearest(pred_frames: np.ndarray, pred_points: np.ndarray, gt_frames: np.ndarray, gt_points: np.ndarray,
-             metrics: Sequence[str], cutoff: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """``nearest_ground_truth`` on resampled points [P, n, 2] and [G, n, 2], for each of ``metrics``:
-    steps 1 to 4 of the module docstring. Ties go to the lower ground-truth index, as when every pair
-    is computed; a prediction with no ground truth within ``cutoff`` gets -1 and inf."""
-    num_pred = len(pred_points)
-    out = {m: (np.full(num_pred, -1, dtype=np.int64), np.full(num_pred, np.inf)) for m in metrics}
-    if num_pred == 0 or len(gt_points) == 0:
-        return out
-    pred_box, gt_box = _boxes(pred_points), _boxes(gt_points)
-    pred_index, gt_index = _candidate_pairs(pred_frames, pred_box, gt_frames, gt_box, cutoff)
-    if len(pred_index) == 0:
-        return out
-    bounds = _lower_bounds(pred_points, gt_points, pred_box, gt_box, pred_index, gt_index, metrics)
-    for metric in metrics:
-        bound = bounds[metric]
-        keep = bound <= _loosened(cutoff)
-        p, g, bound = pred_index[keep], gt_index[keep], bound[keep]
-        if len(p) == 0:
-            continue
-        order = np.lexsort((g, bound, p))
-        p, g, bound = p[order], g[order], bound[order]
-        head = np.r_[True, p[1:] != p[:-1]]
-        exact = np.full(len(p), np.inf)
-        exact[head] = polyline_distances(pred_points[p[head]], gt_points[g[head]], metric, cutoff)
-        best = np.full(num_pred, np.inf)
-        best[p[head]] = exact[head]
-        later = ~head & (bound <= _loosened(np.minimum(best[p], cutoff)))
-        if later.any():
-            exact[later] = polyline_distances(pred_points[p[later]], gt_points[g[later]], metric, cutoff)
-        computed = head | later
-        p, g, exact = p[computed], g[computed], exact[computed]
-        # Sort by (prediction, distance, gt index): the first row of each prediction is its
-        # nearest ground truth, ties going to the lower index.
-        order = np.lexsort((g, exact, p))
-        first = order[np.r_[True, p[order][1:] != p[order][:-1]]]
-        first = first[exact[first] <= cutoff]
-        nearest, distance = out[metric]
-        nearest[p[first]] = g[first]
-        distance[p[first]] = exact[first]
-    return out
-
-
-def _boxes(points: np.ndarray) -> np.ndarray:
-    """[P, n, 2] -> [P, 4]: xmin, ymin, xmax, ymax."""
-    by_axis = np.ascontiguousarray(points.transpose(0, 2, 1))   # reducing a contiguous axis: 9x faster
-    return np.concatenate([by_axis.min(axis=2), by_axis.max(axis=2)], axis=1)
-
-
-def _candidate_pairs(pred_frames, pred_box, gt_frames, gt_box, cutoff):
-    """All same-frame (prediction, ground truth) pairs whose bounding boxes are within ``cutoff``.
-
-    The boxes are those of the resampled points, the very points the distances use,
-    so the gap between two boxes is a lower bound of both distances. Where a frame has more than
-    ``_TREE_MIN_GT`` ground truths, an R-tree of their boxes gives its predictions' candidates.
-    """
-    gt_order = np.argsort(gt_frames, kind="stable")
-    sorted_frames = gt_frames[gt_order]
-    first = np.searchsorted(sorted_frames, pred_frames, side="left")
-    count = np.searchsorted(sorted_frames, pred_frames, side="right") - first
-    treed = (count > _TREE_MIN_GT) & np.isfinite(cutoff)
-    dense_count = np.where(treed, 0, count)
-    pred_index = np.repeat(np.arange(len(pred_box)), dense_count)
-    offsets = np.arange(dense_count.sum()) - np.repeat(np.cumsum(dense_count) - dense_count, dense_count)
-    gt_index = gt_order[np.repeat(first, dense_count) + offsets]
-    if treed.any():
-        import shapely
-
-        extra_pred, extra_gt = [pred_index], [gt_index]
-        treed_preds = np.flatnonzero(treed)
-        treed_preds = treed_preds[np.argsort(pred_frames[treed_preds], kind="stable")]
-        frames = pred_frames[treed_preds]
-        starts = np.flatnonzero(np.r_[True, frames[1:] != frames[:-1]])
-        for preds in np.split(treed_preds, starts[1:]):
-            gts = gt_order[first[preds[0]]:first[preds[0]] + count[preds[0]]]
-            tree = shapely.STRtree(shapely.box(*gt_box[gts].T))
-            grown = pred_box[preds] + np.array([-cutoff, -cutoff, cutoff, cutoff])
-            query, found = tree.query(shapely.box(*grown.T))
-            extra_pred.append(preds[query])
-            extra_gt.append(gts[found])
-        pred_index, gt_index = np.concatenate(extra_pred), np.concatenate(extra_gt)
-    if np.isfinite(cutoff) and len(pred_index):
-        a, b = pred_box[pred_index], gt_box[gt_index]
-        gap = np.maximum(0.0, np.maximum(a[:, :2] - b[:, 2:], b[:, :2] - a[:, 2:]))
-        keep = np.hypot(gap[:, 0], gap[:, 1]) <= cutoff
-        pred_index, gt_index = pred_index[keep], gt_index[keep]
-    return pred_index, gt_index
-
-
-def _lower_bounds(pred_points: np.ndarray, gt_points: np.ndarray, pred_box: np.ndarray, gt_box: np.ndarray,
-                  pred_index: np.ndarray, gt_index: np.ndarray, metrics: Sequence[str]) -> dict[str, np.ndarray]:
-    """For each pair, a lower bound of its distance in each metric, O(n) per pair (module docstring, step 2)."""
-    out = {m: np.empty(len(pred_index)) for m in metrics}
-    for start in range(0, len(pred_index), _BOUND_CHUNK):
-        p, g = pred_index[start:start + _BOUND_CHUNK], gt_index[start:start + _BOUND_CHUNK]
-        a, b = pred_points[p], gt_points[g]
-        to_gt_box, to_pred_box = _to_box(a, gt_box[g]), _to_box(b, pred_box[p])
-        rows = slice(start, start + len(p))
-        if "chamfer" in out:
-            out["chamfer"][rows] = 0.5 * (to_gt_box.mean(axis=1) + to_pred_box.mean(axis=1))
-        if "frechet" in out:
-            out["frechet"][rows] = np.maximum(np.maximum(to_gt_box.max(axis=1), to_pred_box.max(axis=1)),
-                                              _frechet_end_bound(a, b))
-    return out
-
-
-def _to_box(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """[C, n, 2] points, [C, 4] boxes -> [C, n]: each point's distance to its pair's box."""
-    low, high = boxes[:, None, :2], boxes[:, None, 2:]
-    gap = np.maximum(np.maximum(low - points, points - high), 0.0)
-    return np.hypot(gap[..., 0], gap[..., 1])
-
-
-def _frechet_end_bound(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """[C, n, 2] x [C, m, 2] -> [C]: a lower bound of ``polyline_distances(a, b, "frechet")`` from the
-    ends alone. A coupling pairs first with first and last with last (in one of the two directions
-    of ``a``); where a polyline is closed it pairs the other's first and last points with the ring's
-    start, whichever sample that is (``_ring_frechet``)."""
-    a_ring, b_ring = _is_closed(a), _is_closed(b)
-    ends = np.minimum(np.maximum(_norm(a[:, 0] - b[:, 0]), _norm(a[:, -1] - b[:, -1])),
-                      np.maximum(_norm(a[:, 0] - b[:, -1]), _norm(a[:, -1] - b[:, 0])))
-    if b_ring.any():   # the ground truth's ring is shifted (also when both are closed)
-        r, o = b[b_ring, :-1], a[b_ring]
-        ends[b_ring] = np.maximum(_norm(o[:, None, 0] - r), _norm(o[:, None, -1] - r)).min(axis=1)
-    only_a = a_ring & ~b_ring
-    if only_a.any():
-        r, o = a[only_a, :-1], b[only_a]
-        ends[only_a] = np.maximum(_norm(o[:, None, 0] - r), _norm(o[:, None, -1] - r)).min(axis=1)
-    return ends
-
-
-def _norm(v: np.ndarray) -> np.ndarray:
-    return np.hypot(v[..., 0], v[..., 1])
-
-
-def _pairwise(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """[P, N, 2] x [P, M, 2] -> [P, N, M] Euclidean distances between the points of each pair."""
-    # torch's direct (not matrix-product) mode is several times faster than numpy
-    # broadcasting here and gives bit-identical float64 results.
-    return torch.cdist(torch.from_numpy(np.ascontiguousarray(a)), torch.from_numpy(np.ascontiguousarray(b)),
-                       compute_mode="donot_use_mm_for_euclid_dist").numpy()
-
-
-def _is_closed(polylines: np.ndarray) -> np.ndarray:
-    """[P, n, 2] -> [P] bool: the last point repeats the first (resampling keeps both ends)."""
-    return np.all(polylines[:, 0] == polylines[:, -1], axis=1)
-
-
-def _ring_frechet(d: np.ndarray, cutoff: float) -> np.ndarray:
-    """Fréchet distance for each pair from its [R, n, m] distance table whose columns are a
-    ring's samples (column m - 1 repeats column 0): the minimum over the ring's m - 1 starts
-    and both directions of the rows' polyline.
-
-    Started at sample t, the ring's samples are columns (t, t + 1, ..., t + m - 1) mod (m - 1),
-    and a coupling pairs the rows' first and last points with sample t, so
-    bound[t] = max(d[0, t], d[n - 1, t]) bounds that start's distance from below (in both
-    directions). The start of least bound is computed first; after it, only starts whose
-    bound is below both its distance and ``cutoff`` can do better or fall within the cutoff.
-    Every distance within the cutoff is exact; one beyond it is the least of the computed
-    distances and the others' bounds, a lower bound beyond the cutoff.
-    """
-    pairs, n, m = d.shape
-    bound = np.maximum(d[:, 0, :m - 1], d[:, n - 1, :m - 1])                      # [R, m - 1]
-    computed = np.zeros_like(bound, dtype=bool)
-    computed[np.arange(pairs), bound.argmin(axis=1)] = True
-    out = np.full(pairs, np.inf)
-    _min_over_starts(d, *np.nonzero(computed), out)
-    later = ~computed & (bound < out[:, None]) & (bound <= cutoff)
-    _min_over_starts(d, *np.nonzero(later), out)
-    computed |= later
-    return np.minimum(out, np.where(computed, np.inf, bound).min(axis=1))
-
-
-def _min_over_starts(d: np.ndarray, pair: np.ndarray, start: np.ndarray, out: np.ndarray) -> None:
-    """out[p] = min(out[p], Fréchet of pair p with its ring started at sample t, both directions)."""
-    _, n, m = d.shape
-    for first in range(0, len(pair), _CHUNK_PAIRS):
-        p, t = pair[first:first + _CHUNK_PAIRS], start[first:first + _CHUNK_PAIRS]
-        columns = (t[:, None] + np.arange(m)[None, :]) % (m - 1)                       # [C, m]
-        shifted = d[p[:, None, None], np.arange(n)[None, :, None], columns[:, None, :]]
-        np.minimum.at(out, p, np.minimum(_frechet(shifted), _frechet(shifted[:, ::-1, :])))
-
-
-def _chamfer(d: np.ndarray) -> np.ndarray:
-    return 0.5 * (_nearest_of_each(d, 2).mean(axis=1) + _nearest_of_each(d, 1).mean(axis=1))
-
-
-def _nearest_of_each(d: np.ndarray, axis: int) -> np.ndarray:
-    """``d.min(axis)`` of a [P, n, m] distance table, by torch: a minimum is exact, so the same
-    numbers, and about 10 times faster than numpy's over a last axis of 100."""
-    return torch.from_numpy(d).amin(dim=axis).numpy()
-
-
-def _frechet(d: np.ndarray) -> np.ndarray:
-    """Discrete Fréchet distance for each pair from its [P, N, M] distance table.
-
-    ca[i, j] = max(min(ca[i-1, j], ca[i-1, j-1], ca[i, j-1]), d[i, j]). The cells of
-    one anti-diagonal i + j = k depend only on the two anti-diagonals before it, so
-    the table is first re-laid by anti-diagonal ([P, N + M - 1, N], cells outside
-    the table set to inf) and each anti-diagonal is then filled for all pairs in one
-    vectorized step. Row 0 of each diagonal buffer is an inf border standing for i = -1.
-    """
-    pairs, n, m = d.shape
-    length = n + m - 1
-    # diagonals[p, i + j, i] = d[p, i, j], written through a strided view of it (no index arrays).
-    diagonals = np.full((pairs, length, n), np.inf)
-    item = diagonals.itemsize
-    np.lib.stride_tricks.as_strided(diagonals, (pairs, n, m), (length * n * item, (n + 1) * item, n * item))[...] = d
-    # Three buffers in turn; column 0 of each stays inf.
-    before_last, last, current = (np.full((pairs, n + 1), np.inf) for _ in range(3))
-    last[:, 1:] = diagonals[:, 0]
-    for k in range(1, length):
-        cells = current[:, 1:]
-        np.minimum(last[:, :-1], last[:, 1:], out=cells)       # ca[i-1, j], ca[i, j-1]
-        np.minimum(cells, before_last[:, :-1], out=cells)      # ca[i-1, j-1]
-        np.maximum(cells, diagonals[:, k], out=cells)
-        before_last, last, current = last, current, before_last
-    return last[:, n].copy()

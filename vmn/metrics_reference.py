@@ -14,7 +14,8 @@ import numpy as np
 from scipy.spatial.distance import cdist
 from shapely.geometry import LineString
 
-from vmn.metrics import NUM_SAMPLES, precision_envelope_ap, unscored_warnings
+from vmn.metrics import precision_envelope_ap, unscored_warnings
+from vmn.polyline_distance import NUM_SAMPLES
 from vmn.types import MAP_CLASSES
 
 

@@ -6,7 +6,8 @@ from pathlib import Path
 
 from vmn.consistency import DEFAULT_THRESHOLD, temporal_consistency
 from vmn.io import iter_map_arrays, read_maps, write_json
-from vmn.metrics import DEFAULT_THRESHOLDS, METRICS, MapAP
+from vmn.metrics import DEFAULT_THRESHOLDS, MapAP
+from vmn.polyline_distance import METRICS
 from vmn.types import LABELS, MAP_CLASSES
 
 NAME = "evaluate"

@@ -8,11 +8,13 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from eval.metrics import map_ap
-from vmn import metrics as vmn_metrics
+from vmn import nearest_gt
 from vmn.geometry import resample_polyline, resample_polylines
 from vmn.io import iter_map_arrays, write_maps
-from vmn.metrics import MapAP, chamfer_distance, frechet_distance, nearest_ground_truth, polyline_distances
+from vmn.metrics import MapAP
 from vmn.metrics_reference import frechet_loop, map_ap_reference
+from vmn.nearest_gt import nearest_ground_truth
+from vmn.polyline_distance import chamfer_distance, frechet_distance, polyline_distances
 from vmn.types import MapElement, VectorMap
 
 LINE = np.array([[0.0, 0.0], [10.0, 0.0]])
@@ -380,7 +382,7 @@ def test_streaming_in_blocks_in_any_frame_order_gives_map_ap_exactly():
 def test_the_r_tree_finds_the_candidates_that_testing_every_box_finds(monkeypatch):
     preds, gts = mixed_maps(np.random.default_rng(8), 12)
     expected = {metric: map_ap(preds, gts, metric) for metric in ("chamfer", "frechet")}
-    monkeypatch.setattr(vmn_metrics, "_TREE_MIN_GT", 0)   # every frame through the STRtree
+    monkeypatch.setattr(nearest_gt, "_TREE_MIN_GT", 0)   # every frame through the STRtree
     assert {metric: map_ap(preds, gts, metric) for metric in ("chamfer", "frechet")} == expected
 
 
