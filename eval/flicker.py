@@ -49,7 +49,8 @@ def setting_names(bench) -> tuple[str, str]:
     """The coherent and the flickering setting's names in ``metrics["closed_loop"]``."""
     from dataclasses import replace
 
-    from sim.closedloop.env import ClosedLoopConfig, perturbed_setting_name
+    from sim.closedloop.env import ClosedLoopConfig
+    from sim.closedloop.perturbed_map import perturbed_setting_name
 
     strength = flicker_strength(bench)
     config = ClosedLoopConfig(map_source="perturbed", perturbation=bench.closed_loop_perturbation, strength=strength)

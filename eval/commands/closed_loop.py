@@ -49,7 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace, config: dict) -> int:
-    from sim.closedloop.env import ClosedLoopConfig, perturbed_setting_name
+    from sim.closedloop.env import ClosedLoopConfig
+    from sim.closedloop.perturbed_map import perturbed_setting_name
     from sim.closedloop.planner import PlannerConfig
     from sim.closedloop.plots import animate_trace, plot_trace
     from sim.closedloop.progress import EpisodeLog, finished_episodes

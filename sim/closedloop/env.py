@@ -18,7 +18,8 @@ progress of an IDM driver in the same scenario as the reference.
 This module owns the environment's config, its observations, stepping, and the history of
 every road user's states (``AgentState``) that tracks and the score are read from; the
 scenes it drives in (roads, traffic, pedestrians, the ego's route and the IDM reference) are
-built by ``sim.closedloop.scenes``.
+built by ``sim.closedloop.scenes``, a perturbed map under test by ``sim.closedloop.perturbed_map``,
+and the consistency of the maps the planner saw is scored by ``sim.closedloop.map_consistency``.
 
 ``observation_space`` declares all five keys (the suite's types through
 ``sim.closedloop.spaces``), and the environment passes gymnasium's ``check_env``.
@@ -33,7 +34,9 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
+from sim.closedloop.map_consistency import map_consistency
 from sim.closedloop.metrics import Trace, closed_loop_score
+from sim.closedloop.perturbed_map import perturbed_map
 from sim.closedloop.scenes import (
     EGO_ACCELERATION_RANGE,
     PROCEDURAL_SCENARIOS,
@@ -381,59 +384,6 @@ class MapClosedLoopEnv(gym.Env):
     def close(self):
         if self.highway is not None:
             self.highway.close()
-
-
-#: The entries of ``map_consistency``, each None for an episode without a map.
-CONSISTENCY_KEYS = ("persistence", "displacement", "mAP", "C-mAP", "gt_persistence", "gt_displacement")
-
-
-def map_consistency(seen: list, classes) -> dict:
-    """The temporal consistency (``vmn.consistency``) of the maps a planner saw at an episode's
-    perception updates, ``seen`` = [(map, ground-truth map, world <- ego pose)], one scene:
-    ``persistence``, ``displacement`` (m), ``mAP`` and ``C-mAP`` of the maps against the ground
-    truth, the ground truth's own ``gt_persistence`` and ``gt_displacement`` (the floor of a map
-    re-extracted every update), and ``num_pairs``."""
-    from vmn.consistency import temporal_consistency
-
-    if len(seen) < 2:
-        return {**dict.fromkeys(CONSISTENCY_KEYS), "num_pairs": 0}
-    maps, gts, poses = [], [], {}
-    for index, (vector_map, truth, pose) in enumerate(seen):
-        frame_id = f"episode/{index:06d}"   # one scene; the maps' own ids need not be unique
-        maps.append(VectorMap(frame_id, vector_map.elements, vector_map.window))
-        gts.append(VectorMap(frame_id, truth.elements, truth.window))
-        poses[frame_id] = pose
-    result = temporal_consistency(maps, poses, gts, classes=tuple(classes))
-    floor = result["ground_truth"]
-    return {"persistence": result["persistence"], "displacement": result["displacement"], "mAP": result["mAP"],
-            "C-mAP": result["C-mAP"], "gt_persistence": floor["persistence"],
-            "gt_displacement": floor["displacement"], "num_pairs": result["num_pairs"]}
-
-
-def perturbed_setting_name(config: ClosedLoopConfig) -> str:
-    """``<perturbation>@<strength>``, and `` <draws>`` unless they are "episode"'s: a perturbed
-    setting's name in ``metrics.json`` (``vmnbench run`` and ``vmnbench closed-loop``)."""
-    name = f"{config.perturbation}@{config.strength:g}"
-    return name if config.perturbation_draws == "episode" else f"{name} {config.perturbation_draws}"
-
-
-def perturbed_map(gt: VectorMap, config: ClosedLoopConfig, episode_seed: int, step_index: int,
-                  pose: np.ndarray) -> VectorMap:
-    """The map under test of ``map_source = "perturbed"`` at ``step_index`` of the episode seeded
-    ``episode_seed``: ``gt`` (ego frame, at world <- ego ``pose``) with ``config.perturbation``
-    drawn as ``config.perturbation_draws`` says (``ClosedLoopConfig``)."""
-    from forecasting.perturb import perturb, perturb_coherent
-
-    if config.perturbation_draws == "episode":
-        # The same draws every step: a perturbation is a systematic error of the episode's map
-        # (one shift, one set of dropped elements), not noise that flips sign at 10 Hz.
-        return perturb(gt, config.perturbation, config.strength, np.random.default_rng(episode_seed))
-    if config.perturbation_draws == "coherent":
-        rng = np.random.default_rng(episode_seed)   # as "episode": the same shift, draw for draw
-    else:   # flickering: one draw per perception update
-        rng = np.random.default_rng([episode_seed, step_index // config.perception_every])
-    # A coherent class flip may take a class outside the map's set: cut again after.
-    return keep_classes(perturb_coherent(gt, config.perturbation, config.strength, rng, pose), config.map_classes)
 
 
 def _moved(vector_map: VectorMap, pose_then: np.ndarray, pose_now: np.ndarray) -> VectorMap:

@@ -7,7 +7,8 @@ from typing import Callable
 import numpy as np
 from tqdm import tqdm
 
-from sim.closedloop.env import CONSISTENCY_KEYS, ClosedLoopConfig, MapClosedLoopEnv
+from sim.closedloop.env import ClosedLoopConfig, MapClosedLoopEnv
+from sim.closedloop.map_consistency import CONSISTENCY_KEYS
 from sim.closedloop.planner import AgentForecast, PlannerConfig, plan
 from vmn.geometry import world_to_ego_xy
 from vmn.parallel import forked_imap
@@ -196,7 +197,7 @@ def summarize(results: list[dict], seed: int = 0) -> dict:
 
 
 def summarize_consistency(results: list[dict]) -> dict:
-    """Per entry of an episode's ``consistency`` (``sim.closedloop.env.map_consistency``): its mean
+    """Per entry of an episode's ``consistency`` (``sim.closedloop.map_consistency.map_consistency``): its mean
     over the episodes that have it (None where none has), and ``num_pairs`` summed."""
     found = [r["consistency"] for r in results if r.get("consistency")]
     summary = {}

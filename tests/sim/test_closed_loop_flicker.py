@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from forecasting.perturb import perturb
-from sim.closedloop.env import ClosedLoopConfig, MapClosedLoopEnv, map_consistency, perturbed_map
+from sim.closedloop.env import ClosedLoopConfig, MapClosedLoopEnv
+from sim.closedloop.map_consistency import map_consistency
+from sim.closedloop.perturbed_map import perturbed_map
 from sim.closedloop.runner import drive_episode, summarize_consistency
 from vmn.types import MapElement, VectorMap, Window
 
