@@ -22,14 +22,12 @@ from vmn.datasets.av2 import (
     annotation_tracks,
     default_size,
     find_logs,
-    find_map_archive,
-    load_city_map,
-    map_at_pose,
     pose_at,
     read_feather,
     read_poses,
     walk_folders,
 )
+from vmn.datasets.av2_map import find_map_archive, load_city_map, map_at_pose
 from vmn.types import DEFAULT_WINDOW, LABELS, MAP_CLASSES, AgentTrack, Frame, Window
 
 #: Steps of an Argoverse 2 scenario: 5 s observed, then 6 s of future, at 10 Hz.

@@ -18,7 +18,8 @@ from forecasting.datasets.av2 import find_scenarios, scenario_splits, scenario_t
 from forecasting.map_sources import GroundTruthMap
 from forecasting.samples import ForecastDataConfig, extract_samples
 from forecasting.transforms import apply
-from vmn.datasets.av2 import find_logs, find_map_archive, load_city_map
+from vmn.datasets.av2 import find_logs
+from vmn.datasets.av2_map import find_map_archive, load_city_map
 
 SAMPLE = os.environ.get("VMN_AV2_SAMPLE")
 needs_sample = pytest.mark.skipif(not SAMPLE, reason="VMN_AV2_SAMPLE is not set")

@@ -9,14 +9,9 @@ import pytest
 import shapely
 
 from forecasting.datasets.av2 import scenario_frames, scenario_tracks
-from vmn.datasets import av2
-from vmn.datasets.av2 import (
-    annotation_tracks,
-    find_map_archive,
-    load_city_map,
-    log_frames,
-    map_at_pose,
-)
+from vmn.datasets import av2_map
+from vmn.datasets.av2 import annotation_tracks, log_frames
+from vmn.datasets.av2_map import find_map_archive, load_city_map, map_at_pose
 
 SAMPLE = os.environ.get("VMN_AV2_SAMPLE")
 needs_sample = pytest.mark.skipif(not SAMPLE, reason="VMN_AV2_SAMPLE is not set")
@@ -203,10 +198,10 @@ def test_sample_dividers_are_whole_lines_without_repeats(frames, monkeypatch):
         for n, (i, side_i) in enumerate(ends):
             for j, side_j in ends[n + 1:]:
                 a, b = dividers[i][-side_i], dividers[j][-side_j]
-                if i != j and np.hypot(*(a - b)) <= av2.JOIN_TOLERANCE:
-                    assert av2._turn(dividers[i], side_i, dividers[j], side_j) > av2.MAX_JOIN_TURN
+                if i != j and np.hypot(*(a - b)) <= av2_map.JOIN_TOLERANCE:
+                    assert av2_map._turn(dividers[i], side_i, dividers[j], side_j) > av2_map.MAX_JOIN_TURN
     # Unjoined, the same paint is cut into one divider per lane-segment boundary.
-    monkeypatch.setattr(av2, "_connect_dividers", lambda pieces, two_way: pieces)
+    monkeypatch.setattr(av2_map, "_connect_dividers", lambda pieces, two_way: pieces)
     pieces = {a: load_city_map(a).divider for a in joined}
     for archive in joined:
         assert set(segments(pieces[archive])) == set(segments(joined[archive]))
@@ -241,7 +236,7 @@ def test_pieces_meeting_end_to_start_become_one_divider(tmp_path):
     (line,) = city_dividers(tmp_path, [[[10, 0], [20, 0.5]], [[0, 0], [10, 0]]])
     np.testing.assert_allclose(line, [[0, 0], [10, 0], [20, 0.5]])
     # In a frame's window it is one element.
-    city_map = av2.CityMap([], [line], [], [], shapely.Polygon())
+    city_map = av2_map.CityMap([], [line], [], [], shapely.Polygon())
     (element,) = map_at_pose(city_map, np.eye(4), "f", classes=("divider",)).elements
     assert len(element.points) == 3
 
