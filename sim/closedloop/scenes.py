@@ -82,7 +82,7 @@ def _connect_segments(inner) -> None:
     (highway-env looks one car length across a join), 18 m behind it, and MOBIL let it cut in
     with the ego closing at 10 m/s (fresh seeds 4100000 + 500: 24 of 125 merge episodes ended at
     step 78-80 on the ego running into such a car)."""
-    from sim.traffic import ConnectedRoad
+    from sim.highway_env_roads import ConnectedRoad
 
     old = inner.road
     road = ConnectedRoad(network=old.network, vehicles=old.vehicles, road_objects=old.objects,
@@ -98,8 +98,8 @@ def _procedural_road(inner, layout: str, config: ClosedLoopConfig, rng: np.rando
     dataset's traffic."""
     from highway_env.vehicle.behavior import IDMVehicle
 
+    from sim.highway_env_roads import ConnectedRoad
     from sim.roads import build_road
-    from sim.traffic import ConnectedRoad
 
     scene = build_road(layout, rng)
     network = scene.network

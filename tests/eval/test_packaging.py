@@ -51,7 +51,7 @@ def test_the_tested_versions_meet_every_declared_range(extra):
 
 
 def test_highway_env_is_bounded_to_the_tested_minor_version():
-    # sim/traffic.py overrides highway-env internals (Road.step): a new minor release may change them.
+    # sim/highway_env_roads.py overrides highway-env internals (Road.step): a new minor release may change them.
     # The lower bound is the tested release itself, since no older one is tested.
     (highway,) = [Requirement(r) for r in PYPROJECT["project"]["dependencies"] if r.startswith("highway-env")]
     tested = _pins()["highway-env"]
