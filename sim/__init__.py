@@ -1,6 +1,6 @@
 """sim: highway-env scenes, their ground-truth maps, traffic and synthetic sensors.
 
-Pipeline of one scene (``sim.dataset.generate_scene``):
+Pipeline of one scene (``sim.scene.generate_scene``):
 ``roads`` (stock highway-env scenes or a seeded procedural network) ->
 ``static_map`` (world frame: lanes, de-duplicated paint, crossings, drivable
 area, clutter) -> ``traffic`` (IDM/MOBIL vehicles and pedestrians at 10 Hz) ->

@@ -29,7 +29,7 @@ class DataConfig:
     layouts: list[str] = field(default_factory=lambda: list(LAYOUTS))
     layout_weights: list[float] = field(default_factory=lambda: [1, 1, 1, 1, 1, 1, 4, 4, 2])
     #: splits whose scenes take their layouts in proportion to ``layout_weights`` (systematic
-    #: sampling, ``sim.dataset.stratified_layouts``) instead of drawing them: a 16-scene test
+    #: sampling, ``sim.scene.stratified_layouts``) instead of drawing them: a 16-scene test
     #: split then holds every layout, where a random draw of 12 can miss some and repeat others
     stratify_layouts: list[str] = field(default_factory=list)
     warmup_s: float = 3.0           # simulated before recording starts, so IDM traffic settles

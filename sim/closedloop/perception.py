@@ -10,10 +10,10 @@ import numpy as np
 
 from sim.camera import CameraView, rig
 from sim.config import SensorConfig
-from sim.dataset import CLUTTER_COLOUR, VEHICLE_PALETTE
 from sim.gt_map import MapExtractor
 from sim.lidar import BOX_INTENSITY, scan
 from sim.raster import GroundRaster, SceneGeometry, to_local_boxes
+from sim.scene import CLUTTER_COLOUR, VEHICLE_PALETTE
 from sim.static_map import StaticMap
 from vmn.types import Camera, Frame
 

@@ -1,7 +1,8 @@
 import pytest
 
 from sim.config import data_config, sensor_config
-from sim.dataset import generate_dataset, generate_scene, quick_config
+from sim.dataset import generate_dataset, quick_config
+from sim.scene import generate_scene
 
 
 @pytest.fixture(scope="session")

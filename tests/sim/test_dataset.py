@@ -10,7 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sim.config import data_config
-from sim.dataset import assigned_layouts, generate_dataset, scene_plan, stratified_layouts, write_shard
+from sim.dataset import generate_dataset, scene_plan, write_shard
+from sim.scene import assigned_layouts, stratified_layouts
 from vmn.config import ConfigError
 from vmn.datasets import open_dataset
 from vmn.datasets.synthetic import SyntheticDataset
