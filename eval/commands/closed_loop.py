@@ -50,7 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace, config: RunConfig) -> int:
-    from sim.closedloop.env import perturbed_setting_name
+    from sim.closedloop.perturbed_map import perturbed_setting_name
     from sim.closedloop.plots import animate_trace, plot_trace
     from sim.closedloop.progress import EpisodeLog, finished_episodes
     from sim.closedloop.runner import drive_episodes, summarize
