@@ -63,8 +63,9 @@ def bench_prediction(frame_count: int, workers: int) -> tuple[float, float]:
 def bench_sweep(frame_count: int, setting_count: int, workers: int, data: Path | None) -> tuple[float, float]:
     import tempfile
 
-    from eval.benchmark import RunContext, _sensitivity
     from eval.run_config import RunConfig
+    from eval.run_context import RunContext
+    from eval.sensitivity import sensitivity_sweep
     from eval.stages import Stages
     from forecasting.frames_io import load_split
     from forecasting.inference import load_model
@@ -90,10 +91,10 @@ def bench_sweep(frame_count: int, setting_count: int, workers: int, data: Path |
     run = RunContext(run_config, model.model.config.map_classes, 0, unused, Stages(unused), log=lambda line: None)
     first = {f.frame_id for f in frames[:2]}
     warm_up = dataclasses.replace(run, config=run_config.with_table("benchmark", perturbations=list(families[:1])))
-    _sensitivity(warm_up, model, frames[:2], [s for s in samples if s.frame_id in first], gt[:2])
-    alone, one = timed(lambda: _sensitivity(run, model, frames, samples, gt))
+    sensitivity_sweep(warm_up, model, frames[:2], [s for s in samples if s.frame_id in first], gt[:2])
+    alone, one = timed(lambda: sensitivity_sweep(run, model, frames, samples, gt))
     fanned_out = dataclasses.replace(run, config=run_config.with_table("benchmark", workers=workers))
-    shared, many = timed(lambda: _sensitivity(fanned_out, model, frames, samples, gt))
+    shared, many = timed(lambda: sensitivity_sweep(fanned_out, model, frames, samples, gt))
     close = np.allclose([p["minFDE"] for c in one["curves"].values() for p in c],
                         [p["minFDE"] for c in many["curves"].values() for p in c], atol=1e-5)
     print(f"sensitivity sweep, {setting_count} settings x {len(frames)} frames ({len(samples)} samples): "

@@ -10,8 +10,8 @@ Stages (each skipped when its inputs have not changed, see ``eval/stages.py``):
 4. ``train-forecast-<source>``: one forecaster per map setting (or the shipped one);
 5. ``evaluate``: map AP; every forecaster and the constant-velocity / turn-rate
    baselines on the *same* test samples; paired comparisons; gap closure; the
-   sensitivity sweep (the ground-truth-map forecaster fed perturbed maps);
-6. ``closed-loop`` (when ``closed_loop.episodes`` > 0);
+   sensitivity sweep (the ground-truth-map forecaster fed perturbed maps; ``eval/sensitivity.py``);
+6. ``closed-loop`` (when ``benchmark.closed_loop_episodes`` > 0; ``eval/closed_loop_settings.py``);
 7. ``metrics.json``, ``report.md`` and ``figures/``.
 """
 from __future__ import annotations
@@ -20,36 +20,33 @@ import dataclasses
 import json
 import shutil
 import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from eval import figures
-from eval.benchmark_config import BenchmarkConfig, extra_scenes_config, pred_forecast_setup
+from eval.benchmark_config import extra_scenes_config, pred_forecast_setup
+from eval.closed_loop_settings import closed_loop_sensitivity, closed_loop_settings
 from eval.config import write_run_info
-from eval.flicker import flicker_comparison, flicker_settings
 from eval.map_protocol import check_given_classes, protocol_classes, protocol_summary, with_protocol
 from eval.provenance import map_inference, model_tables, run_map, shipped_forecaster
 from eval.realdata import real_data_report
 from eval.report import render_report
 from eval.run_config import RunConfig
+from eval.run_context import RunContext
+from eval.sensitivity import sensitivity_sweep
 from eval.stages import Stages, key_hash
-from eval.stats import gap_closure, spearman
+from eval.stats import gap_closure
 from forecasting.baselines import BASELINES
 from forecasting.evaluate import score
 from forecasting.frames_io import load_split
 from forecasting.inference import load_model as load_forecaster
-from forecasting.map_sources import ForecasterMap, NoMap, build_map_source, forecaster_source
+from forecasting.map_sources import NoMap, forecaster_source
 from forecasting.metrics import forecast_errors
-from forecasting.samples import ForecastDataConfig, extract_samples, extract_training_samples, with_maps
+from forecasting.samples import extract_samples, extract_training_samples, with_maps
 from forecasting.train import train as train_forecaster
-from sim.closedloop.progress import EpisodeLog, finished_episodes
-from sim.closedloop.runner import run_closed_loop_settings
 from sim.dataset import generate_dataset
 from sim.dispatch import kernels, worker_environment
-from vmn.config import ConfigError
 from vmn.consistency import temporal_consistency
 from vmn.datasets import open_dataset
 from vmn.datasets.synthetic import split_fingerprint
@@ -58,7 +55,7 @@ from vmn.metrics import map_ap
 from vmn.model.checkpoint import load_model as load_map_model
 from vmn.model.predict import predict_frames
 from vmn.model.train import train as train_map_model
-from vmn.parallel import forked_imap, use_executor
+from vmn.parallel import use_executor
 from vmn.protocol import keep_classes
 from vmn.stats import paired_comparison
 
@@ -66,29 +63,6 @@ METRICS_SCHEMA_VERSION = 1
 SPLITS = ("train", "val", "test")
 PAIRED = (("pred_vs_none", "none", "pred"), ("gt_vs_none", "none", "gt"), ("pred_vs_gt", "gt", "pred"))
 GAP_METRICS = ("minADE", "minFDE", "MR")
-
-
-@dataclass(frozen=True)
-class RunContext:
-    """What the stages of one ``vmnbench run`` share; each stage takes it instead of a list of
-    its parts. ``data_dir`` and ``data_hash`` are set once the dataset is generated."""
-
-    config: RunConfig                  # the run's config, its class protocol applied
-    classes: tuple[str, ...]           # the class protocol (eval/map_protocol.py)
-    seed: int
-    out_dir: Path
-    stages: Stages
-    log: Callable[[str], None]
-    data_dir: Path | None = None
-    data_hash: str | None = None       # sha256 of the dataset's manifest
-
-    @property
-    def bench(self) -> BenchmarkConfig:
-        return self.config.benchmark
-
-    @property
-    def forecast_data(self) -> ForecastDataConfig:
-        return self.config.forecast_data
 
 
 def run_benchmark(config: RunConfig, out_dir: str | Path, seed: int = 0, retrain: bool = False,
@@ -157,15 +131,15 @@ def _run_benchmark(config: RunConfig, out_dir: str | Path, seed: int, retrain: b
                               for m in GAP_METRICS}
     metrics["paired"] = {name: {m: paired_comparison(errors[a][m], errors[b][m], seed=seed)
                                 for m in ("minADE", "minFDE", "MR")} for name, a, b in PAIRED}
-    metrics["sensitivity"] = _sensitivity(run, forecasters["gt"], frames["test"], test_samples["none"], gt_test)
+    metrics["sensitivity"] = sensitivity_sweep(run, forecasters["gt"], frames["test"], test_samples["none"], gt_test)
     evaluate_seconds = time.perf_counter() - started
     if bench.closed_loop_episodes > 0:
         started = time.perf_counter()
         model_hashes = {"map": metrics["run"]["map_checkpoint"], **metrics["run"]["forecasters"]}
-        metrics["closed_loop"], flicker = _closed_loop(run, forecasters, map_pt, model_hashes)
+        metrics["closed_loop"], flicker = closed_loop_settings(run, forecasters, map_pt, model_hashes)
         if flicker is not None:
             metrics["closed_loop_flicker"] = flicker
-        metrics["closed_loop_sensitivity"] = _closed_loop_sensitivity(run, metrics["closed_loop"],
+        metrics["closed_loop_sensitivity"] = closed_loop_sensitivity(run, metrics["closed_loop"],
                                                                       metrics["sensitivity"], frames["test"], gt_test)
         stages.timings["closed-loop"] = time.perf_counter() - started
     stages.timings["evaluate"] = evaluate_seconds
@@ -343,109 +317,6 @@ def _evaluate_forecasters(run: RunContext, forecasters: dict, test_frames: list,
     for value in ordered.values():
         value["num_samples"] = len(without_map)
     return ordered, errors, samples_by_source
-
-
-def _sensitivity(run: RunContext, gt_model, test_frames: list, test_samples: list, gt_test: list) -> dict:
-    """Map quality against downstream error: the GT-map forecaster fed perturbed maps
-    (on ``test_samples``, the test split's samples, each setting's maps swapped in).
-    The settings are independent, so ``benchmark.workers`` processes share them out."""
-    bench = run.bench
-    settings = [(family, strength) for family in bench.perturbations for strength in bench.strengths
-                if not (family in ("dropout", "class_flip", "truncation") and strength > 1)]
-    state = (gt_model, test_frames, test_samples, gt_test, run.seed, run.classes)
-    curves, map_quality, downstream = {family: [] for family in bench.perturbations}, [], []
-    for (family, strength), point in zip(settings, forked_imap(_sweep_point, state, settings, bench.workers)):
-        curves[family].append(point)
-        map_quality.append(point["mAP"])
-        downstream.append(point["minFDE"])
-        run.log(f"[sensitivity] {family} {strength:g}: mAP {100 * point['mAP']:.1f}, minFDE {point['minFDE']:.3f}")
-    return {"spearman_map_vs_minFDE": spearman(map_quality, downstream), "curves": curves}
-
-
-def _sweep_point(state: tuple, setting: tuple[str, float]) -> dict:
-    """One perturbation family at one strength: the perturbed maps' Chamfer mAP over the
-    protocol's classes and the GT-map forecaster's errors on them (the same perturbed maps, with
-    the lane centres that forecaster derives from them)."""
-    gt_model, test_frames, test_samples, gt_test, seed, classes = state
-    family, strength = setting
-    source = build_map_source("perturbed", perturbation=family, strength=strength, seed=seed, classes=classes)
-    quality = _perturbed_quality(source, test_frames, gt_test, classes)
-    trajs, probs = gt_model.predict_samples(with_maps(test_samples, test_frames,
-                                                      ForecasterMap(source, gt_model.model.config)))
-    result = score(trajs, probs, np.stack([s.future for s in test_samples]), seed)
-    return {"strength": strength, "mAP": quality, "minADE": result["minADE"], "minFDE": result["minFDE"],
-            "MR": result["MR"]}
-
-
-def _perturbed_quality(source, test_frames, gt_test, classes) -> float:
-    """Chamfer mAP of a perturbed map source on the test frames, over ``classes``."""
-    return map_ap([source(f) for f in test_frames], gt_test, "chamfer", classes=classes)["mAP"]
-
-
-def _closed_loop_sensitivity(run: RunContext, closed_loop: dict, sensitivity: dict, test_frames: list,
-                             gt_test: list) -> dict:
-    """Closed-loop score against map mAP over the perturbation levels (ground truth = level 0),
-    with their Spearman correlation; a level's mAP is that of the same perturbation on the
-    test split's maps (taken from the forecasting sweep when it has that level)."""
-    bench = run.bench
-    family = bench.closed_loop_perturbation
-    swept = {point["strength"]: point["mAP"] for point in sensitivity["curves"].get(family, [])}
-    points = [{"setting": "gt", "strength": 0.0, "mAP": 1.0, "score": closed_loop["gt"]["score"]}]
-    for strength in bench.closed_loop_strengths:
-        quality = swept.get(strength)
-        if quality is None:
-            source = build_map_source("perturbed", perturbation=family, strength=strength, seed=run.seed,
-                                      classes=run.classes)
-            quality = _perturbed_quality(source, test_frames, gt_test, run.classes)
-        name = f"{family}@{strength:g}"
-        points.append({"setting": name, "strength": strength, "mAP": quality,
-                       "score": closed_loop[name]["score"]})
-    return {"perturbation": bench.closed_loop_perturbation, "points": points,
-            "spearman_map_vs_score": spearman([p["mAP"] for p in points], [p["score"] for p in points])}
-
-
-def _closed_loop(run: RunContext, forecasters: dict, map_pt: Path | None, model_hashes: dict) -> tuple[dict, dict | None]:
-    """gt, pred (VectorMapNet on live sensors), perturbed levels and none, on the same episodes,
-    every map cut to the protocol's ``classes``: their summaries, and the coherent-vs-flickering
-    comparison (``eval/flicker.py``; None when off). ``model_hashes``: the hashes of the map
-    model and forecasters, which the episodes kept from an interrupted run must share."""
-    config, bench, seed, classes = run.config, run.bench, run.seed, run.classes
-    if "map_classes" in config.table("closed_loop") and config.closed_loop.map_classes != classes:
-        raise ConfigError(f"closed_loop.map_classes: a benchmark run drives on the protocol's classes "
-                          f"({', '.join(classes)}, benchmark.map_classes); leave it out")
-    base = dataclasses.replace(config.closed_loop, map_classes=tuple(classes))
-    planner = config.planner
-    settings = {"gt": {"map_source": "gt"}, "none": {"map_source": "none"}}
-    if map_pt is not None:
-        settings["pred"] = {"map_source": "pred"}
-    for strength in bench.closed_loop_strengths:
-        settings[f"{bench.closed_loop_perturbation}@{strength:g}"] = {
-            "map_source": "perturbed", "perturbation": bench.closed_loop_perturbation, "strength": strength}
-    settings.update(flicker_settings(bench))   # the coherent-vs-flickering pair, when on
-    map_model = None
-    if map_pt is not None:
-        map_model = load_map_model(map_pt, inference=config.map_model)
-    runs = {}
-    for name, overrides in settings.items():
-        loop = dataclasses.replace(base, **overrides)
-        runs[name] = (loop, forecasters["none"] if loop.map_source == "none" else
-                      forecasters.get(loop.map_source, forecasters["gt"]))
-    # Episodes go to disk as they end, so that a run interrupted in the closed loop drives only the
-    # rest when run again (the file is removed once every episode is in).
-    key = json.dumps({"settings": {name: dataclasses.asdict(loop) for name, (loop, _) in runs.items()},
-                      "planner": dataclasses.asdict(planner), "episodes": bench.closed_loop_episodes,
-                      "seed": seed, "models": model_hashes, "sensors": config.tables.get("sensors"),
-                      "in_workers": bench.workers > 1}, sort_keys=True, default=str)
-    progress_path = run.out_dir / "closed-loop.progress.jsonl"
-    kept = finished_episodes(progress_path, key)
-    done = {(record["setting"], record["result"]["seed"]): record["result"] for record in kept}
-    with EpisodeLog(progress_path, key, kept) as progress:
-        results = run_closed_loop_settings(runs, bench.closed_loop_episodes, seed, planner, map_model=map_model,
-                                           sensors=config.sensors, workers=bench.workers,
-                                           done=done, on_result=lambda name, result: progress.append(
-                                               {"setting": name, "result": result}))
-    progress_path.unlink()
-    return {name: result["summary"] for name, result in results.items()}, flicker_comparison(bench, results, seed)
 
 
 def _paths_text(paths) -> str | None:

@@ -72,20 +72,21 @@ def test_the_comparison_pairs_the_episodes_of_a_real_closed_loop():
 
 @pytest.mark.slow
 def test_a_run_closed_loop_with_the_pair_drives_it_and_reports_it(tmp_path):
-    """``eval.benchmark._closed_loop`` with the pair on: the flickering row beside the coherent one."""
-    from eval.benchmark import RunContext, _closed_loop
+    """``eval.closed_loop_settings`` with the pair on: the flickering row beside the coherent one."""
+    from eval.closed_loop_settings import closed_loop_settings
     from eval.run_config import RunConfig
+    from eval.run_context import RunContext
     from eval.stages import Stages
 
     config = RunConfig({"closed_loop": {"scenarios": ["highway"], "duration_s": 1.0, "vehicles_count": 3, "lanes": 2},
                         "benchmark": {"closed_loop_flicker": True, "closed_loop_strengths": [1.0],
                                       "closed_loop_episodes": 1}})
     run = RunContext(config, ("ped_crossing", "divider", "boundary"), 0, tmp_path, Stages(tmp_path), print)
-    summaries, flicker = _closed_loop(run, {"none": None, "gt": None}, None, {})
+    summaries, flicker = closed_loop_settings(run, {"none": None, "gt": None}, None, {})
     assert list(summaries) == ["gt", "none", "lateral_shift@1", "lateral_shift@1 flickering"]
     assert flicker["coherent"] == "lateral_shift@1" and flicker["episodes"] == 1
     assert summaries["gt"]["consistency"]["persistence"] > 0.9
     assert summaries["none"]["consistency"]["persistence"] is None
-    off = _closed_loop(dataclasses.replace(run, config=config.with_table("benchmark", closed_loop_flicker=False)),
-                       {"none": None, "gt": None}, None, {})
+    off_run = dataclasses.replace(run, config=config.with_table("benchmark", closed_loop_flicker=False))
+    off = closed_loop_settings(off_run, {"none": None, "gt": None}, None, {})
     assert off[1] is None and list(off[0]) == ["gt", "none", "lateral_shift@1"]

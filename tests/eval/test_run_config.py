@@ -53,10 +53,10 @@ def test_map_inference_names_only_the_inference_settings_the_config_sets():
 def test_the_closed_loops_render_the_sensors_of_the_config(tmp_path, monkeypatch):
     """`vmnbench run` and `vmnbench closed-loop` hand the live map model the [sensors] the config
     names (they used to be handed the defaults whatever the table said)."""
+    import eval.closed_loop_settings
     import sim.closedloop.runner
-    from eval import benchmark
-    from eval.benchmark import RunContext, _closed_loop
     from eval.cli import main
+    from eval.run_context import RunContext
     from eval.stages import Stages
 
     seen = []
@@ -66,10 +66,10 @@ def test_the_closed_loops_render_the_sensors_of_the_config(tmp_path, monkeypatch
         raise ValueError("stopped here")
 
     config = RunConfig({"sensors": {"image_width": 64, "image_height": 36}})
-    monkeypatch.setattr(benchmark, "run_closed_loop_settings", stop)
+    monkeypatch.setattr(eval.closed_loop_settings, "run_closed_loop_settings", stop)
     run = RunContext(config, ("ped_crossing", "divider", "boundary"), 0, tmp_path, Stages(tmp_path), print)
     with pytest.raises(ValueError, match="stopped here"):
-        _closed_loop(run, {"none": None, "gt": None}, None, {})
+        eval.closed_loop_settings.closed_loop_settings(run, {"none": None, "gt": None}, None, {})
 
     def drive(loop_config, seeds, forecaster, planner, map_model, sensors, *args, **kwargs):
         seen.append(sensors)
