@@ -56,7 +56,8 @@ def run(args: argparse.Namespace, config: RunConfig) -> int:
     from sim.closedloop.runner import drive_episodes, summarize
     from vmn.shards import parse_shard, shard_items, shard_suffix
 
-    episodes = args.episodes if args.episodes is not None else (config.closed_loop_episodes or DEFAULT_EPISODES)
+    episodes = args.episodes if args.episodes is not None else config.closed_loop_episodes
+    episodes = DEFAULT_EPISODES if episodes is None else episodes
     loop_config = config.closed_loop
     if args.map_source:
         loop_config = replace(loop_config, map_source=args.map_source)

@@ -56,3 +56,11 @@ def test_a_folder_given_for_a_file_says_so(tmp_path, capsys):
         assert main(argv) == 2, argv
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and f"{folder}: a directory, not a {what}" in err, err
+
+
+@pytest.mark.parametrize("episodes, message", [("0", "--episodes: need at least 1, got 0"),
+                                               ("2.5", "closed_loop.episodes: expected int, got 2.5")])
+def test_a_bad_episode_count_in_the_config_is_refused(tmp_path, capsys, episodes, message):
+    assert main(["closed-loop", "--set", f"closed_loop.episodes={episodes}", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err
