@@ -35,7 +35,7 @@ import gymnasium as gym
 import numpy as np
 
 from sim.closedloop.map_consistency import map_consistency
-from sim.closedloop.metrics import Trace, closed_loop_score
+from sim.closedloop.metrics import closed_loop_score
 from sim.closedloop.perturbed_map import perturbed_map
 from sim.closedloop.scenes import (
     EGO_ACCELERATION_RANGE,
@@ -49,6 +49,7 @@ from sim.closedloop.scenes import (
     place_stopped_car,
 )
 from sim.closedloop.spaces import ForecastsSpace, MapSpace, TracksSpace
+from sim.closedloop.trace import Trace
 from sim.gt_map import MapExtractor
 from sim.static_map import build_static_map
 from vmn.protocol import keep_classes

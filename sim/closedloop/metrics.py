@@ -25,6 +25,8 @@ import shapely
 from scipy.ndimage import convolve1d
 from scipy.signal import savgol_coeffs
 
+from sim.closedloop.trace import Trace, box_corners, boxes_overlap, overlaps_each
+
 
 @dataclass
 class ScoreConfig:
@@ -46,67 +48,6 @@ class ScoreConfig:
     max_abs_yaw_accel: float = 1.93            # rad/s^2
     weights: dict = field(default_factory=lambda: {"ttc": 5.0, "progress": 5.0, "speed_limit": 4.0,
                                                    "comfort": 2.0})
-
-
-@dataclass
-class Trace:
-    """One vehicle's states over an episode: arrays of shape [T] (valid marks observed steps)."""
-
-    timestamps: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    heading: np.ndarray
-    speed: np.ndarray
-    length: float
-    width: float
-    valid: np.ndarray | None = None
-    kind: str = "vehicle"                      # vehicle | pedestrian | static
-
-    def __post_init__(self):
-        self.timestamps = np.asarray(self.timestamps, dtype=np.float64)
-        for name in ("x", "y", "heading", "speed"):
-            setattr(self, name, np.asarray(getattr(self, name), dtype=np.float64))
-            if getattr(self, name).shape != self.timestamps.shape:
-                raise ValueError(f"{name}: expected shape {self.timestamps.shape} like timestamps")
-        self.valid = (np.ones(len(self.timestamps), bool) if self.valid is None
-                      else np.asarray(self.valid, dtype=bool))
-
-    def corners(self) -> np.ndarray:
-        """[T, 4, 2] footprint corners."""
-        return box_corners(self.x, self.y, self.heading, self.length, self.width)
-
-
-def box_corners(x, y, heading, length, width) -> np.ndarray:
-    """[..., 4, 2] corners, in order around each box, of oriented boxes centred at (x, y) [...]."""
-    half = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * [length / 2, width / 2]
-    cos, sin = np.cos(heading)[..., None], np.sin(heading)[..., None]
-    return np.stack([x[..., None] + cos * half[:, 0] - sin * half[:, 1],
-                     y[..., None] + sin * half[:, 0] + cos * half[:, 1]], axis=-1)
-
-
-def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """[...] whether rectangles ``a`` and ``b`` ([..., 4, 2] corners in order) touch or overlap.
-
-    The separating-axis test: two convex shapes are apart exactly when their projections
-    onto some edge normal of one of them are apart. The same answer as
-    ``shapely.intersects`` on the polygons, without building them (the planner asks this
-    thousands of times a step)."""
-    a, b = np.broadcast_arrays(a, b)
-    shape = a.shape[:-2]
-    a, b = a.reshape(-1, 4, 2), b.reshape(-1, 4, 2)
-    centre_a, centre_b = a.mean(axis=-2), b.mean(axis=-2)
-    radius_a = np.linalg.norm(a[..., 0, :] - centre_a, axis=-1)
-    radius_b = np.linalg.norm(b[..., 0, :] - centre_b, axis=-1)
-    overlap = np.linalg.norm(centre_a - centre_b, axis=-1) <= radius_a + radius_b   # circumcircles meet
-    if overlap.any():
-        a, b = a[overlap], b[overlap]
-        edges = np.concatenate([a[:, 1:3] - a[:, 0:2], b[:, 1:3] - b[:, 0:2]], axis=1)
-        normals = np.stack([-edges[..., 1], edges[..., 0]], axis=-1)                 # [N, 4 axes, 2]
-        on_a = np.einsum("nac,nkc->nak", normals, a)                                  # [N, 4 axes, 4 corners]
-        on_b = np.einsum("nac,nkc->nak", normals, b)
-        apart = (on_a.max(-1) < on_b.min(-1)) | (on_b.max(-1) < on_a.min(-1))
-        overlap[overlap] = ~apart.any(-1)
-    return overlap.reshape(shape)
 
 
 def at_fault_collisions(ego: Trace, agents: list[Trace], cfg: ScoreConfig | None = None,
@@ -186,11 +127,11 @@ def first_contacts(ego: Trace, agents: list[Trace]):
     """For each agent whose box touches the ego's: ``(agent, touching [T], first step, contact
     point)``, the contact point being the centroid of the two boxes' overlap at that step."""
     ego_corners = ego.corners()
-    for agent in agents:
-        corners = agent.corners()
-        touching = boxes_overlap(ego_corners, corners) & agent.valid & ego.valid
+    for agent, overlaps in zip(agents, overlaps_each(ego_corners, [agent.corners() for agent in agents])):
+        touching = overlaps & agent.valid & ego.valid
         if touching.any():
             t = int(np.argmax(touching))
+            corners = agent.corners()
             overlap = shapely.intersection(shapely.Polygon(ego_corners[t]), shapely.Polygon(corners[t]))
             yield agent, touching, t, shapely.centroid(overlap)
 
@@ -280,20 +221,29 @@ def min_time_to_collision(ego: Trace, agents: list[Trace], cfg: ScoreConfig | No
     contact or behind the ego are left out, as nuPlan does."""
     cfg = ScoreConfig() if cfg is None else cfg
     horizons = np.arange(0.0, cfg.ttc_horizon + 1e-9, cfg.ttc_step)
-    ego_boxes = _projected(ego, horizons)
+    ego_boxes = ego.projected(horizons)
     hit = np.zeros((len(horizons), len(ego.timestamps)), dtype=bool)
     for agent in agents:
-        hit |= boxes_overlap(ego_boxes, _projected(agent, horizons)) & agent.valid & _ahead_of(ego, agent)
+        hit |= boxes_overlap(ego_boxes, agent.projected(horizons)) & agent.valid & _ahead_of(ego, agent)
     hit &= ego.speed > cfg.stopped_speed
     return np.where(hit.any(axis=0), horizons[np.argmax(hit, axis=0)], np.inf)
 
 
-def _projected(trace: Trace, horizons: np.ndarray) -> np.ndarray:
-    """[H, T, 4, 2] the trace's boxes moved ahead at constant velocity by each horizon (s)."""
-    reach = trace.speed * horizons[:, None]
-    x = trace.x + np.cos(trace.heading) * reach
-    y = trace.y + np.sin(trace.heading) * reach
-    return box_corners(x, y, np.broadcast_to(trace.heading, x.shape), trace.length, trace.width)
+def collides_within(ego: Trace, agents: list[Trace], seconds: float, cfg: ScoreConfig | None = None) -> bool:
+    """Whether ``min_time_to_collision(ego, agents, cfg)`` falls below ``seconds`` at some step,
+    without computing the rest of it (the planner asks only this of each proposal): a step's time
+    to collision is its first projection horizon that overlaps, so it is below ``seconds`` exactly
+    when one of the horizons below ``seconds`` overlaps."""
+    cfg = ScoreConfig() if cfg is None else cfg
+    horizons = np.arange(0.0, cfg.ttc_horizon + 1e-9, cfg.ttc_step)
+    horizons = horizons[horizons < seconds]
+    moving = ego.speed > cfg.stopped_speed
+    if not len(horizons) or not moving.any():
+        return False
+    ego_boxes = ego.projected(horizons)
+    overlaps = overlaps_each(ego_boxes, [agent.projected(horizons) for agent in agents])
+    return any((overlap & agent.valid & _ahead_of(ego, agent) & moving).any()
+               for agent, overlap in zip(agents, overlaps))
 
 
 def _ahead_of(ego: Trace, agent: Trace) -> np.ndarray:

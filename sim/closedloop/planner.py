@@ -29,10 +29,11 @@ import numpy as np
 import shapely
 
 from sim.closedloop.lane_corridors import drivable_area, ego_lane, lane_corridors
-from sim.closedloop.metrics import ScoreConfig, Trace
+from sim.closedloop.metrics import ScoreConfig
 from sim.closedloop.paths import extended, offset_sideways, poses_along, with_tail
 from sim.closedloop.pure_pursuit import pure_pursuit_steering
 from sim.closedloop.scoring import proposal_score, time_to_contact
+from sim.closedloop.trace import Trace
 from vmn.types import VectorMap
 
 
@@ -210,20 +211,25 @@ def _idm_rollouts(path, agents, speed, targets, times, cfg):
         along, lateral = _yield_to_walkers(agents, along, lateral, half)
         reach = np.array([(cfg.ego_length + a.length) / 2 for a in agents])
         agent_speed = np.diff(along, axis=1, append=along[:, -1:]) / cfg.step
+        # Loop invariants, out of the step loop (the same numbers, fewer numpy calls).
+        in_corridor = (np.abs(lateral) < half[:, None]).T                                 # [T, A]
+        along_t, agent_speed_t = along.T.copy(), agent_speed.T.copy()                     # [T, A]
+    braking = 2 * np.sqrt(cfg.idm_accel * cfg.idm_comfort_decel)
+    target_floor = np.maximum(targets, 0.1)
     for k in range(steps - 1):
         interaction = np.zeros(count)
         if agents:
-            ahead = along[None, :, k] - s[:, k, None]                                      # [F, A]
-            gap = np.where((np.abs(lateral[:, k]) < half) & (ahead > 0), ahead - reach, np.inf)  # [F, A]
-            closing = v[:, k, None] - agent_speed[None, :, k]                              # [F, A]
+            ahead = along_t[k] - s[:, k, None]                                             # [F, A]
+            gap = np.where(in_corridor[k] & (ahead > 0), ahead - reach, np.inf)            # [F, A]
+            closing = v[:, k, None] - agent_speed_t[k]                                     # [F, A]
             desired = cfg.idm_min_gap + np.maximum(0.0, v[:, k, None] * cfg.idm_time_headway + v[:, k, None] * closing
-                                                   / (2 * np.sqrt(cfg.idm_accel * cfg.idm_comfort_decel)))  # [F, A]
+                                                   / braking)                              # [F, A]
             with np.errstate(divide="ignore"):
                 pressure = np.where(np.isfinite(gap), (desired / np.maximum(gap, 0.1)) ** 2, 0.0)  # [F, A]
             # Every agent in the corridor, not only the nearest: a faster car just ahead in the
             # next lane hid a slow one farther along the offset path (fresh seed 7500223).
             interaction = pressure.max(axis=1)                                             # [F]
-        free = 1.0 - (v[:, k] / np.maximum(targets, 0.1)) ** cfg.idm_delta
+        free = 1.0 - (v[:, k] / target_floor) ** cfg.idm_delta
         accel[:, k] = np.clip(cfg.idm_accel * (free - interaction), -cfg.max_decel, cfg.idm_accel)
         v[:, k + 1] = np.maximum(0.0, v[:, k] + accel[:, k] * cfg.step)
         # The acceleration that reaches that speed: braking stops at standstill, never reverses.

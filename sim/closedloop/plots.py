@@ -43,7 +43,7 @@ def animate_trace(trace: dict, metrics: dict, path: str | Path, view: float = 45
     from matplotlib.animation import FuncAnimation, PillowWriter
     from matplotlib.patches import Polygon
 
-    from sim.closedloop.metrics import box_corners
+    from sim.closedloop.trace import box_corners
 
     frames = trace["frames"]
     if not frames:

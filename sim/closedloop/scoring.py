@@ -14,13 +14,13 @@ import shapely
 
 from sim.closedloop.metrics import (
     ScoreConfig,
-    Trace,
     at_fault_collisions,
+    collides_within,
     comfort_score,
     first_contacts,
     hit_from_behind,
-    min_time_to_collision,
 )
+from sim.closedloop.trace import Trace
 
 #: The weighted terms of a proposal's score, each weighted by ``ScoreConfig.weights[term]``.
 PROPOSAL_TERMS = ("progress", "ttc", "comfort")
@@ -40,7 +40,7 @@ def proposal_score(ego: Trace, agents: list[Trace], drivable, progress: float, d
     if at_fault_collisions(ego, near, cfg) or leaves_drivable(ego, drivable, drivable_margin):
         return 0.0
     terms = {"progress": min(progress, 1.0),
-             "ttc": float(min_time_to_collision(ego, near, cfg).min() >= cfg.ttc_threshold),
+             "ttc": float(not collides_within(ego, near, cfg.ttc_threshold, cfg)),
              "comfort": comfort_score(ego, cfg)}
     weights = [cfg.weights[term] for term in PROPOSAL_TERMS]
     return sum(weight * terms[term] for weight, term in zip(weights, PROPOSAL_TERMS)) / sum(weights)

@@ -214,8 +214,8 @@ def test_leaving_the_drivable_area_is_the_largest_corner_distance_beyond_the_mar
     """``leaves_drivable`` measures only the corners outside the (prepared) area: the same
     answer as the largest distance of all the footprint's corners, whichever side of the edge."""
     from sim.closedloop.lane_corridors import drivable_area
-    from sim.closedloop.metrics import Trace
     from sim.closedloop.scoring import leaves_drivable
+    from sim.closedloop.trace import Trace
 
     times = np.arange(3) * 0.1
     ego = Trace(times, x + times * 5, np.full(3, y), np.full(3, heading), np.full(3, 5.0), 5.0, 2.0)
@@ -263,8 +263,8 @@ def test_starting_off_towards_someone_about_to_cross_in_front_brakes_instead():
 
 
 def test_time_to_contact_counts_contacts_ahead_and_beside_not_from_behind():
-    from sim.closedloop.metrics import Trace
     from sim.closedloop.scoring import time_to_contact
+    from sim.closedloop.trace import Trace
 
     times = np.arange(0.0, 2.05, 0.1)
     still = np.zeros_like(times)
@@ -305,9 +305,10 @@ def test_proposals_keep_a_clearance_from_every_forecast_box():
     """A rollout passing a car 0.2 m apart touches it once the car's box is grown by the
     planner's clearance (0.3 m): the rollout follows its path exactly, the ego does not
     (episode 8600355 grazed a car it had planned to pass 0.25 m apart)."""
-    from sim.closedloop.metrics import ScoreConfig, Trace
+    from sim.closedloop.metrics import ScoreConfig
     from sim.closedloop.planner import _agent_trace
     from sim.closedloop.scoring import proposal_score
+    from sim.closedloop.trace import Trace
 
     times = np.arange(41) * 0.1
     ego = Trace(times, 10.0 * times, np.zeros_like(times), np.zeros_like(times), np.full_like(times, 10.0), 5.0, 2.0)

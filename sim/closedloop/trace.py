@@ -1,0 +1,108 @@
+"""A road user's states over time (``Trace``) and its oriented boxes: the geometry that the
+closed-loop score (``metrics.py``) and the planner's proposal scoring (``scoring.py``) share.
+
+A trace's boxes are computed once and kept: the planner scores some fifteen proposals a step
+against the same forecast traces, and each asks for the agents' boxes. So that a kept box is
+never stale, a trace's arrays are read-only views, and setting a field anew drops the boxes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class Trace:
+    """One road user's states over an episode: arrays of shape [T] (valid marks observed steps)."""
+
+    timestamps: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+    length: float
+    width: float
+    valid: np.ndarray | None = None
+    kind: str = "vehicle"                      # vehicle | pedestrian | static
+    _boxes: dict = field(default_factory=dict, init=False, repr=False, compare=False)   # computed boxes, by use
+
+    def __post_init__(self):
+        self.timestamps = np.asarray(self.timestamps, dtype=np.float64)
+        for name in ("x", "y", "heading", "speed"):
+            setattr(self, name, np.asarray(getattr(self, name), dtype=np.float64))
+            if getattr(self, name).shape != self.timestamps.shape:
+                raise ValueError(f"{name}: expected shape {self.timestamps.shape} like timestamps")
+        self.valid = (np.ones(len(self.timestamps), bool) if self.valid is None
+                      else np.asarray(self.valid, dtype=bool))
+
+    def __setattr__(self, name, value):
+        if isinstance(value, np.ndarray):   # a view of the caller's array, read-only: the caller's stays writable
+            value = _read_only(value.view())
+        super().__setattr__(name, value)
+        if name != "_boxes" and "_boxes" in self.__dict__:
+            self._boxes.clear()
+
+    def corners(self) -> np.ndarray:
+        """[T, 4, 2] footprint corners (read-only)."""
+        if "now" not in self._boxes:
+            self._boxes["now"] = _read_only(box_corners(self.x, self.y, self.heading, self.length, self.width))
+        return self._boxes["now"]
+
+    def projected(self, horizons: np.ndarray) -> np.ndarray:
+        """[H, T, 4, 2] the boxes moved ahead at constant velocity by each horizon (s) (read-only)."""
+        key = ("projected", horizons.tobytes())
+        if key not in self._boxes:
+            reach = self.speed * horizons[:, None]
+            x = self.x + np.cos(self.heading) * reach
+            y = self.y + np.sin(self.heading) * reach
+            self._boxes[key] = _read_only(box_corners(x, y, np.broadcast_to(self.heading, x.shape), self.length,
+                                                      self.width))
+        return self._boxes[key]
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.flags.writeable = False   # a kept box changed in place would be wrong for every later reader
+    return array
+
+
+def box_corners(x, y, heading, length, width) -> np.ndarray:
+    """[..., 4, 2] corners, in order around each box, of oriented boxes centred at (x, y) [...]."""
+    half = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * [length / 2, width / 2]
+    cos, sin = np.cos(heading)[..., None], np.sin(heading)[..., None]
+    return np.stack([x[..., None] + cos * half[:, 0] - sin * half[:, 1],
+                     y[..., None] + sin * half[:, 0] + cos * half[:, 1]], axis=-1)
+
+
+def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[...] whether rectangles ``a`` and ``b`` ([..., 4, 2] corners in order) touch or overlap.
+
+    The separating-axis test: two convex shapes are apart exactly when their projections
+    onto some edge normal of one of them are apart. The same answer as
+    ``shapely.intersects`` on the polygons, without building them (the planner asks this
+    thousands of times a step)."""
+    a, b = np.broadcast_arrays(a, b)
+    shape = a.shape[:-2]
+    a, b = a.reshape(-1, 4, 2), b.reshape(-1, 4, 2)
+    centre_a, centre_b = a.mean(axis=-2), b.mean(axis=-2)
+    radius_a = np.linalg.norm(a[..., 0, :] - centre_a, axis=-1)
+    radius_b = np.linalg.norm(b[..., 0, :] - centre_b, axis=-1)
+    overlap = np.linalg.norm(centre_a - centre_b, axis=-1) <= radius_a + radius_b   # circumcircles meet
+    if overlap.any():
+        a, b = a[overlap], b[overlap]
+        edges = np.concatenate([a[:, 1:3] - a[:, 0:2], b[:, 1:3] - b[:, 0:2]], axis=1)
+        normals = np.stack([-edges[..., 1], edges[..., 0]], axis=-1)                 # [N, 4 axes, 2]
+        on_a = np.einsum("nac,nkc->nak", normals, a)                                  # [N, 4 axes, 4 corners]
+        on_b = np.einsum("nac,nkc->nak", normals, b)
+        apart = (on_a.max(-1) < on_b.min(-1)) | (on_b.max(-1) < on_a.min(-1))
+        overlap[overlap] = ~apart.any(-1)
+    return overlap.reshape(shape)
+
+
+def overlaps_each(boxes: np.ndarray, others: list[np.ndarray]) -> list[np.ndarray]:
+    """``boxes_overlap(boxes, other)`` for each of ``others``, in one call when they have one
+    shape (the agents of one planning step do): the same answers, one numpy pass instead of one
+    an agent."""
+    if len({other.shape for other in others}) == 1:
+        return list(boxes_overlap(boxes[None], np.stack(others)))
+    return [boxes_overlap(boxes, other) for other in others]
