@@ -41,7 +41,7 @@ from forecasting.baselines import BASELINES
 from forecasting.evaluate import score
 from forecasting.frames_io import load_split
 from forecasting.inference import load_model as load_forecaster
-from forecasting.map_sources import NoMap, forecaster_source
+from forecasting.map_sources import PREDICTED_SOURCES, NoMap, forecaster_source
 from forecasting.metrics import forecast_errors
 from forecasting.samples import extract_samples, extract_training_samples, with_maps
 from forecasting.train import train as train_forecaster
@@ -61,7 +61,10 @@ from vmn.stats import paired_comparison
 
 METRICS_SCHEMA_VERSION = 1
 SPLITS = ("train", "val", "test")
-PAIRED = (("pred_vs_none", "none", "pred"), ("gt_vs_none", "none", "gt"), ("pred_vs_gt", "gt", "pred"))
+# (name, baseline, setting): the paired differences setting - baseline; a pair with a setting the run
+# lacks is left out.
+PAIRED = (("pred_vs_none", "none", "pred"), ("gt_vs_none", "none", "gt"), ("pred_vs_gt", "gt", "pred"),
+          ("pred_vs_pred-noscore", "pred-noscore", "pred"))
 GAP_METRICS = ("minADE", "minFDE", "MR")
 
 
@@ -121,7 +124,7 @@ def _run_benchmark(config: RunConfig, out_dir: str | Path, seed: int, retrain: b
                                                   gt_test, classes=classes)
 
     forecaster_paths: dict[str, Path] = {}
-    for source in ("none", "gt", "pred"):   # gt before pred: a warm-started pred begins from it
+    for source in bench.forecast_settings:   # gt before pred: a warm-started pred begins from it
         forecaster_paths[source] = _forecaster(run, source, frames, pred_paths, map_pt, forecaster_paths.get("gt"))
     metrics["run"]["forecasters"] = {source: file_hash(path) for source, path in forecaster_paths.items()}
     forecasters = {source: load_forecaster(path) for source, path in forecaster_paths.items()}
@@ -130,7 +133,7 @@ def _run_benchmark(config: RunConfig, out_dir: str | Path, seed: int, retrain: b
     metrics["gap_closure"] = {m: gap_closure(forecasting["none"][m], forecasting["pred"][m], forecasting["gt"][m])
                               for m in GAP_METRICS}
     metrics["paired"] = {name: {m: paired_comparison(errors[a][m], errors[b][m], seed=seed)
-                                for m in ("minADE", "minFDE", "MR")} for name, a, b in PAIRED}
+                                for m in ("minADE", "minFDE", "MR")} for name, a, b in PAIRED if a in errors and b in errors}
     metrics["sensitivity"] = sensitivity_sweep(run, forecasters["gt"], frames["test"], test_samples["none"], gt_test)
     evaluate_seconds = time.perf_counter() - started
     if bench.closed_loop_episodes > 0:
@@ -182,7 +185,7 @@ def _needed_splits(run: RunContext, pred_maps) -> tuple[str, ...]:
         map_pt = run_map(run.config, run.stages)
         if map_pt is None:
             return SPLITS
-    if all(shipped_forecaster(source, run.config, run.stages, map_pt) for source in ("none", "gt", "pred")):
+    if all(shipped_forecaster(source, run.config, run.stages, map_pt) for source in run.bench.forecast_settings):
         return ("test",)
     return SPLITS
 
@@ -216,7 +219,9 @@ def _predicted_maps(run: RunContext, pred_maps) -> tuple[dict, Path | None]:
     map_pt = _map_checkpoint(run)
     # Train and val maps only feed the training of the predicted-map forecaster: with a shipped
     # one, the test split is all there is to predict.
-    needed = ("test",) if shipped_forecaster("pred", run.config, run.stages, map_pt) else SPLITS
+    predicted = [source for source in run.bench.forecast_settings if source in PREDICTED_SOURCES]
+    needed = ("test",) if all(shipped_forecaster(source, run.config, run.stages, map_pt)
+                              for source in predicted) else SPLITS
     paths = {split: run.out_dir / "maps" / f"pred-{split}.jsonl" for split in needed}
     inference = run.config.map_model   # the run's score threshold and decoding
     device = run.bench.torch_device
@@ -261,25 +266,25 @@ def _forecaster(run: RunContext, source: str, frames: dict, pred_paths: dict, ma
     if shipped is not None:
         return shipped
     init_from = None
-    if source == "pred":
+    predicted = source in PREDICTED_SOURCES
+    if predicted:
         config, init = pred_forecast_setup(config)
         init_from = gt_model if init == "gt" else None
     init_hash = file_hash(init_from) if init_from is not None else None
     tables = {name: config.table(name) for name in ("forecast_model", "forecast_train", "forecast_data")}
     run_dir = run.out_dir / f"forecast-{source}"
     key = {**tables, "source": source, "data": run.data_hash, "seed": seed,
-           "pred": file_hash(pred_paths["train"]) if source == "pred" else None}
+           "pred": file_hash(pred_paths["train"]) if predicted else None}
     if init_hash is not None:   # a model that begins from nothing keeps the key it had before warm starts
         key["init_from"] = init_hash
-    extra = bench.extra_scenes(seed) if source != "pred" else None
+    extra = bench.extra_scenes(seed) if not predicted else None
     if extra is not None:       # without extra scenes a model keeps the key it had before them
         key["extra_scenes"] = extra
 
     def work():
         model_config = config.forecast_model
-        map_source = forecaster_source(model_config, source,
-                                       pred_maps=pred_paths["train"] if source == "pred" else None)
-        val_source = forecaster_source(model_config, source, pred_maps=pred_paths["val"] if source == "pred" else None)
+        map_source = forecaster_source(model_config, source, pred_maps=pred_paths["train"] if predicted else None)
+        val_source = forecaster_source(model_config, source, pred_maps=pred_paths["val"] if predicted else None)
         train_frames = frames["train"]
         if extra is not None:
             extra_run = dataclasses.replace(run, config=extra_scenes_config(config, extra["scenes"]), seed=extra["seed"])
@@ -304,7 +309,7 @@ def _evaluate_forecasters(run: RunContext, forecasters: dict, test_frames: list,
     gt = np.stack([s.future for s in without_map])
     for source, model in forecasters.items():
         map_source = forecaster_source(model.model.config, source,
-                                       pred_maps=pred_test_path if source == "pred" else None)
+                                       pred_maps=pred_test_path if source in PREDICTED_SOURCES else None)
         samples = with_maps(without_map, test_frames, map_source)
         samples_by_source[source] = samples
         trajs, probs = model.predict_samples(samples)

@@ -54,6 +54,10 @@ class BenchmarkConfig:
     # On a GPU the map model predicts in the main process; the sweep and the closed loop stay on
     # the CPU's workers.
     device: str = "cpu"
+    # The ablation pred-noscore (forecasting/map_sources.py): a fourth forecaster, trained and scored
+    # on the predicted maps with every score set to 1, so that the report says what the mapper's
+    # instance and vertex confidences buy the forecaster. The closed loop keeps the scored maps.
+    score_ablation: bool = False
 
     def __post_init__(self):
         from eval.resources import resolve_path
@@ -97,6 +101,12 @@ class BenchmarkConfig:
             from vmn.protocol import class_set
 
             self.map_classes = class_set(self.map_classes, "benchmark.map_classes")
+
+    @property
+    def forecast_settings(self) -> tuple[str, ...]:
+        """The map settings the run trains a forecaster for, in training order (gt before the
+        predicted ones: a warm-started predicted-map forecaster begins from it)."""
+        return ("none", "gt", "pred") + (("pred-noscore",) if self.score_ablation else ())
 
     def extra_scenes(self, seed: int) -> dict | None:
         """The forecasters' extra training scenes of a run with ``seed``: {"scenes", "seed"}, or None."""

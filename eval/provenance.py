@@ -15,6 +15,7 @@ from pathlib import Path
 
 from eval.benchmark_config import pred_forecast_setup
 from eval.run_config import RunConfig
+from forecasting.map_sources import PREDICTED_SOURCES
 from vmn.config import ConfigError
 from vmn.io import file_hash
 
@@ -93,7 +94,7 @@ def shipped_map(config: RunConfig, stages) -> Path | None:
 
 def shipped_forecaster(source: str, config: RunConfig, stages, map_pt: Path | None) -> Path | None:
     """The shipped ``forecast-<source>.pt`` if its card records this run's config tables (for
-    ``pred``, those of ``pred_forecast_setup``) and start, else None.
+    ``pred`` and ``pred-noscore``, those of ``pred_forecast_setup``) and start, else None.
 
     The start: a ``pred`` model warm-started from a GT-map one (``[forecast_pred] init = "gt"``)
     is used only beside the very GT-map model it began from, shipped and used too; any other
@@ -102,7 +103,8 @@ def shipped_forecaster(source: str, config: RunConfig, stages, map_pt: Path | No
     forecaster stale), so none is shipped for another mapper's maps (``--pred-maps``).
     """
     bench, init_hash = config.benchmark, None
-    if source == "pred":
+    predicted = source in PREDICTED_SOURCES
+    if predicted:
         if map_pt is None:   # --pred-maps: another mapper's maps, which no shipped model learnt on
             return None
         pred_config, init = pred_forecast_setup(config)
@@ -122,9 +124,9 @@ def shipped_forecaster(source: str, config: RunConfig, stages, map_pt: Path | No
     # learnt from; shipped models are trained at seed 0, so their scenes are those of a seed-0 run.
     extra = card.get("extra_training_scenes") or {}
     if ({"scenes": extra.get("scenes"), "seed": extra.get("seed")} if extra else None) != \
-            (bench.extra_scenes(0) if source != "pred" else None):
+            (bench.extra_scenes(0) if not predicted else None):
         return None
-    if source == "pred" and (card.get("map_checkpoint") != file_hash(map_pt)
+    if predicted and (card.get("map_checkpoint") != file_hash(map_pt)
                              or card.get("map_inference") != map_inference(config)):
         return None
     return shipped

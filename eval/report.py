@@ -13,7 +13,8 @@ from pathlib import Path
 from eval.verdict import PAPER_GAP_CLOSURE, PAPER_TABLE_4, render_verdict
 
 SETTING_NAMES = {"cv": "constant velocity (no learning)", "ctrv": "constant turn rate (no learning)",
-                 "none": "trajectories only", "gt": "+ ground-truth map", "pred": "+ predicted map"}
+                 "none": "trajectories only", "gt": "+ ground-truth map", "pred": "+ predicted map",
+                 "pred-noscore": "+ predicted map, scores set to 1"}
 FORECAST_COLUMNS = ("minADE", "minFDE", "MR", "MR_nuscenes", "brier_minFDE")
 CLOSED_LOOP_COLUMNS = ("episodes", "score", "at_fault_collisions", "drivable_area_compliance",
                        "progress", "min_ttc", "comfort")

@@ -80,7 +80,25 @@ def headline(metrics: dict) -> str | None:
             finding = "is significant: the predicted map hurts"
         text += (f" Its paired difference from trajectories only, {paired['mean_diff']:+.3f} m "
                  f"(95% [{lo:+.3f}, {hi:+.3f}], p = {paired['p_value']:.3g}), {finding}.")
-    return text
+    return text + _confidence_sentence(metrics)
+
+
+def _confidence_sentence(metrics: dict) -> str:
+    """What the mapper's scores buy: the predicted-map forecaster against its twin trained and
+    scored on the same maps with every score 1 (``pred-noscore``); "" without that setting."""
+    paired = metrics.get("paired", {}).get("pred_vs_pred-noscore", {}).get("minFDE")
+    if paired is None or not _finite(paired.get("mean_diff"), paired.get("p_value"), *paired.get("ci95", [None])):
+        return ""
+    lo, hi = paired["ci95"]
+    if paired["p_value"] >= SIGNIFICANCE:
+        finding = "no significant difference: the forecaster gains nothing measurable from them"
+    elif paired["mean_diff"] < 0:
+        finding = "the scores help"
+    else:
+        finding = "the scores hurt"
+    return (f" The mapper's confidences (instance and vertex scores) against the same maps with every score 1: "
+            f"{paired['mean_diff']:+.3f} m minFDE (95% [{lo:+.3f}, {hi:+.3f}], p = {paired['p_value']:.3g}), "
+            f"{finding}.")
 
 
 def check_targets(metrics: dict) -> list[Check]:

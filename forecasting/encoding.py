@@ -32,6 +32,10 @@ from forecasting.samples import ForecastSample
 from vmn.types import LABELS, VectorMap
 
 MAP_FEATURES = 6 + len(LABELS)
+# Samples whose maps ``collate`` encodes at once. A batch of up to this many is encoded exactly as
+# one call of ``encode_maps`` would; a larger one chunk by chunk, and since ``_resample`` lays a
+# call's polylines on one arc-length axis, its last bits then follow the chunks.
+MAP_CHUNK = 4096
 
 
 def encode_history(states: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -165,8 +169,14 @@ def collate(samples: Sequence[ForecastSample], max_neighbors: int, max_polylines
         "neighbors_valid": torch.from_numpy(neighbors_valid),
     }
     if has_map == {True}:
-        features, valid = encode_maps([s.map for s in samples], max_polylines, points_per_polyline,
-                                      forward_classes)
+        features = np.zeros((b, max_polylines, points_per_polyline, MAP_FEATURES), dtype=np.float32)
+        valid = np.zeros((b, max_polylines), dtype=bool)
+        # A chunk at a time: each sample's agent-frame map is built on access, and a training
+        # split's half a million of them at once do not fit in memory.
+        for first in range(0, b, MAP_CHUNK):
+            chunk = samples[first:first + MAP_CHUNK]
+            features[first:first + len(chunk)], valid[first:first + len(chunk)] = encode_maps(
+                [s.map for s in chunk], max_polylines, points_per_polyline, forward_classes)
         batch["map"], batch["map_valid"] = torch.from_numpy(features), torch.from_numpy(valid)
     if with_future:
         batch["future"] = torch.from_numpy(np.stack([s.future for s in samples]).astype(np.float32))

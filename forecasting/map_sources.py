@@ -1,4 +1,4 @@
-"""Where the forecaster's map comes from: one interface, four sources.
+"""Where the forecaster's map comes from: one interface, five sources.
 
 A map source is a callable ``source(frame) -> VectorMap | None`` giving the ego's
 map of that frame in its ego frame:
@@ -6,6 +6,8 @@ map of that frame in its ego frame:
 - ``none``: always None; the model then runs without its map aggregator.
 - ``gt``: the frame's ground-truth map.
 - ``pred``: a map read from a JSON Lines file (``vmnbench predict-map``), by frame id.
+- ``pred-noscore``: the same map with every instance and vertex score set to 1, as the
+  ground truth carries them: the ablation that says what the mapper's confidence buys.
 - ``perturbed``: the ground truth degraded by a named perturbation (``perturb.py``),
   seeded per frame so the same frame always gets the same degraded map.
 
@@ -18,7 +20,7 @@ centres it derives from the map's lines when its config asks for them (``vmn/lan
 from __future__ import annotations
 
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +31,8 @@ from vmn.lanes import with_lane_centres
 from vmn.protocol import keep_classes
 from vmn.types import LABELS, Frame, VectorMap
 
-MAP_SOURCES = ("none", "gt", "pred", "perturbed")
+MAP_SOURCES = ("none", "gt", "pred", "pred-noscore", "perturbed")
+PREDICTED_SOURCES = ("pred", "pred-noscore")   # the sources that read a predicted-map file
 
 
 class NoMap:
@@ -49,20 +52,34 @@ class GroundTruthMap:
 
 
 class PredictedMap:
-    """Maps from a JSON Lines file; a frame without a line is an error, not an empty map."""
+    """Maps from a JSON Lines file; a frame without a line is an error, not an empty map.
 
-    name = "pred"
+    With ``scores`` False every element keeps its place and class but reads as certain (instance
+    score 1, no vertex scores), like a ground-truth element: the source ``pred-noscore``.
+    """
 
-    def __init__(self, path: str | Path, classes: tuple[str, ...] = LABELS):
+    def __init__(self, path: str | Path, classes: tuple[str, ...] = LABELS, scores: bool = True):
         self.path = Path(path)
         self.classes = classes
+        self.scores = scores
         self.maps = {m.frame_id: m for m in read_maps(self.path)}
+
+    @property
+    def name(self) -> str:
+        return "pred" if self.scores else "pred-noscore"
 
     def __call__(self, frame: Frame) -> VectorMap:
         try:
-            return keep_classes(self.maps[frame.frame_id], self.classes)
+            vector_map = keep_classes(self.maps[frame.frame_id], self.classes)
         except KeyError:
             raise ValueError(f"{self.path}: no predicted map for frame {frame.frame_id!r}") from None
+        return vector_map if self.scores else without_scores(vector_map)
+
+
+def without_scores(vector_map: VectorMap) -> VectorMap:
+    """``vector_map`` with every element certain: instance score 1.0 and no vertex scores."""
+    return replace(vector_map, elements=[replace(element, score=1.0, point_scores=None)
+                                         for element in vector_map.elements])
 
 
 @dataclass
@@ -138,10 +155,10 @@ def build_map_source(name: str, pred_maps: str | Path | None = None, perturbatio
         return NoMap()
     if name == "gt":
         return GroundTruthMap(classes)
-    if name == "pred":
+    if name in PREDICTED_SOURCES:
         if pred_maps is None:
-            raise ValueError("map source 'pred' needs a predicted-map file (--pred-maps FILE.jsonl)")
-        return PredictedMap(pred_maps, classes)
+            raise ValueError(f"map source {name!r} needs a predicted-map file (--pred-maps FILE.jsonl)")
+        return PredictedMap(pred_maps, classes, scores=name == "pred")
     if name == "perturbed":
         if perturbation is None:
             raise ValueError(f"map source 'perturbed' needs a perturbation: one of {', '.join(PERTURBATIONS)}")

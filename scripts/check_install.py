@@ -17,7 +17,6 @@ import tempfile
 from pathlib import Path
 
 EXPECTED_PRESETS = ("default", "large", "paper", "quick")
-FORECASTERS = ("none", "gt", "pred")
 
 
 def main() -> int:
@@ -44,7 +43,7 @@ def main() -> int:
     if "map_model" not in card.get("config", {}) or "test_metrics" not in card:
         return _fail(f"{checkpoints / 'map.json'}: not a map checkpoint's card (no config or test metrics)")
     load_map_model(checkpoints / "map.pt")
-    for source in FORECASTERS:
+    for source in configs["default"].benchmark.forecast_settings:
         load_forecaster(checkpoints / f"forecast-{source}.pt")
     with tempfile.TemporaryDirectory() as scratch, contextlib.redirect_stdout(io.StringIO()):
         # The quick preset's one test scene: the simulator runs too, installed.

@@ -22,7 +22,7 @@ from eval.commands.train_forecast import _split_frames
 from forecasting.evaluate import score
 from forecasting.frames_io import load_split
 from forecasting.inference import load_model
-from forecasting.map_sources import forecaster_source
+from forecasting.map_sources import PREDICTED_SOURCES, forecaster_source
 from forecasting.metrics import forecast_errors
 from forecasting.samples import extract_samples
 from vmn.stats import paired_comparison
@@ -33,8 +33,9 @@ def main(argv=None) -> int:
     parser.add_argument("checkpoints", nargs="+", type=Path, help="model.pt or checkpoint.pt files")
     parser.add_argument("--data", type=Path, required=True, help="dataset root (what `vmnbench generate` wrote)")
     parser.add_argument("--kind", default="synthetic", help="dataset kind (default: synthetic)")
-    parser.add_argument("--pred-maps", type=Path, help="predicted maps of the test split, for `pred` models")
-    parser.add_argument("--map-source", choices=("gt", "pred"),
+    parser.add_argument("--pred-maps", type=Path,
+                        help="predicted maps of the test split, for `pred` and `pred-noscore` models")
+    parser.add_argument("--map-source", choices=("gt", *PREDICTED_SOURCES),
                         help="score map models with this source instead of the one each was trained on "
                              "(e.g. a GT-map model on predicted maps)")
     parser.add_argument("--split", default="test", choices=("val", "test"),
@@ -54,13 +55,13 @@ def main(argv=None) -> int:
         source = model.map_source
         if args.map_source and source != "none":
             source = args.map_source
-        if source == "pred" and args.pred_maps is None:
+        if source in PREDICTED_SOURCES and args.pred_maps is None:
             parser.error(f"{path}: a model trained on predicted maps needs --pred-maps")
         # Each model reads the maps as it was trained to: its class set, its derived lane centres.
         view = (source, model.model.config.map_classes, model.model.config.lane_centres)
         if view not in samples_by_source:
             map_source = forecaster_source(model.model.config, source,
-                                           pred_maps=args.pred_maps if source == "pred" else None)
+                                           pred_maps=args.pred_maps if source in PREDICTED_SOURCES else None)
             samples_by_source[view] = extract_samples(test, map_source, model.data_config)
         samples = samples_by_source[view]
         trajs, probs = model.predict_samples(samples)

@@ -3,7 +3,8 @@
     .venv/bin/python scripts/ship_checkpoints.py --run runs/default-train --out checkpoints/default \
         [--map-run runs/default-map] [--forecast-run none=runs/default-forecast-none ...]
 
-``vmnbench run`` loads ``<benchmark.checkpoints>/map.pt`` and ``forecast-{none,gt,pred}.pt``
+``vmnbench run`` loads ``<benchmark.checkpoints>/map.pt`` and ``forecast-{none,gt,pred}.pt`` (and
+``forecast-pred-noscore.pt`` with ``benchmark.score_ablation``)
 instead of training them when each card (the ``.json`` beside it) records the same config
 tables as the run. This script writes those cards from what produced the models, so nothing
 in a card is typed by hand:
@@ -21,7 +22,7 @@ in a card is typed by hand:
 - ``test_metrics``: the benchmark run's test-split numbers for that model (the map card adds
   ``test_inference``, the inference settings they were measured with: ``config`` holds the
   training run's);
-- ``map_checkpoint``, ``map_inference`` (forecast-pred): the hash of the map model whose
+- ``map_checkpoint``, ``map_inference`` (forecast-pred, forecast-pred-noscore): the hash of the map model whose
   predictions it trained on, and the inference settings (score threshold, decoding) they had;
 - ``extra_training_scenes`` (forecasters): the sensor-free scenes ``benchmark.forecast_extra_scenes``
   added to the training split (scenes, seed, manifest hash), or None;
@@ -55,7 +56,8 @@ from eval.provenance import model_tables  # noqa: E402
 from eval.run_config import RunConfig  # noqa: E402
 from vmn.io import file_hash, write_json  # noqa: E402
 
-SOURCES = ("none", "gt", "pred")
+SOURCES = ("none", "gt", "pred", "pred-noscore")   # pred-noscore when the run had it (benchmark.score_ablation)
+PREDICTED = ("pred", "pred-noscore")
 
 
 def _json(path: Path) -> dict:
@@ -117,9 +119,9 @@ def keep_model(name: str, metrics: dict, out: Path) -> None:
     if name == "map":
         card.update(_map_test_metrics(metrics))
     else:
-        if name == "pred" and (card.get("map_checkpoint"), card.get("map_inference")) != \
+        if name in PREDICTED and (card.get("map_checkpoint"), card.get("map_inference")) != \
                 (metrics["run"].get("map_checkpoint"), metrics["run"].get("map_inference")):
-            raise SystemExit(f"error: --keep pred: {model} learnt on another map model's or inference's maps")
+            raise SystemExit(f"error: --keep {name}: {model} learnt on another map model's or inference's maps")
         card["test_metrics"] = metrics["forecasting"][name]
     write_json(model.with_suffix(".json"), card)
 
@@ -129,7 +131,7 @@ def _extra_scenes(source: str, info: dict, forecast_run: Path | None) -> dict | 
     a benchmark run's ``benchmark.forecast_extra_scenes``, or the one ``--extra-data`` dataset of a
     ``vmnbench train-forecast`` run (read off the command its ``run.json`` records)."""
     if forecast_run is None:
-        if source == "pred":   # learns on the run's own scenes only
+        if source in PREDICTED:   # learns on the run's own scenes only
             return None
         bench = RunConfig(info["config"]).benchmark
         return bench.extra_scenes(info.get("seed") or 0)
@@ -156,7 +158,7 @@ def ship_forecaster(source: str, bench_run: Path, forecast_run: Path | None, met
     run_dir = forecast_run or bench_run / f"forecast-{source}"
     info = _json((forecast_run or bench_run) / "run.json")
     config = RunConfig(info["config"])
-    if source == "pred" and forecast_run is None:   # the benchmark trained it with [forecast_pred]
+    if source in PREDICTED and forecast_run is None:   # the benchmark trained it with [forecast_pred]
         config, _ = pred_forecast_setup(config)
     log_path = run_dir / "log.jsonl"
     log = [json.loads(line) for line in log_path.read_text().splitlines()] if log_path.is_file() else []
@@ -170,7 +172,7 @@ def ship_forecaster(source: str, bench_run: Path, forecast_run: Path | None, met
             "command": info.get("command"), "git_commit": info.get("git_commit"), "training": log,
             "init_from": init_from, "test_metrics": metrics["forecasting"][source],
             "extra_training_scenes": _extra_scenes(source, info, forecast_run)}
-    if source == "pred":  # the map model whose predictions it trained on (eval.benchmark checks it)
+    if source in PREDICTED:  # the map model whose predictions it trained on (eval.benchmark checks it)
         card["map_checkpoint"] = metrics["run"].get("map_checkpoint")
         card["map_inference"] = metrics["run"].get("map_inference")
     _copy(run_dir / "model.pt", out / f"forecast-{source}.pt")
@@ -197,14 +199,15 @@ def main(argv: list[str] | None = None) -> int:
         forecast_runs[source] = Path(folder)
     metrics = _json(args.run / "metrics.json")
     args.out.mkdir(parents=True, exist_ok=True)
-    for name in ("map", *SOURCES):
+    run_sources = [s for s in SOURCES if s in metrics["run"].get("forecasters", {}) or s != "pred-noscore"]
+    for name in ("map", *run_sources):
         if name in args.keep:
             keep_model(name, metrics, args.out)
         elif name == "map":
             ship_map(args.run, args.map_run, metrics, args.out)
         else:
             ship_forecaster(name, args.run, forecast_runs.get(name), metrics, args.out)
-    print(f"wrote {args.out}: map.pt and forecast-{{{','.join(SOURCES)}}}.pt with their cards")
+    print(f"wrote {args.out}: map.pt and forecast-{{{','.join(run_sources)}}}.pt with their cards")
     return 0
 
 

@@ -67,7 +67,7 @@ def run(args: argparse.Namespace, config: RunConfig) -> int:
     f = metrics["forecasting"]
     print(f"map mAP: chamfer {100 * metrics['map']['chamfer']['mAP']:.1f}, "
           f"frechet {100 * metrics['map']['frechet']['mAP']:.1f}")
-    for source in ("none", "gt", "pred"):
+    for source in config.benchmark.forecast_settings:
         print(f"{source:>5}: minADE {f[source]['minADE']:.3f}  minFDE {f[source]['minFDE']:.3f}  "
               f"MR {100 * f[source]['MR']:.1f}%")
     if smoke_test:

@@ -43,7 +43,7 @@ from forecasting.baselines import BASELINES
 from forecasting.evaluate import score
 from forecasting.frames_io import load_split
 from forecasting.inference import forecast_records, load_model, write_forecasts
-from forecasting.map_sources import MAP_SOURCES, forecaster_source
+from forecasting.map_sources import MAP_SOURCES, PREDICTED_SOURCES, forecaster_source
 from forecasting.model import ForecastModelConfig
 from forecasting.perturb import PERTURBATIONS
 from forecasting.samples import ForecastDataConfig, extract_samples, extract_training_samples
@@ -115,12 +115,13 @@ def run(args: argparse.Namespace, config: RunConfig) -> int:
     if (args.map_source == "none") != (eval_source_name == "none"):
         raise ValueError(f"--eval-map-source {eval_source_name}: a model trained with map source "
                          f"{args.map_source!r} cannot be scored with {eval_source_name!r}")
-    if args.extra_data and args.map_source == "pred":
+    if args.extra_data and args.map_source in PREDICTED_SOURCES:
         raise ValueError("--extra-data: predicted maps (--pred-maps) cover DATA's frames only; train a pred-map "
                          "forecaster on DATA alone")
     if args.test_kind and not args.test_data:
         raise ValueError("--test-kind goes with --test-data")
     sources = {args.map_source, eval_source_name}
+    sources |= {"pred"} if sources & set(PREDICTED_SOURCES) else set()   # both read --pred-maps
     for option, value, source in (("--pred-maps", args.pred_maps, "pred"), ("--perturbation", args.perturbation,
                                   "perturbed"), ("--strength", args.strength, "perturbed")):
         if value is not None and source not in sources:

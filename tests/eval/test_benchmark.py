@@ -383,6 +383,57 @@ def test_a_warm_started_pred_forecaster_begins_from_the_runs_gt_one(quick_run, t
     assert shipped_forecaster("pred", other_gt, stages, map_pt) is None      # the GT model is retrained
 
 
+@pytest.mark.slow
+def test_the_score_ablation_adds_a_forecaster_on_maps_without_scores(quick_run, tmp_path):
+    """``benchmark.score_ablation``: a fourth forecaster, pred-noscore, trained and scored on the
+    run's predicted maps with every score 1; the report pairs it with pred, and it ships and is
+    reused like pred (beside the map model whose maps it learnt on)."""
+    import subprocess
+    import sys
+
+    from eval.provenance import shipped_forecaster
+    from eval.stages import Stages
+
+    config, _, out, metrics, _ = quick_run
+    ablation = config.with_table("benchmark", score_ablation=True)
+    run = tmp_path / "run"
+    shutil.copytree(out, run)
+    logs = []
+    result = run_benchmark(ablation, run, seed=0, config_path=str(QUICK), log=logs.append)
+    ran = [line for line in logs if line.startswith("[train-") and "running" in line]
+    assert ran == ["[train-forecast-pred-noscore] running"]          # the rest is reused
+    forecasters = result["run"]["forecasters"]
+    assert list(forecasters) == ["none", "gt", "pred", "pred-noscore"]
+    assert forecasters["pred-noscore"] != forecasters["pred"]
+    assert result["forecasting"]["pred"] == metrics["forecasting"]["pred"]    # the same pred model, same maps
+    assert result["forecasting"]["pred-noscore"]["num_samples"] == metrics["forecasting"]["pred"]["num_samples"]
+    pair = result["paired"]["pred_vs_pred-noscore"]["minFDE"]
+    difference = result["forecasting"]["pred"]["minFDE"] - result["forecasting"]["pred-noscore"]["minFDE"]
+    assert pair["mean_diff"] == pytest.approx(difference, abs=1e-9)
+    assert "pred_vs_pred-noscore" not in metrics["paired"]
+    assert result["protocol"]["settings"]["pred-noscore"] == result["protocol"]["settings"]["pred"]
+    report = (run / "report.md").read_text()
+    assert "| + predicted map, scores set to 1 |" in report and "| pred vs pred-noscore | minFDE |" in report
+    assert "The mapper's confidences (instance and vertex scores)" in report
+    assert "The mapper's confidences" not in (out / "report.md").read_text()
+
+    shipped = tmp_path / "shipped"
+    done = subprocess.run([sys.executable, str(ROOT / "scripts" / "ship_checkpoints.py"), "--run", str(run),
+                           "--out", str(shipped)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    card = json.loads((shipped / "forecast-pred-noscore.json").read_text())
+    assert card["map_checkpoint"] == result["run"]["map_checkpoint"] and card["extra_training_scenes"] is None
+    stages, map_pt = Stages(tmp_path / "stages"), shipped / "map.pt"
+    ablation = ablation.with_table("benchmark", checkpoints=str(shipped))
+    assert shipped_forecaster("pred-noscore", ablation, stages, map_pt) == shipped / "forecast-pred-noscore.pt"
+    other_map = tmp_path / "other-map.pt"
+    other_map.write_bytes(map_pt.read_bytes() + b"\0")
+    assert shipped_forecaster("pred-noscore", ablation, stages, other_map) is None   # learnt on other maps
+    without = subprocess.run([sys.executable, str(ROOT / "scripts" / "ship_checkpoints.py"), "--run", str(out),
+                              "--out", str(tmp_path / "three")], capture_output=True, text=True)
+    assert without.returncode == 0 and not (tmp_path / "three" / "forecast-pred-noscore.pt").exists()
+
+
 @pytest.mark.parametrize("table, message", [
     ({"init": "map"}, "forecast_pred.init: expected one of scratch, gt"),
     ({"train": {"epoch": 3}}, "unknown key 'epoch'"),

@@ -82,6 +82,24 @@ def test_nearest_elements_by_distance_to_their_segments():
     assert valid.tolist() == [True] and features[0, 0, 6 + LABELS.index("centerline")] == 1
 
 
+def test_maps_encoded_in_chunks_as_one_call_per_chunk(samples, monkeypatch):
+    """A batch larger than MAP_CHUNK is encoded chunk by chunk: each chunk exactly as its own
+    call, and all of it within rounding of one call over every map."""
+    import forecasting.encoding as encoding
+
+    monkeypatch.setattr(encoding, "MAP_CHUNK", 5)
+    chunked = batch_of(samples)
+    maps = [s.map for s in samples]
+    assert len(maps) > 10   # three chunks or more
+    for first in range(0, len(maps), 5):
+        features, valid = encode_maps(maps[first:first + 5], TINY.max_polylines, TINY.polyline_points)
+        np.testing.assert_array_equal(chunked["map"][first:first + 5].numpy(), features)
+        np.testing.assert_array_equal(chunked["map_valid"][first:first + 5].numpy(), valid)
+    whole, whole_valid = encode_maps(maps, TINY.max_polylines, TINY.polyline_points)
+    np.testing.assert_array_equal(chunked["map_valid"].numpy(), whole_valid)
+    np.testing.assert_allclose(chunked["map"].numpy(), whole, atol=1e-5)
+
+
 def test_shapes_and_cumulative_offsets(samples):
     torch.manual_seed(0)
     model = build(TINY, 11, 30, use_map=True)

@@ -113,6 +113,36 @@ def test_map_sources(tmp_path):
         build_map_source("lidar")
 
 
+def test_pred_noscore_keeps_the_predicted_lines_and_drops_their_scores(tmp_path):
+    from forecasting.encoding import encode_maps
+    from forecasting.map_sources import forecaster_source
+    from forecasting.model import ForecastModelConfig
+
+    frame = frames()[0]
+    predicted = VectorMap(frame.frame_id, [MapElement("divider", [[0, 0], [4, 0]], 0.4, [0.9, 0.1]),
+                                           MapElement("boundary", [[0, 3], [4, 3]], 0.7)])
+    path = tmp_path / "pred.jsonl"
+    write_maps(path, [predicted])
+    source = build_map_source("pred-noscore", pred_maps=path)
+    assert source.name == "pred-noscore" and build_map_source("pred", pred_maps=path).name == "pred"
+    certain = source(frame)
+    assert [(e.label, e.score, e.point_scores) for e in certain.elements] == [("divider", 1.0, None),
+                                                                            ("boundary", 1.0, None)]
+    for kept, original in zip(certain.elements, predicted.elements):
+        np.testing.assert_array_equal(kept.points, original.points)
+    # As the forecaster reads it: the score features (vertex, instance) are 1 where the line is,
+    # lane centres derived from those lines included; everything else as with the scores.
+    config = ForecastModelConfig(lane_centres="derived", map_classes=("ped_crossing", "divider", "boundary"))
+    with_scores = forecaster_source(config, "pred", pred_maps=path)(frame)
+    without = forecaster_source(config, "pred-noscore", pred_maps=path)(frame)
+    (scored, scored_valid), (plain, plain_valid) = (encode_maps([m], 4, 5) for m in (with_scores, without))
+    np.testing.assert_array_equal(scored_valid, plain_valid)
+    assert plain[plain_valid][:, :, 4:6].min() == 1.0 and scored[scored_valid][:, :, 4:6].min() < 1.0
+    np.testing.assert_array_equal(np.delete(scored, [4, 5], axis=-1), np.delete(plain, [4, 5], axis=-1))
+    with pytest.raises(ValueError, match="'pred-noscore' needs a predicted-map file"):
+        build_map_source("pred-noscore")
+
+
 def test_perturbed_source_depends_on_frame_not_order():
     source = build_map_source("perturbed", perturbation="vertex_jitter", strength=0.5, seed=1)
     a, b, c = frames()
