@@ -57,6 +57,7 @@ from vmn.model.predict import predict_frames
 from vmn.model.train import train as train_map_model
 from vmn.parallel import use_executor
 from vmn.protocol import keep_classes
+from vmn.range_ap import map_ap_by_range
 from vmn.stats import paired_comparison
 
 METRICS_SCHEMA_VERSION = 1
@@ -119,6 +120,7 @@ def _run_benchmark(config: RunConfig, out_dir: str | Path, seed: int, retrain: b
     started = time.perf_counter()
     metrics["protocol"] = protocol_summary(config, classes)
     metrics["map"] = {m: map_ap(pred_test, gt_test, m, classes=classes) for m in ("chamfer", "frechet")}
+    metrics["map_by_range"] = map_ap_by_range(pred_test, gt_test, ("chamfer", "frechet"), classes=classes)
     # Does the predicted map flicker from frame to frame? (the ground truth's own is the floor)
     metrics["consistency"] = temporal_consistency(pred_test, {f.frame_id: f.ego_pose for f in frames["test"]},
                                                   gt_test, classes=classes)

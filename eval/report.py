@@ -53,7 +53,23 @@ def _map_section(metrics: dict) -> list[str]:
                   "| " + " | ".join(_pct(result["per_class"][c]["AP"]) for c in labels)
                   + f" | {_pct(result['mAP'])} |", ""]
         lines += [f"Warning: {warning}" for warning in result.get("warnings", [])]
-    return lines
+    return lines + _range_lines(metrics.get("map_by_range"))
+
+
+def _range_lines(bands: list | None) -> list[str]:
+    """Chamfer AP by the distance of each element's centre from the ego (``vmn/range_ap.py``)."""
+    if not bands:
+        return []
+    labels = list(bands[0]["chamfer"]["per_class"])
+    lines = ["**Chamfer AP by range**: predictions and ground truth cut to the elements centred in each "
+             "band of distance from the ego, then scored alone (a pair astride a band's edge counts as a "
+             "miss in both bands).", "",
+             "| centre from the ego | " + " | ".join(labels + ["mAP"]) + " |", "|" + "---|" * (len(labels) + 2)]
+    for band in bands:
+        reach = f"{band['from_m']:g}-{band['to_m']:g} m" if band["to_m"] is not None else f"{band['from_m']:g} m +"
+        lines.append(f"| {reach} | " + " | ".join(_pct(band["chamfer"]["per_class"][c]) for c in labels)
+                     + f" | {_pct(band['chamfer']['mAP'])} |")
+    return lines + [""]
 
 
 def _consistency_section(metrics: dict) -> list[str]:
