@@ -66,7 +66,7 @@ def _range_lines(bands: list | None) -> list[str]:
              "miss in both bands).", "",
              "| centre from the ego | " + " | ".join(labels + ["mAP"]) + " |", "|" + "---|" * (len(labels) + 2)]
     for band in bands:
-        reach = f"{band['from_m']:g}-{band['to_m']:g} m" if band["to_m"] is not None else f"{band['from_m']:g} m +"
+        reach = f"{band['from_m']:g}-{band['to_m']:g} m" if band["to_m"] is not None else f">= {band['from_m']:g} m"
         lines.append(f"| {reach} | " + " | ".join(_pct(band["chamfer"]["per_class"][c]) for c in labels)
                      + f" | {_pct(band['chamfer']['mAP'])} |")
     return lines + [""]

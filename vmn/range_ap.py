@@ -16,7 +16,7 @@ from typing import Sequence
 import numpy as np
 
 from vmn.geometry import resample_polylines
-from vmn.metrics import map_ap
+from vmn.metrics import DEFAULT_THRESHOLDS, map_ap
 from vmn.types import MAP_CLASSES, VectorMap
 
 # (from, to) metres from the ego; the issue's "beyond 15 m" is the far band.
@@ -39,7 +39,8 @@ def in_band(vector_map: VectorMap, low: float, high: float) -> VectorMap:
 
 
 def map_ap_by_range(preds: Sequence[VectorMap], gts: Sequence[VectorMap], metrics: Sequence[str] = ("chamfer",),
-                    classes: Sequence[str] = MAP_CLASSES, bands=RANGE_BANDS) -> list[dict]:
+                    classes: Sequence[str] = MAP_CLASSES, bands=RANGE_BANDS,
+                    thresholds: Sequence[float] = DEFAULT_THRESHOLDS) -> list[dict]:
     """Per band: ``{"from_m", "to_m" (None: no end), <metric>: {"mAP", "per_class": {cls: AP}}}``."""
     results = []
     for low, high in bands:
@@ -49,7 +50,7 @@ def map_ap_by_range(preds: Sequence[VectorMap], gts: Sequence[VectorMap], metric
         band_gts = [in_band(m, low, high) for m in gts]
         entry: dict = {"from_m": low, "to_m": None if math.isinf(high) else high}
         for metric in metrics:
-            scored = map_ap(band_preds, band_gts, metric, classes=classes)
+            scored = map_ap(band_preds, band_gts, metric, thresholds, classes=classes)
             entry[metric] = {"mAP": scored["mAP"],
                              "per_class": {c: v["AP"] for c, v in scored["per_class"].items()}}
         results.append(entry)

@@ -9,6 +9,7 @@ from vmn.consistency import DEFAULT_THRESHOLD, temporal_consistency
 from vmn.io import iter_map_arrays, read_maps, write_json
 from vmn.metrics import DEFAULT_THRESHOLDS, MapAP
 from vmn.polyline_distance import METRICS
+from vmn.range_ap import map_ap_by_range
 from vmn.types import LABELS, MAP_CLASSES
 
 NAME = "evaluate"
@@ -36,6 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also score the predicted maps' temporal consistency over consecutive frames of "
                              "each scene (persistence, displacement, C-AP: vmn/consistency.py) into metrics.json's "
                              "'consistency'; it needs the frames' ego poses, so --gt must be a dataset folder")
+    parser.add_argument("--by-range", action="store_true",
+                        help="also score the elements centred within and beyond 15 m of the ego apart "
+                             "(vmn/range_ap.py) into metrics.json's 'map_by_range'; the maps are then held in memory")
     parser.add_argument("--consistency-threshold", type=_threshold, default=DEFAULT_THRESHOLD,
                         help="with --consistency: the matching distance between consecutive frames' elements, "
                              f"metres (default: {DEFAULT_THRESHOLD})")
@@ -45,7 +49,7 @@ def run(args: argparse.Namespace, config: RunConfig) -> int:
     if args.consistency and not args.gt.is_dir():
         raise ValueError(f"--consistency needs the frames' ego poses, which a maps file lacks: give --gt the "
                          f"dataset folder (and --split) instead of {args.gt}")
-    gts, poses = _ground_truth(args.gt, args.split, args.kind)
+    gts, poses = _ground_truth(args.gt, args.split, args.kind, whole=args.by_range)
     if not gts:
         raise ValueError(f"{args.gt}: no maps in file")
     metrics = METRICS if args.metric == "both" else (args.metric,)
@@ -56,8 +60,13 @@ def run(args: argparse.Namespace, config: RunConfig) -> int:
         out["consistency"] = temporal_consistency(preds, poses, gts, threshold=args.consistency_threshold,
                                                   metric=metrics[0], thresholds=args.thresholds,
                                                   classes=args.classes)
+    if args.by_range:
+        out["map_by_range"] = map_ap_by_range(preds, gts, metrics, args.classes, thresholds=args.thresholds)
     write_json(args.out / "metrics.json", out)
     print(format_map_table(results))
+    if args.by_range:
+        print()
+        print(format_range_table(out["map_by_range"]))
     if args.consistency:
         print()
         print(format_consistency_table(out["consistency"]))
@@ -76,7 +85,7 @@ def _score(args: argparse.Namespace, gts: list, metrics: tuple[str, ...]) -> tup
     """
     preds = None
     with MapAP(gts, metrics, args.thresholds, args.classes, progress=None) as scorer:
-        if args.consistency:
+        if args.consistency or args.by_range:
             preds = read_maps(*args.pred, progress=None)
             scorer.add_all(preds)
             count = len(preds)
@@ -90,10 +99,11 @@ def _score(args: argparse.Namespace, gts: list, metrics: tuple[str, ...]) -> tup
         return preds, scorer.results()
 
 
-def _ground_truth(path: Path, split: str, kind: str) -> tuple[list, dict | None]:
-    """The ground-truth maps and, from a dataset folder, each frame's ego pose by frame id."""
+def _ground_truth(path: Path, split: str, kind: str, whole: bool = False) -> tuple[list, dict | None]:
+    """The ground-truth maps and, from a dataset folder, each frame's ego pose by frame id. From a
+    file they are compact arrays, unless ``whole`` asks for ``VectorMap`` objects."""
     if not path.is_dir():
-        return list(iter_map_arrays(path)), None
+        return (read_maps(path) if whole else list(iter_map_arrays(path))), None
     from vmn.datasets import open_dataset
 
     frames = list(open_dataset(path, split, kind=kind, sensors=False))
@@ -133,6 +143,17 @@ def format_map_table(results: dict) -> str:
         lines.append(f"{'mAP':>12} | {_percent(result['mAP']):>12}")
         lines.append("")
     return "\n".join(lines).rstrip()
+
+
+def format_range_table(bands: list[dict]) -> str:
+    """mAP (%) per band of distance from the ego, one column per metric."""
+    metrics = [key for key in bands[0] if key not in ("from_m", "to_m")]
+    lines = ["map AP by range (%): elements centred in each band of distance from the ego",
+             " | ".join(f"{h:>12}" for h in ["centre", *(f"{m} mAP" for m in metrics)])]
+    for band in bands:
+        reach = f"{band['from_m']:g}-{band['to_m']:g} m" if band["to_m"] is not None else f">= {band['from_m']:g} m"
+        lines.append(" | ".join(f"{c:>12}" for c in [reach, *(_percent(band[m]["mAP"]) for m in metrics)]))
+    return "\n".join(lines)
 
 
 def _percent(value) -> str:

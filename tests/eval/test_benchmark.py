@@ -58,7 +58,7 @@ def test_run_writes_metrics_report_and_figures(quick_run):
     assert [(band["from_m"], band["to_m"]) for band in on_disk["map_by_range"]] == [(0.0, 15.0), (15.0, None)]
     assert set(on_disk["map_by_range"][1]["frechet"]["per_class"]) == {"ped_crossing", "divider", "boundary"}
     report = (out / "report.md").read_text()
-    assert "**Chamfer AP by range**" in report and "| 15 m + |" in report
+    assert "**Chamfer AP by range**" in report and "| >= 15 m |" in report
     assert "## Motion forecasting" in report and "## Closed loop" in report
     assert "Class protocol `paper`: the ground-truth, predicted and perturbed maps all carry" in report
     consistency = on_disk["consistency"]

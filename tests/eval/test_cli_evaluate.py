@@ -36,6 +36,21 @@ def test_metric_and_threshold_options(tmp_path):
     assert set(metrics["map"]["chamfer"]["per_class"]["divider"]) >= {"0.2", "2.0"}
 
 
+def test_by_range_scores_near_and_far_apart(tmp_path, capsys):
+    from vmn.range_ap import map_ap_by_range
+
+    args = ["evaluate", "--pred", str(EXAMPLES / "pred.jsonl"), "--gt", str(EXAMPLES / "gt.jsonl"),
+            "--thresholds", "0.5,1.0"]
+    assert main(args + ["--out", str(tmp_path / "plain")]) == 0
+    assert main(args + ["--out", str(tmp_path / "bands"), "--by-range"]) == 0
+    plain, banded = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("plain", "bands"))
+    assert "map_by_range" not in plain and banded["map"] == plain["map"]   # the whole split is scored as before
+    expected = map_ap_by_range(read_maps(EXAMPLES / "pred.jsonl"), read_maps(EXAMPLES / "gt.jsonl"),
+                               ("chamfer", "frechet"), thresholds=(0.5, 1.0))
+    assert banded["map_by_range"] == json.loads(json.dumps(expected))
+    assert "map AP by range (%)" in capsys.readouterr().out
+
+
 def write(path, maps):
     write_maps(path, maps)
     return str(path)
