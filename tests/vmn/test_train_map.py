@@ -151,6 +151,23 @@ def test_second_stage_trains_only_the_generator(frames, tmp_path):
     assert not all(torch.equal(a[k], b[k]) for k in a if k.startswith("generator."))
 
 
+def test_the_keypoint_gate_chooses_predicted_or_true_keypoints_per_line(frames, overfit_run):
+    """Stage 2 with ``finetune_keypoint_gate``: a huge gate keeps every prediction's keypoints (the
+    paper's stage 2), a tiny one falls back to the true keypoints of every line (stage 1's input)."""
+    from vmn.config import ConfigError
+    from vmn.model.config import MapTrainConfig
+
+    model = load_model(overfit_run[0] / "map.pt").eval()     # eval: no vertex noise, no dropout
+    batch = model.encoder(frames)
+    with torch.no_grad():
+        paper = model(batch, 2)[1]["gen"]
+        assert model(batch, 2, keypoint_gate=1e9)[1]["gen"] == paper
+        fallback = model(batch, 2, keypoint_gate=1e-9)[1]["gen"]
+        assert fallback == pytest.approx(model(batch, 1)[1]["gen"], rel=1e-6) and fallback != paper
+    with pytest.raises(ConfigError, match="finetune_keypoint_gate: expected metres >= 0"):
+        MapTrainConfig(finetune_keypoint_gate=-1.0)
+
+
 def test_validation_reports_loss_and_map_ap(frames, tmp_path):
     summary = train(tiny_model_config("lidar"), tiny_train_config(1, val_every=1), frames, frames[:1], tmp_path,
                     **QUIET)

@@ -136,6 +136,11 @@ class MapModelConfig:
 class MapTrainConfig:
     epochs: int = 60                                   # stage 1: teacher forcing on GT keypoints
     finetune_epochs: int = 0                           # stage 2: generator on predicted keypoints
+    # Stage 2 draws a line from its matched prediction's keypoints only where each of them is within
+    # this many metres (per axis) of the truth, and from the true keypoints elsewhere; 0: always
+    # from the prediction (the paper). Hungarian matching pairs every true line with some query,
+    # however far off, and a generator taught to draw the truth from a box elsewhere learns to ignore its box.
+    finetune_keypoint_gate: float = 0.0
     batch_size: int = 4
     lr: float = 5e-4
     weight_decay: float = 1e-2
@@ -146,6 +151,11 @@ class MapTrainConfig:
     val_every: int = 5                                 # epochs between validations (0: never)
     checkpoint_every: int = 1                          # epochs between checkpoints
     num_workers: int = 0
+
+    def __post_init__(self):
+        if not 0.0 <= self.finetune_keypoint_gate < float("inf"):
+            raise ConfigError(f"[map_train] finetune_keypoint_gate: expected metres >= 0 (0: off), "
+                              f"got {self.finetune_keypoint_gate}")
 
 
 # Settings that change how a trained model decodes, not what it learnt: a run's config applies

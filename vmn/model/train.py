@@ -128,7 +128,7 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
         for batch in bar:
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate(train_config, step, steps_per_epoch)
-            loss, terms = wrapped(batch.to(device), stage)
+            loss, terms = wrapped(batch.to(device), stage, train_config.finetune_keypoint_gate)
             if not math.isfinite(loss.item()):
                 raise FloatingPointError(f"epoch {epoch + 1} step {step}: loss is {loss.item()} ({terms})")
             optimizer.zero_grad(set_to_none=True)

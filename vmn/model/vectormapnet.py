@@ -45,9 +45,11 @@ class VectorMapNet(nn.Module):
         """Where the weights are (``model.to(device)`` moves them); batches must be there too."""
         return next(self.parameters()).device
 
-    def forward(self, batch: Batch, stage: int = 1) -> tuple[torch.Tensor, dict[str, float]]:
+    def forward(self, batch: Batch, stage: int = 1, keypoint_gate: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss. Stage 1: detector + generator teacher-forced on GT keypoints.
-        Stage 2: the generator alone, conditioned on the matched predicted keypoints."""
+        Stage 2: the generator alone, conditioned on the matched predicted keypoints; with
+        ``keypoint_gate`` > 0 (metres) only on those within it of the truth on every axis, and on
+        the true keypoints elsewhere (``MapTrainConfig.finetune_keypoint_gate``)."""
         if stage == 2:
             with torch.no_grad():
                 levels = self.bev(batch)
@@ -60,7 +62,12 @@ class VectorMapNet(nn.Module):
         batch_index, labels, keypoints, tokens, lengths = [], [], [], [], []
         for b, (target, (rows, cols)) in enumerate(zip(batch.targets, matches)):
             if stage == 2:
-                keypoints.append(outputs[-1]["keypoints"][b, rows].detach())
+                predicted, true = outputs[-1]["keypoints"][b, rows].detach(), target.keypoints[cols]   # [M, k, 2]
+                if keypoint_gate > 0:
+                    error = ((predicted - true).abs() * predicted.new_tensor(self.criterion.window_size))  # metres
+                    near = (error <= keypoint_gate).flatten(1).all(1)                                      # [M]
+                    predicted = torch.where(near[:, None, None], predicted, true)
+                keypoints.append(predicted)
                 order = cols
             else:
                 keypoints.append(target.keypoints)
