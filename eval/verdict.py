@@ -70,35 +70,30 @@ def headline(metrics: dict) -> str | None:
         text += (f" It recovers {share} of the ground-truth map's gain (minFDE gap closure {closure:.2f}; "
                  f"the paper: {PAPER_GAP_CLOSURE['minFDE']:.2f}).")
     paired = metrics.get("paired", {}).get("pred_vs_none", {}).get("minFDE")
-    if paired is not None and _finite(paired.get("mean_diff"), paired.get("p_value"), *paired.get("ci95", [None])):
-        lo, hi = paired["ci95"]
-        if paired["p_value"] >= SIGNIFICANCE:
-            finding = "is not significant"
-        elif paired["mean_diff"] < 0:
-            finding = "is significant: the predicted map helps"
-        else:
-            finding = "is significant: the predicted map hurts"
-        text += (f" Its paired difference from trajectories only, {paired['mean_diff']:+.3f} m "
-                 f"(95% [{lo:+.3f}, {hi:+.3f}], p = {paired['p_value']:.3g}), {finding}.")
-    return text + _confidence_sentence(metrics)
-
-
-def _confidence_sentence(metrics: dict) -> str:
-    """What the mapper's scores buy: the predicted-map forecaster against its twin trained and
-    scored on the same maps with every score 1 (``pred-noscore``); "" without that setting."""
+    found = _paired_finding(paired, ("is not significant", "is significant: the predicted map helps",
+                                     "is significant: the predicted map hurts"))
+    if found is not None:
+        text += f" Its paired difference from trajectories only, {found}."
+    # What the mapper's scores buy: the predicted-map forecaster against its twin trained and
+    # scored on the same maps with every score 1 (pred-noscore, benchmark.score_ablation).
     paired = metrics.get("paired", {}).get("pred_vs_pred-noscore", {}).get("minFDE")
+    found = _paired_finding(paired, ("no significant difference: the forecaster gains nothing measurable from them",
+                                     "the scores help", "the scores hurt"))
+    if found is not None:
+        text += (f" The mapper's confidences (instance and vertex scores) against the same maps with every "
+                 f"score 1: {found}.")
+    return text
+
+
+def _paired_finding(paired: dict | None, findings: tuple[str, str, str]) -> str | None:
+    """"<mean> m (95% [lo, hi], p = ..), <finding>" of a paired minFDE comparison, ``findings`` being
+    what to say when it is not significant, when it helps, when it hurts; None without usable numbers."""
     if paired is None or not _finite(paired.get("mean_diff"), paired.get("p_value"), *paired.get("ci95", [None])):
-        return ""
+        return None
     lo, hi = paired["ci95"]
-    if paired["p_value"] >= SIGNIFICANCE:
-        finding = "no significant difference: the forecaster gains nothing measurable from them"
-    elif paired["mean_diff"] < 0:
-        finding = "the scores help"
-    else:
-        finding = "the scores hurt"
-    return (f" The mapper's confidences (instance and vertex scores) against the same maps with every score 1: "
-            f"{paired['mean_diff']:+.3f} m minFDE (95% [{lo:+.3f}, {hi:+.3f}], p = {paired['p_value']:.3g}), "
-            f"{finding}.")
+    not_significant, helps, hurts = findings
+    finding = not_significant if paired["p_value"] >= SIGNIFICANCE else helps if paired["mean_diff"] < 0 else hurts
+    return f"{paired['mean_diff']:+.3f} m (95% [{lo:+.3f}, {hi:+.3f}], p = {paired['p_value']:.3g}), {finding}"
 
 
 def check_targets(metrics: dict) -> list[Check]:

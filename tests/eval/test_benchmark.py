@@ -17,6 +17,24 @@ QUICK = ROOT / "configs" / "quick.toml"
 BASELINES = ROOT / "baselines" / "quick"   # by test split fingerprint: one, the same on every x86-64 CPU
 
 
+def ship_checkpoints(*args):
+    """scripts/ship_checkpoints.py with ``args``, in a process of its own."""
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / "ship_checkpoints.py"), *map(str, args)],
+                          capture_output=True, text=True)
+
+
+def rerun(config, finished, folder):
+    """``config`` run in a copy (``folder``) of the ``finished`` run's folder -> (the metrics, its
+    log lines, the stages it trained)."""
+    shutil.copytree(finished, folder)
+    logs = []
+    result = run_benchmark(config, folder, seed=0, config_path=str(QUICK), log=logs.append)
+    return result, logs, [line for line in logs if line.startswith("[train-") and "running" in line]
+
+
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("bench")
@@ -321,8 +339,6 @@ def test_a_warm_started_pred_forecaster_begins_from_the_runs_gt_one(quick_run, t
     """``[forecast_pred] init = "gt"``: the predicted-map forecaster starts from the GT-map one
     with its own [forecast_train] fields; its file and card record which model it began from,
     and a shipped one is reused only beside that very GT-map model."""
-    import subprocess
-    import sys
 
     from eval.benchmark_config import pred_forecast_setup
     from eval.provenance import shipped_forecaster
@@ -333,10 +349,7 @@ def test_a_warm_started_pred_forecaster_begins_from_the_runs_gt_one(quick_run, t
     config, _, out, metrics, _ = quick_run
     warm = config.with_tables(forecast_pred={"init": "gt", "train": {"epochs": 1, "lr": 0.0005}})
     run = tmp_path / "run"
-    shutil.copytree(out, run)
-    logs = []
-    result = run_benchmark(warm, run, seed=0, config_path=str(QUICK), log=logs.append)
-    ran = [line for line in logs if line.startswith("[train-") and "running" in line]
+    result, logs, ran = rerun(warm, out, run)
     assert ran == ["[train-forecast-pred] running"]          # the rest is reused
     assert any("starting afresh" in line for line in logs)     # not resumed from the scratch model's files
     gt_hash = metrics["run"]["forecasters"]["gt"]
@@ -351,8 +364,7 @@ def test_a_warm_started_pred_forecaster_begins_from_the_runs_gt_one(quick_run, t
     assert "began from" not in (out / "report.md").read_text()
 
     shipped = tmp_path / "shipped"
-    done = subprocess.run([sys.executable, str(ROOT / "scripts" / "ship_checkpoints.py"), "--run", str(run),
-                           "--out", str(shipped)], capture_output=True, text=True)
+    done = ship_checkpoints("--run", run, "--out", shipped)
     assert done.returncode == 0, done.stderr
     card = json.loads((shipped / "forecast-pred.json").read_text())
     assert card["init_from"] == gt_hash and card["config"]["forecast_train"]["epochs"] == 1
@@ -366,8 +378,7 @@ def test_a_warm_started_pred_forecaster_begins_from_the_runs_gt_one(quick_run, t
     scored = json.loads((moved / "metrics.json").read_text())
     scored["run"]["forecasters"]["pred"] = file_hash(moved / "forecast-pred" / "model.pt")   # as if the run scored it
     (moved / "metrics.json").write_text(json.dumps(scored))
-    refused = subprocess.run([sys.executable, str(ROOT / "scripts" / "ship_checkpoints.py"), "--run", str(moved),
-                              "--out", str(tmp_path / "refused")], capture_output=True, text=True)
+    refused = ship_checkpoints("--run", moved, "--out", tmp_path / "refused")
     assert refused.returncode != 0 and "not from the GT-map forecaster the run used" in refused.stderr
     stages = Stages(tmp_path / "stages")
     map_pt = shipped / "map.pt"
@@ -391,19 +402,13 @@ def test_the_score_ablation_adds_a_forecaster_on_maps_without_scores(quick_run, 
     """``benchmark.score_ablation``: a fourth forecaster, pred-noscore, trained and scored on the
     run's predicted maps with every score 1; the report pairs it with pred, and it ships and is
     reused like pred (beside the map model whose maps it learnt on)."""
-    import subprocess
-    import sys
-
     from eval.provenance import shipped_forecaster
     from eval.stages import Stages
 
     config, _, out, metrics, _ = quick_run
     ablation = config.with_table("benchmark", score_ablation=True)
     run = tmp_path / "run"
-    shutil.copytree(out, run)
-    logs = []
-    result = run_benchmark(ablation, run, seed=0, config_path=str(QUICK), log=logs.append)
-    ran = [line for line in logs if line.startswith("[train-") and "running" in line]
+    result, _, ran = rerun(ablation, out, run)
     assert ran == ["[train-forecast-pred-noscore] running"]          # the rest is reused
     forecasters = result["run"]["forecasters"]
     assert list(forecasters) == ["none", "gt", "pred", "pred-noscore"]
@@ -421,8 +426,7 @@ def test_the_score_ablation_adds_a_forecaster_on_maps_without_scores(quick_run, 
     assert "The mapper's confidences" not in (out / "report.md").read_text()
 
     shipped = tmp_path / "shipped"
-    done = subprocess.run([sys.executable, str(ROOT / "scripts" / "ship_checkpoints.py"), "--run", str(run),
-                           "--out", str(shipped)], capture_output=True, text=True)
+    done = ship_checkpoints("--run", run, "--out", shipped)
     assert done.returncode == 0, done.stderr
     card = json.loads((shipped / "forecast-pred-noscore.json").read_text())
     assert card["map_checkpoint"] == result["run"]["map_checkpoint"] and card["extra_training_scenes"] is None
@@ -432,8 +436,7 @@ def test_the_score_ablation_adds_a_forecaster_on_maps_without_scores(quick_run, 
     other_map = tmp_path / "other-map.pt"
     other_map.write_bytes(map_pt.read_bytes() + b"\0")
     assert shipped_forecaster("pred-noscore", ablation, stages, other_map) is None   # learnt on other maps
-    without = subprocess.run([sys.executable, str(ROOT / "scripts" / "ship_checkpoints.py"), "--run", str(out),
-                              "--out", str(tmp_path / "three")], capture_output=True, text=True)
+    without = ship_checkpoints("--run", out, "--out", tmp_path / "three")
     assert without.returncode == 0 and not (tmp_path / "three" / "forecast-pred-noscore.pt").exists()
 
 

@@ -45,7 +45,8 @@ class VectorMapNet(nn.Module):
         """Where the weights are (``model.to(device)`` moves them); batches must be there too."""
         return next(self.parameters()).device
 
-    def forward(self, batch: Batch, stage: int = 1, keypoint_gate: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
+    def forward(self, batch: Batch, stage: int = 1,
+                keypoint_gate: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss. Stage 1: detector + generator teacher-forced on GT keypoints.
         Stage 2: the generator alone, conditioned on the matched predicted keypoints; with
         ``keypoint_gate`` > 0 (metres) only on those within it of the truth on every axis, and on
