@@ -50,8 +50,8 @@ def protocol_summary(config: RunConfig, classes: tuple[str, ...]) -> dict:
     """What ``metrics.json`` says of the protocol: its name, classes, and what each setting reads."""
     lanes = config.forecast_model.lane_centres
     return {"name": protocol_name(classes), "classes": list(classes), "lane_centres": lanes,
-            "settings": {"none": [], **{source: list(classes) for source in config.benchmark.forecast_settings[1:]},
-                         "perturbed": list(classes)}}
+            "settings": {source: [] if source == "none" else list(classes)
+                         for source in (*config.benchmark.forecast_settings, "perturbed")}}
 
 
 def check_given_classes(maps, path: Path, classes: tuple[str, ...]) -> None:

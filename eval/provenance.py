@@ -127,7 +127,7 @@ def shipped_forecaster(source: str, config: RunConfig, stages, map_pt: Path | No
             (bench.extra_scenes(0) if not predicted else None):
         return None
     if predicted and (card.get("map_checkpoint") != file_hash(map_pt)
-                             or card.get("map_inference") != map_inference(config)):
+                      or card.get("map_inference") != map_inference(config)):
         return None
     return shipped
 

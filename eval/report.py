@@ -56,6 +56,11 @@ def _map_section(metrics: dict) -> list[str]:
     return lines + _range_lines(metrics.get("map_by_range"))
 
 
+def band_label(band: dict) -> str:
+    """"0-15 m", or ">= 15 m" for a band without an end (a ``vmn.range_ap.map_ap_by_range`` entry)."""
+    return f"{band['from_m']:g}-{band['to_m']:g} m" if band["to_m"] is not None else f">= {band['from_m']:g} m"
+
+
 def _range_lines(bands: list | None) -> list[str]:
     """Chamfer AP by the distance of each element's centre from the ego (``vmn/range_ap.py``)."""
     if not bands:
@@ -66,8 +71,7 @@ def _range_lines(bands: list | None) -> list[str]:
              "miss in both bands).", "",
              "| centre from the ego | " + " | ".join(labels + ["mAP"]) + " |", "|" + "---|" * (len(labels) + 2)]
     for band in bands:
-        reach = f"{band['from_m']:g}-{band['to_m']:g} m" if band["to_m"] is not None else f">= {band['from_m']:g} m"
-        lines.append(f"| {reach} | " + " | ".join(_pct(band["chamfer"]["per_class"][c]) for c in labels)
+        lines.append(f"| {band_label(band)} | " + " | ".join(_pct(band["chamfer"]["per_class"][c]) for c in labels)
                      + f" | {_pct(band['chamfer']['mAP'])} |")
     return lines + [""]
 

@@ -54,10 +54,10 @@ sys.path.insert(0, str(ROOT))
 from eval.benchmark_config import pred_forecast_setup  # noqa: E402
 from eval.provenance import model_tables  # noqa: E402
 from eval.run_config import RunConfig  # noqa: E402
+from forecasting.map_sources import PREDICTED_SOURCES  # noqa: E402
 from vmn.io import file_hash, write_json  # noqa: E402
 
 SOURCES = ("none", "gt", "pred", "pred-noscore")   # pred-noscore when the run had it (benchmark.score_ablation)
-PREDICTED = ("pred", "pred-noscore")
 
 
 def _json(path: Path) -> dict:
@@ -119,7 +119,7 @@ def keep_model(name: str, metrics: dict, out: Path) -> None:
     if name == "map":
         card.update(_map_test_metrics(metrics))
     else:
-        if name in PREDICTED and (card.get("map_checkpoint"), card.get("map_inference")) != \
+        if name in PREDICTED_SOURCES and (card.get("map_checkpoint"), card.get("map_inference")) != \
                 (metrics["run"].get("map_checkpoint"), metrics["run"].get("map_inference")):
             raise SystemExit(f"error: --keep {name}: {model} learnt on another map model's or inference's maps")
         card["test_metrics"] = metrics["forecasting"][name]
@@ -131,7 +131,7 @@ def _extra_scenes(source: str, info: dict, forecast_run: Path | None) -> dict | 
     a benchmark run's ``benchmark.forecast_extra_scenes``, or the one ``--extra-data`` dataset of a
     ``vmnbench train-forecast`` run (read off the command its ``run.json`` records)."""
     if forecast_run is None:
-        if source in PREDICTED:   # learns on the run's own scenes only
+        if source in PREDICTED_SOURCES:   # learns on the run's own scenes only
             return None
         bench = RunConfig(info["config"]).benchmark
         return bench.extra_scenes(info.get("seed") or 0)
@@ -158,7 +158,7 @@ def ship_forecaster(source: str, bench_run: Path, forecast_run: Path | None, met
     run_dir = forecast_run or bench_run / f"forecast-{source}"
     info = _json((forecast_run or bench_run) / "run.json")
     config = RunConfig(info["config"])
-    if source in PREDICTED and forecast_run is None:   # the benchmark trained it with [forecast_pred]
+    if source in PREDICTED_SOURCES and forecast_run is None:   # the benchmark trained it with [forecast_pred]
         config, _ = pred_forecast_setup(config)
     log_path = run_dir / "log.jsonl"
     log = [json.loads(line) for line in log_path.read_text().splitlines()] if log_path.is_file() else []
@@ -172,7 +172,7 @@ def ship_forecaster(source: str, bench_run: Path, forecast_run: Path | None, met
             "command": info.get("command"), "git_commit": info.get("git_commit"), "training": log,
             "init_from": init_from, "test_metrics": metrics["forecasting"][source],
             "extra_training_scenes": _extra_scenes(source, info, forecast_run)}
-    if source in PREDICTED:  # the map model whose predictions it trained on (eval.benchmark checks it)
+    if source in PREDICTED_SOURCES:  # the map model whose predictions it trained on (eval.benchmark checks it)
         card["map_checkpoint"] = metrics["run"].get("map_checkpoint")
         card["map_inference"] = metrics["run"].get("map_inference")
     _copy(run_dir / "model.pt", out / f"forecast-{source}.pt")

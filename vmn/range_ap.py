@@ -31,9 +31,16 @@ def element_centres(vector_map: VectorMap) -> np.ndarray:
     return resample_polylines([e.points for e in vector_map.elements], CENTRE_SAMPLES).mean(axis=1)
 
 
-def in_band(vector_map: VectorMap, low: float, high: float) -> VectorMap:
-    """``vector_map`` with the elements whose centre lies ``low <= distance < high`` from the ego."""
-    distance = np.hypot(*element_centres(vector_map).T) if vector_map.elements else np.zeros(0)
+def centre_distances(vector_map: VectorMap) -> np.ndarray:
+    """[E] the distance of each element's centre from the ego, metres."""
+    return np.hypot(*element_centres(vector_map).T)
+
+
+def in_band(vector_map: VectorMap, low: float, high: float, distance: np.ndarray | None = None) -> VectorMap:
+    """``vector_map`` with the elements whose centre lies ``low <= distance < high`` from the ego
+    (``distance`` [E]: the centres' distances, when the caller has them already)."""
+    if distance is None:
+        distance = centre_distances(vector_map)
     keep = (distance >= low) & (distance < high)
     return replace(vector_map, elements=[e for e, kept in zip(vector_map.elements, keep) if kept])
 
@@ -42,12 +49,16 @@ def map_ap_by_range(preds: Sequence[VectorMap], gts: Sequence[VectorMap], metric
                     classes: Sequence[str] = MAP_CLASSES, bands=RANGE_BANDS,
                     thresholds: Sequence[float] = DEFAULT_THRESHOLDS) -> list[dict]:
     """Per band: ``{"from_m", "to_m" (None: no end), <metric>: {"mAP", "per_class": {cls: AP}}}``."""
-    results = []
     for low, high in bands:
         if not 0.0 <= low < high:
             raise ValueError(f"range band: expected 0 <= from < to, got ({low}, {high})")
-        band_preds = [in_band(m, low, high) for m in preds]
-        band_gts = [in_band(m, low, high) for m in gts]
+    # Each element's centre once, whatever the number of bands.
+    pred_distances = [centre_distances(m) for m in preds]
+    gt_distances = [centre_distances(m) for m in gts]
+    results = []
+    for low, high in bands:
+        band_preds = [in_band(m, low, high, d) for m, d in zip(preds, pred_distances)]
+        band_gts = [in_band(m, low, high, d) for m, d in zip(gts, gt_distances)]
         entry: dict = {"from_m": low, "to_m": None if math.isinf(high) else high}
         for metric in metrics:
             scored = map_ap(band_preds, band_gts, metric, thresholds, classes=classes)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from eval.report import band_label
 from eval.run_config import RunConfig
 from vmn.consistency import DEFAULT_THRESHOLD, temporal_consistency
 from vmn.io import iter_map_arrays, read_maps, write_json
@@ -151,8 +152,7 @@ def format_range_table(bands: list[dict]) -> str:
     lines = ["map AP by range (%): elements centred in each band of distance from the ego",
              " | ".join(f"{h:>12}" for h in ["centre", *(f"{m} mAP" for m in metrics)])]
     for band in bands:
-        reach = f"{band['from_m']:g}-{band['to_m']:g} m" if band["to_m"] is not None else f">= {band['from_m']:g} m"
-        lines.append(" | ".join(f"{c:>12}" for c in [reach, *(_percent(band[m]["mAP"]) for m in metrics)]))
+        lines.append(" | ".join(f"{c:>12}" for c in [band_label(band), *(_percent(band[m]["mAP"]) for m in metrics)]))
     return "\n".join(lines)
 
 

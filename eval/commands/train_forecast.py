@@ -121,11 +121,12 @@ def run(args: argparse.Namespace, config: RunConfig) -> int:
     if args.test_kind and not args.test_data:
         raise ValueError("--test-kind goes with --test-data")
     sources = {args.map_source, eval_source_name}
-    sources |= {"pred"} if sources & set(PREDICTED_SOURCES) else set()   # both read --pred-maps
-    for option, value, source in (("--pred-maps", args.pred_maps, "pred"), ("--perturbation", args.perturbation,
-                                  "perturbed"), ("--strength", args.strength, "perturbed")):
-        if value is not None and source not in sources:
-            raise ValueError(f"{option} goes with --map-source {source} (or --eval-map-source {source}); "
+    for option, value, readers in (("--pred-maps", args.pred_maps, PREDICTED_SOURCES),
+                                   ("--perturbation", args.perturbation, ("perturbed",)),
+                                   ("--strength", args.strength, ("perturbed",))):
+        if value is not None and not sources & set(readers):
+            named = " or ".join(readers)
+            raise ValueError(f"{option} goes with --map-source {named} (or --eval-map-source {named}); "
                              f"this run uses {' and '.join(sorted(sources))}")
     args.strength = 1.0 if args.strength is None else args.strength
     if "perturbed" in sources and not args.strength > 0:
