@@ -90,7 +90,9 @@ def to_world(points) -> np.ndarray:
 
 
 def build_static_map(scene: RoadScene, rng: np.random.Generator, crossings_per_km: float,
-                     junction_crossing_prob: float, clutter_per_100m: float) -> StaticMap:
+                     junction_crossing_prob: float, clutter_per_100m: float, paint: bool = True) -> StaticMap:
+    """The scene's map and the clutter beside its roads. ``paint``: also the quads of its painted
+    lines and zebra bars, which only rendered sensors read (drawing none changes nothing else)."""
     lanes = scene.network.lanes_list()
     indices = [(a, b, i) for a, targets in scene.network.graph.items() for b, ls in targets.items()
                for i in range(len(ls))]
@@ -120,7 +122,8 @@ def build_static_map(scene: RoadScene, rng: np.random.Generator, crossings_per_k
     static.boundaries = [np.asarray(r.coords) for p in _polygons(drivable)
                          for r in [p.exterior, *p.interiors] if r.length > 1.0]
     _add_crossings(static, scene, lanes, indices, drivable, rng, crossings_per_km, junction_crossing_prob)
-    static.paint = _paint_quads(static)
+    if paint:
+        static.paint = _paint_quads(static)
     static.clutter = _clutter(static, drivable, rng, clutter_per_100m)
     return static
 

@@ -206,7 +206,8 @@ class MapClosedLoopEnv(gym.Env):
         if options and options.get("stopped_car_ahead"):
             place_stopped_car(env, float(options["stopped_car_ahead"]))
         crossings = self.config.crossings_per_km if self.scenario in PROCEDURAL_SCENARIOS else 0.0
-        self.static = build_static_map(scene, np.random.default_rng(seed), crossings, 0.0, 0.0)
+        self.static = build_static_map(scene, np.random.default_rng(seed), crossings, 0.0, 0.0,
+                                       paint=self.config.map_source == "pred")   # the sensors' alone
         self.walkers = Walkers(self.static, self.config, seed)
         self.extractor = MapExtractor(self.static, self.window, self.config.simplify_tolerance)
         self.perception, self.last_prediction = None, None

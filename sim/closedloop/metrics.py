@@ -25,7 +25,7 @@ import shapely
 from scipy.ndimage import convolve1d
 from scipy.signal import savgol_coeffs
 
-from sim.closedloop.trace import Trace, box_corners, boxes_overlap, overlaps_each
+from sim.closedloop.trace import Trace, Traces, box_corners, boxes_overlap, overlaps_each
 
 
 @dataclass
@@ -229,23 +229,6 @@ def min_time_to_collision(ego: Trace, agents: list[Trace], cfg: ScoreConfig | No
     return np.where(hit.any(axis=0), horizons[np.argmax(hit, axis=0)], np.inf)
 
 
-def collides_within(ego: Trace, agents: list[Trace], seconds: float, cfg: ScoreConfig | None = None) -> bool:
-    """Whether ``min_time_to_collision(ego, agents, cfg)`` falls below ``seconds`` at some step,
-    without computing the rest of it (the planner asks only this of each proposal): a step's time
-    to collision is its first projection horizon that overlaps, so it is below ``seconds`` exactly
-    when one of the horizons below ``seconds`` overlaps."""
-    cfg = ScoreConfig() if cfg is None else cfg
-    horizons = np.arange(0.0, cfg.ttc_horizon + 1e-9, cfg.ttc_step)
-    horizons = horizons[horizons < seconds]
-    moving = ego.speed > cfg.stopped_speed
-    if not len(horizons) or not moving.any():
-        return False
-    ego_boxes = ego.projected(horizons)
-    overlaps = overlaps_each(ego_boxes, [agent.projected(horizons) for agent in agents])
-    return any((overlap & agent.valid & _ahead_of(ego, agent) & moving).any()
-               for agent, overlap in zip(agents, overlaps))
-
-
 def _ahead_of(ego: Trace, agent: Trace) -> np.ndarray:
     dx, dy = agent.x - ego.x, agent.y - ego.y
     return np.cos(ego.heading) * dx + np.sin(ego.heading) * dy > 0
@@ -256,20 +239,20 @@ def speed_limit_score(ego: Trace, speed_limit, cfg: ScoreConfig) -> float:
     return float(max(0.0, 1.0 - overspeed.mean() / cfg.max_overspeed))
 
 
-def comfort_terms(ego: Trace, window_s: float = 1.5) -> dict[str, np.ndarray]:
-    """Longitudinal/lateral acceleration, jerk and yaw rates, as nuPlan computes them: derivatives
-    of a Savitzky-Golay fit (order 2, ``window_s`` long) rather than raw finite differences,
-    which at 10 Hz would turn centimetre jitter into jerk violations."""
+def comfort_terms(ego: Trace | Traces, window_s: float = 1.5) -> dict[str, np.ndarray]:
+    """Longitudinal/lateral acceleration, jerk and yaw rates ([T], or [R, T] for ``Traces``), as
+    nuPlan computes them: derivatives of a Savitzky-Golay fit (order 2, ``window_s`` long) rather
+    than raw finite differences, which at 10 Hz would turn centimetre jitter into jerk violations."""
     t = ego.timestamps
     dt = float(np.median(np.diff(t)))
     window = min(int(round(window_s / dt)) | 1, len(t) if len(t) % 2 else len(t) - 1)
-    heading = np.unwrap(ego.heading)
+    heading = np.unwrap(ego.heading, axis=-1)
     if window < 5:
-        lon_accel, yaw_rate = np.gradient(ego.speed, t), np.gradient(heading, t)
-        lon_jerk, yaw_accel = np.gradient(lon_accel, t), np.gradient(yaw_rate, t)
+        lon_accel, yaw_rate = np.gradient(ego.speed, t, axis=-1), np.gradient(heading, t, axis=-1)
+        lon_jerk, yaw_accel = np.gradient(lon_accel, t, axis=-1), np.gradient(yaw_rate, t, axis=-1)
     else:
         def derivative(values, order):
-            return convolve1d(values, _savgol_kernel(window, order, dt), mode="mirror")
+            return convolve1d(values, _savgol_kernel(window, order, dt), axis=-1, mode="mirror")
         lon_accel, lon_jerk = derivative(ego.speed, 1), derivative(ego.speed, 2)
         yaw_rate, yaw_accel = derivative(heading, 1), derivative(heading, 2)
     return {"lon_accel": lon_accel, "lat_accel": ego.speed * yaw_rate, "lon_jerk": lon_jerk,
@@ -283,16 +266,20 @@ def _savgol_kernel(window: int, derivative: int, delta: float) -> np.ndarray:
     return savgol_coeffs(window, 2, deriv=derivative, delta=delta)
 
 
-def comfort_score(ego: Trace, cfg: ScoreConfig) -> float:
+def comfort_within(ego: Trace | Traces, cfg: ScoreConfig) -> np.ndarray:
+    """Whether every comfort term stays within its bound: a bool ([], or [R] for ``Traces``)."""
     if len(ego.timestamps) < 3:
-        return 1.0
+        return np.ones(ego.speed.shape[:-1], dtype=bool)
     c = comfort_terms(ego)
-    within = (c["lon_accel"].min() >= cfg.min_lon_accel and c["lon_accel"].max() <= cfg.max_lon_accel
-              and np.abs(c["lat_accel"]).max() <= cfg.max_abs_lat_accel
-              and np.abs(c["lon_jerk"]).max() <= cfg.max_abs_lon_jerk
-              and np.abs(c["yaw_rate"]).max() <= cfg.max_abs_yaw_rate
-              and np.abs(c["yaw_accel"]).max() <= cfg.max_abs_yaw_accel)
-    return 1.0 if within else 0.0
+    return ((c["lon_accel"].min(axis=-1) >= cfg.min_lon_accel) & (c["lon_accel"].max(axis=-1) <= cfg.max_lon_accel)
+            & (np.abs(c["lat_accel"]).max(axis=-1) <= cfg.max_abs_lat_accel)
+            & (np.abs(c["lon_jerk"]).max(axis=-1) <= cfg.max_abs_lon_jerk)
+            & (np.abs(c["yaw_rate"]).max(axis=-1) <= cfg.max_abs_yaw_rate)
+            & (np.abs(c["yaw_accel"]).max(axis=-1) <= cfg.max_abs_yaw_accel))
+
+
+def comfort_score(ego: Trace, cfg: ScoreConfig) -> float:
+    return 1.0 if comfort_within(ego, cfg) else 0.0
 
 
 def closed_loop_score(ego: Trace, agents: list[Trace], drivable_area, route: np.ndarray,

@@ -36,13 +36,13 @@ def offset_sideways(path: np.ndarray, offset: float) -> np.ndarray:
 
 
 def poses_along(path: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Positions [T, 2] and headings [T] (rad) at arc lengths ``s`` [T] along ``path``; the
+    """Positions [..., 2] and headings [...] (rad) at arc lengths ``s`` [...] along ``path``; the
     heading is that of the chord from 0.5 m before to 0.5 m after, which a kink does not flip."""
     arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
-    xy = np.stack([np.interp(s, arc, path[:, 0]), np.interp(s, arc, path[:, 1])], axis=1)
+    xy = np.stack([np.interp(s, arc, path[:, 0]), np.interp(s, arc, path[:, 1])], axis=-1)
     tangent = np.stack([np.interp(s + 0.5, arc, path[:, 0]) - np.interp(s - 0.5, arc, path[:, 0]),
-                        np.interp(s + 0.5, arc, path[:, 1]) - np.interp(s - 0.5, arc, path[:, 1])], axis=1)
-    return xy, np.arctan2(tangent[:, 1], tangent[:, 0])
+                        np.interp(s + 0.5, arc, path[:, 1]) - np.interp(s - 0.5, arc, path[:, 1])], axis=-1)
+    return xy, np.arctan2(tangent[..., 1], tangent[..., 0])
 
 
 def with_tail(path: np.ndarray, length: float) -> np.ndarray:

@@ -23,6 +23,7 @@ from ``sim.closedloop.pure_pursuit``; ``sim.closedloop.paths`` holds the polylin
 """
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,8 +33,8 @@ from sim.closedloop.lane_corridors import drivable_area, ego_lane, lane_corridor
 from sim.closedloop.metrics import ScoreConfig
 from sim.closedloop.paths import extended, offset_sideways, poses_along, with_tail
 from sim.closedloop.pure_pursuit import pure_pursuit_steering
-from sim.closedloop.scoring import proposal_score, time_to_contact
-from sim.closedloop.trace import Trace
+from sim.closedloop.scoring import proposal_scores, time_to_contact
+from sim.closedloop.trace import Trace, Traces
 from vmn.types import VectorMap
 
 
@@ -156,22 +157,23 @@ def plan(vector_map: VectorMap | None, agents: list[AgentForecast], speed: float
     times = np.arange(0.0, cfg.horizon + 1e-9, cfg.step)
     agents = [AgentForecast(_padded(a.trajectory, len(times)), a.length, a.width, a.kind) for a in agents]
     agent_traces = [_agent_trace(a, times, cfg.clearance) for a in agents]
-    score_cfg = ScoreConfig()
     targets = np.asarray(cfg.speed_fractions) * speed_limit
+    # Proposal r drives offset r // F towards target speed r % F (F targets): rows [O * F].
+    paths = [offset_sideways(path, offset) for offset in offsets]
+    s, v, accel = _idm_rollouts(paths, agents, speed, targets, times, cfg)                  # [O * F, T]
+    xy, heading = map(np.concatenate, zip(*(poses_along(shifted, along)
+                                            for shifted, along in zip(paths, np.split(s, len(paths))))))
+    proposals = Traces(times, xy[..., 0], xy[..., 1], heading, v, cfg.ego_length, cfg.ego_width)
+    # Progress is the distance driven along the proposal's own path: measured along the
+    # unshifted one, an offset to the inside of a curve would look further.
+    progress = s[:, -1] / max(speed_limit * cfg.horizon, 1e-6)
+    weighted = proposal_scores(proposals, agent_traces, drivable, progress, cfg.drivable_margin, ScoreConfig())
     best = None
-    for offset in offsets:
-        shifted = offset_sideways(path, offset)
-        for target, s, v, accel in zip(targets, *_idm_rollouts(shifted, agents, speed, targets, times, cfg)):
-            xy, heading = poses_along(shifted, s)
-            ego = Trace(times, xy[:, 0], xy[:, 1], heading, v, cfg.ego_length, cfg.ego_width)
-            # Progress is the distance driven along the proposal's own path: measured along the
-            # unshifted one, an offset to the inside of a curve would look further.
-            progress = s[-1] / max(speed_limit * cfg.horizon, 1e-6)
-            weighted = proposal_score(ego, agent_traces, drivable, progress, cfg.drivable_margin, score_cfg)
-            # Prefer the lane centre on ties: PDM-Closed scores offsets the same way.
-            score = weighted - 1e-3 * abs(offset)
-            if best is None or score > best[0]:
-                best = (score, offset, float(target), xy, v, accel[0], ego)
+    for row, (offset, target) in enumerate(itertools.product(offsets, targets)):
+        # Prefer the lane centre on ties: PDM-Closed scores offsets the same way.
+        score = weighted[row] - 1e-3 * abs(offset)
+        if best is None or score > best[0]:
+            best = (score, offset, float(target), xy[row], v[row], accel[row, 0], proposals.trace(row))
     score, offset, target, xy, v, acceleration, rollout = best
     if speed < cfg.emergency_brake_speed and time_to_contact(rollout, agent_traces) < cfg.emergency_brake_time:
         acceleration = -min(cfg.max_decel, speed / cfg.step)   # to a stop, never into reverse
@@ -198,37 +200,43 @@ def _follow_leader(agents: list[AgentForecast], cfg: PlannerConfig) -> np.ndarra
     return extended(best, cfg.path_length) if len(best) >= 2 else None
 
 
-def _idm_rollouts(path, agents, speed, targets, times, cfg):
-    """Arc length, speed and acceleration [F, T] along ``path`` under IDM towards each of the
-    F target speeds, braking for the agent in the corridor that asks most of it at each step."""
-    count, steps = len(targets), len(times)
+def _idm_rollouts(paths: list[np.ndarray], agents, speed, targets, times, cfg):
+    """Arc length, speed and acceleration [P * F, T] along each of the P ``paths`` under IDM
+    towards each of the F target speeds (rows path-major), braking for the agent in the
+    corridor that asks most of it at each step. Every row's numbers are those of its own
+    rollout: the rows only share the step loop."""
+    count, steps = len(paths) * len(targets), len(times)
     s, v, accel = np.zeros((count, steps)), np.zeros((count, steps)), np.zeros((count, steps))
     v[:, 0] = speed
-    line = shapely.LineString(path)
     if agents:
-        along, lateral = map(np.stack, zip(*(_project(line, a.trajectory) for a in agents)))   # [A, T]
-        half = np.array([(cfg.ego_width + a.width) / 2 + cfg.corridor_margin for a in agents])
-        along, lateral = _yield_to_walkers(agents, along, lateral, half)
-        reach = np.array([(cfg.ego_length + a.length) / 2 for a in agents])
-        agent_speed = np.diff(along, axis=1, append=along[:, -1:]) / cfg.step
-        # Loop invariants, out of the step loop (the same numbers, fewer numpy calls).
-        in_corridor = (np.abs(lateral) < half[:, None]).T                                 # [T, A]
-        along_t, agent_speed_t = along.T.copy(), agent_speed.T.copy()                     # [T, A]
+        half = np.array([(cfg.ego_width + a.width) / 2 + cfg.corridor_margin for a in agents])   # [A]
+        reach = np.array([(cfg.ego_length + a.length) / 2 for a in agents])                     # [A]
+        trajectories = np.stack([a.trajectory for a in agents])                                  # [A, T, 2]
+        along, in_corridor = [], []
+        for path in paths:
+            path_along, lateral = _project(shapely.LineString(path), trajectories)                # [A, T]
+            path_along, lateral = _yield_to_walkers(agents, path_along, lateral, half)
+            along.append(path_along)
+            in_corridor.append(np.abs(lateral) < half[:, None])
+        # [T, P * F, A]: each path's agents repeated for its F rows, out of the step loop.
+        along_t, in_corridor = (np.repeat(np.stack(x).transpose(2, 0, 1), len(targets), axis=1)
+                                for x in (along, in_corridor))
+        agent_speed_t = np.diff(along_t, axis=0, append=along_t[-1:]) / cfg.step
     braking = 2 * np.sqrt(cfg.idm_accel * cfg.idm_comfort_decel)
-    target_floor = np.maximum(targets, 0.1)
+    target_floor = np.tile(np.maximum(targets, 0.1), len(paths))                               # [P * F]
     for k in range(steps - 1):
         interaction = np.zeros(count)
         if agents:
-            ahead = along_t[k] - s[:, k, None]                                             # [F, A]
-            gap = np.where(in_corridor[k] & (ahead > 0), ahead - reach, np.inf)            # [F, A]
-            closing = v[:, k, None] - agent_speed_t[k]                                     # [F, A]
+            ahead = along_t[k] - s[:, k, None]                                             # [R, A]
+            gap = np.where(in_corridor[k] & (ahead > 0), ahead - reach, np.inf)            # [R, A]
+            closing = v[:, k, None] - agent_speed_t[k]                                     # [R, A]
             desired = cfg.idm_min_gap + np.maximum(0.0, v[:, k, None] * cfg.idm_time_headway + v[:, k, None] * closing
-                                                   / braking)                              # [F, A]
+                                                   / braking)                              # [R, A]
             with np.errstate(divide="ignore"):
-                pressure = np.where(np.isfinite(gap), (desired / np.maximum(gap, 0.1)) ** 2, 0.0)  # [F, A]
+                pressure = np.where(np.isfinite(gap), (desired / np.maximum(gap, 0.1)) ** 2, 0.0)  # [R, A]
             # Every agent in the corridor, not only the nearest: a faster car just ahead in the
             # next lane hid a slow one farther along the offset path (fresh seed 7500223).
-            interaction = pressure.max(axis=1)                                             # [F]
+            interaction = pressure.max(axis=1)                                             # [R]
         free = 1.0 - (v[:, k] / target_floor) ** cfg.idm_delta
         accel[:, k] = np.clip(cfg.idm_accel * (free - interaction), -cfg.max_decel, cfg.idm_accel)
         v[:, k + 1] = np.maximum(0.0, v[:, k] + accel[:, k] * cfg.step)
@@ -255,14 +263,13 @@ def _yield_to_walkers(agents, along: np.ndarray, lateral: np.ndarray, half: np.n
     return along, lateral
 
 
-def _project(line, trajectory: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Arc length along ``line`` (a shapely LineString) of each point of ``trajectory`` [T, 2]
-    and its distance from the line, both [T]."""
-    points = shapely.points(trajectory)
-    along = shapely.line_locate_point(line, points)
-    nearest = shapely.line_interpolate_point(line, along)
-    lateral = shapely.distance(points, nearest)
-    return along, lateral
+def _project(line, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Arc length along ``line`` (a shapely LineString) of each of ``points`` [..., 2] and its
+    distance from the line, both [...]."""
+    flat = shapely.points(points.reshape(-1, 2))
+    along = shapely.line_locate_point(line, flat)
+    lateral = shapely.distance(flat, shapely.line_interpolate_point(line, along))
+    return along.reshape(points.shape[:-1]), lateral.reshape(points.shape[:-1])
 
 
 def _padded(trajectory: np.ndarray, n: int) -> np.ndarray:

@@ -10,6 +10,8 @@ frame (y up).
 """
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import warnings
 from typing import TYPE_CHECKING
 
@@ -35,6 +37,10 @@ ROUTE_LENGTH = 1500.0               # m of the ego's lane chain kept as its rout
 # 5-6 m/s^2 highway-env's IDM cars brake with (ContinuousAction's default, +-5, left the ego
 # unable to stop behind a leader braking harder: fresh seed 7500136).
 EGO_ACCELERATION_RANGE = (-8.0, 8.0)
+#: ``ClosedLoopConfig`` fields that choose the map the planner sees; the scene and its IDM
+#: reference drive read none of them.
+MAP_UNDER_TEST = ("map_source", "perturbation", "strength", "perturbation_draws", "map_classes", "perception_every")
+_REFERENCE_PROGRESS: dict[str, float] = {}   # idm_reference_progress's drives in this process
 
 
 def make_highway(scenario: str, config: ClosedLoopConfig, seed: int):
@@ -257,7 +263,19 @@ def ego_route(env) -> np.ndarray:
 
 
 def idm_reference_progress(scenario: str, config: ClosedLoopConfig, seed: int, route: np.ndarray) -> float:
-    """Metres along the route that an IDM ego makes in the same scenario and time."""
+    """Metres along the route that an IDM ego makes in the same scenario and time.
+
+    The drive takes as long as an episode's simulation, and it is the same whichever map the ego
+    is given: ``vmnbench run`` drives each seed under every map setting. So each process makes
+    it once per scene, keyed by everything in ``config`` but the map under test."""
+    world = {name: value for name, value in dataclasses.asdict(config).items() if name not in MAP_UNDER_TEST}
+    key = repr((scenario, seed, sorted(world.items()), hashlib.sha256(np.ascontiguousarray(route)).hexdigest()))
+    if key not in _REFERENCE_PROGRESS:
+        _REFERENCE_PROGRESS[key] = _drive_idm_reference(scenario, config, seed, route)
+    return _REFERENCE_PROGRESS[key]
+
+
+def _drive_idm_reference(scenario: str, config: ClosedLoopConfig, seed: int, route: np.ndarray) -> float:
     from highway_env.vehicle.behavior import IDMVehicle
 
     highway, scene = make_highway(scenario, config, seed)

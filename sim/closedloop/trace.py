@@ -61,9 +61,53 @@ class Trace:
         return self._boxes[key]
 
 
+@dataclass(frozen=True)
+class Traces:
+    """R candidate traces of one road user over the same timestamps [T] (the planner's
+    proposals): states [R, T], one box size. The boxes are those ``Trace`` computes, row by
+    row, in one numpy pass for all R."""
+
+    timestamps: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+    length: float
+    width: float
+
+    def __post_init__(self):
+        for name in ("x", "y", "heading", "speed"):
+            if getattr(self, name).shape != (len(self), len(self.timestamps)):
+                raise ValueError(f"{name}: expected shape [R, {len(self.timestamps)}] like x")
+
+    def __len__(self) -> int:
+        return self.x.shape[0]
+
+    def trace(self, row: int) -> Trace:
+        """Row ``row`` as a ``Trace``."""
+        return Trace(self.timestamps, self.x[row], self.y[row], self.heading[row], self.speed[row], self.length,
+                     self.width)
+
+    def corners(self) -> np.ndarray:
+        """[R, T, 4, 2] footprint corners."""
+        return box_corners(self.x, self.y, self.heading, self.length, self.width)
+
+    def projected(self, horizons: np.ndarray) -> np.ndarray:
+        """[R, H, T, 4, 2]: ``Trace.projected`` of every row."""
+        reach = self.speed[:, None] * horizons[:, None]                                   # [R, H, T]
+        x = self.x[:, None] + np.cos(self.heading)[:, None] * reach
+        y = self.y[:, None] + np.sin(self.heading)[:, None] * reach
+        return box_corners(x, y, np.broadcast_to(self.heading[:, None], x.shape), self.length, self.width)
+
+
 def _read_only(array: np.ndarray) -> np.ndarray:
     array.flags.writeable = False   # a kept box changed in place would be wrong for every later reader
     return array
+
+
+#: m by which the circumcircle cut in ``boxes_overlap`` is widened: far more than its rounding,
+#: so that only the separating-axis test decides whether boxes touch.
+CIRCLE_SLACK = 1e-6
 
 
 def box_corners(x, y, heading, length, width) -> np.ndarray:
@@ -84,10 +128,12 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a, b = np.broadcast_arrays(a, b)
     shape = a.shape[:-2]
     a, b = a.reshape(-1, 4, 2), b.reshape(-1, 4, 2)
-    centre_a, centre_b = a.mean(axis=-2), b.mean(axis=-2)
-    radius_a = np.linalg.norm(a[..., 0, :] - centre_a, axis=-1)
-    radius_b = np.linalg.norm(b[..., 0, :] - centre_b, axis=-1)
-    overlap = np.linalg.norm(centre_a - centre_b, axis=-1) <= radius_a + radius_b   # circumcircles meet
+    # A cheap first cut: boxes whose circumcircles stay apart (by more than rounding) are apart.
+    # The exact test below decides every other pair.
+    centre_a, centre_b = (a[:, 0] + a[:, 2]) / 2, (b[:, 0] + b[:, 2]) / 2                # [N, 2]
+    radius_a = np.hypot(*(a[:, 0] - centre_a).T)
+    radius_b = np.hypot(*(b[:, 0] - centre_b).T)
+    overlap = np.hypot(*(centre_a - centre_b).T) <= radius_a + radius_b + CIRCLE_SLACK
     if overlap.any():
         a, b = a[overlap], b[overlap]
         edges = np.concatenate([a[:, 1:3] - a[:, 0:2], b[:, 1:3] - b[:, 0:2]], axis=1)

@@ -41,6 +41,27 @@ def test_episodes_are_deterministic_under_a_seed():
 
 
 @pytest.mark.slow
+def test_the_idm_reference_is_driven_once_per_scene_whatever_the_map(monkeypatch):
+    """Settings that differ only in the map under test share an episode's reference drive; a
+    setting whose world differs drives its own."""
+    from sim.closedloop import scenes
+
+    drives = []
+    drive = scenes._drive_idm_reference
+    monkeypatch.setattr(scenes, "_REFERENCE_PROGRESS", {})
+    monkeypatch.setattr(scenes, "_drive_idm_reference", lambda *args: drives.append(args) or drive(*args))
+    world = {**SHORT, "duration_s": 2.0}
+    for setting in ({"map_source": "gt"}, {"map_source": "none"},
+                    {"map_source": "perturbed", "perturbation": "dropout", "strength": 0.5}):
+        MapClosedLoopEnv(ClosedLoopConfig(**setting, **world)).reset(seed=5)
+    assert len(drives) == 1
+    env = MapClosedLoopEnv(ClosedLoopConfig(map_source="gt", **{**world, "vehicles_count": 3}))
+    env.reset(seed=5)
+    assert len(drives) == 2
+    assert env.reference_progress == drive(*drives[-1])
+
+
+@pytest.mark.slow
 def test_parallel_episodes_equal_sequential_ones():
     """Two worker processes drive the same episodes, in the same order, as one process does."""
     config = ClosedLoopConfig(map_source="gt", **{**SHORT, "duration_s": 2.0})

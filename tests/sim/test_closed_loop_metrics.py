@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.signal import savgol_filter
 
-from sim.closedloop.metrics import ScoreConfig, closed_loop_score, collides_within, comfort_terms, min_time_to_collision
+from sim.closedloop.metrics import ScoreConfig, closed_loop_score, comfort_terms, min_time_to_collision
 from sim.closedloop.trace import Trace, box_corners, boxes_overlap
 
 DT = 0.1
@@ -239,27 +239,6 @@ def test_lane_areas_join_a_lane_to_the_lane_it_continues_into_and_not_to_its_nei
     across_lanes = shapely.Polygon(box_corners(np.array(25.0), np.array(-2.0), np.array(0.0), 5.0, 2.0))
     assert len(areas) == 4 and sum(shapely.contains(a, across_join) for a in areas) == 2
     assert not any(shapely.contains(a, across_lanes) for a in areas)
-
-
-@settings(max_examples=60, deadline=None)
-@given(st.integers(0, 2 ** 32 - 1), st.floats(0.05, 1.2))
-def test_collides_within_is_min_time_to_collision_below_the_bound(seed, seconds):
-    """The planner's shortcut gives the answer of the full time-to-collision series, on random
-    encounters (agents crossing, following and oncoming, some stopped)."""
-    rng = np.random.default_rng(seed)
-    times = np.arange(0.0, 4.05, 0.1)
-
-    def random_trace():
-        x0, y0, heading = rng.uniform(-15, 25), rng.uniform(-6, 6), rng.uniform(-np.pi, np.pi)
-        speed = 0.0 if rng.random() < 0.2 else rng.uniform(0, 15)
-        return Trace(times, x0 + np.cos(heading) * speed * times, y0 + np.sin(heading) * speed * times,
-                     np.full_like(times, heading), np.full_like(times, speed), rng.uniform(0.5, 6),
-                     rng.uniform(0.5, 2.5), valid=rng.random(len(times)) < 0.9)
-
-    ego = Trace(times, 8.0 * times, np.zeros_like(times), np.zeros_like(times), np.full_like(times, 8.0), 4.5, 2.0)
-    agents = [random_trace() for _ in range(rng.integers(0, 5))]
-    cfg = ScoreConfig()
-    assert collides_within(ego, agents, seconds, cfg) == bool(min_time_to_collision(ego, agents, cfg).min() < seconds)
 
 
 def test_a_traces_kept_boxes_follow_its_fields():

@@ -215,18 +215,22 @@ def test_leaving_the_drivable_area_is_the_largest_corner_distance_beyond_the_mar
     answer as the largest distance of all the footprint's corners, whichever side of the edge."""
     from sim.closedloop.lane_corridors import drivable_area
     from sim.closedloop.scoring import leaves_drivable
-    from sim.closedloop.trace import Trace
+    from sim.closedloop.trace import Traces
 
     times = np.arange(3) * 0.1
-    ego = Trace(times, x + times * 5, np.full(3, y), np.full(3, heading), np.full(3, 5.0), 5.0, 2.0)
+    rows = [(x, y, heading), (x + 3.0, -y, heading + 0.5), (0.0, 0.0, 0.0)]
+    egos = Traces(times, np.array([[x0 + t * 5 for t in times] for x0, _, _ in rows]),
+                  np.array([np.full(3, y0) for _, y0, _ in rows]), np.array([np.full(3, h) for _, _, h in rows]),
+                  np.full((3, 3), 5.0), 5.0, 2.0)
     centre = np.array([[-20.0, 0.0], [0.0, 1.0], [20.0, -2.0]])
     area = drivable_area([(centre, half)], PlannerConfig())
-    every_corner = float(np.max(shapely.distance(shapely.points(ego.corners().reshape(-1, 2)), area)))
-    assert leaves_drivable(ego, area, margin) == (every_corner > margin)
-    assert not leaves_drivable(ego, None, margin)
+    every_corner = [float(np.max(shapely.distance(shapely.points(egos.trace(r).corners().reshape(-1, 2)), area)))
+                    for r in range(3)]
+    assert leaves_drivable(egos, area, margin).tolist() == [distance > margin for distance in every_corner]
+    assert not leaves_drivable(egos, None, margin).any()
     # No drivable area at all (an empty union): every corner leaves it, as the full distance
     # (NaN against an empty geometry) also said.
-    assert leaves_drivable(ego, shapely.union_all([]), margin)
+    assert leaves_drivable(egos, shapely.union_all([]), margin).all()
 
 
 def walker(x, y, vy, steps=41, step=0.1):
@@ -307,12 +311,12 @@ def test_proposals_keep_a_clearance_from_every_forecast_box():
     (episode 8600355 grazed a car it had planned to pass 0.25 m apart)."""
     from sim.closedloop.metrics import ScoreConfig
     from sim.closedloop.planner import _agent_trace
-    from sim.closedloop.scoring import proposal_score
-    from sim.closedloop.trace import Trace
+    from sim.closedloop.scoring import proposal_scores
+    from sim.closedloop.trace import Traces
 
     times = np.arange(41) * 0.1
-    ego = Trace(times, 10.0 * times, np.zeros_like(times), np.zeros_like(times), np.full_like(times, 10.0), 5.0, 2.0)
+    ego = Traces(times, 10.0 * times[None], np.zeros((1, 41)), np.zeros((1, 41)), np.full((1, 41), 10.0), 5.0, 2.0)
     beside = AgentForecast(np.stack([2.0 + 10.0 * times, np.full_like(times, -2.15)], axis=1), 4.5, 1.9)
-    scored = [proposal_score(ego, [_agent_trace(beside, times, clearance)], None, 1.0, 0.0, ScoreConfig())
+    scored = [proposal_scores(ego, [_agent_trace(beside, times, clearance)], None, np.ones(1), 0.0, ScoreConfig())[0]
               for clearance in (0.0, PlannerConfig().clearance)]
     assert scored[0] > 0.5 and scored[1] == 0.0

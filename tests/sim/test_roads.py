@@ -61,3 +61,14 @@ def test_roundtrip_through_arrays():
         for a, b in zip(getattr(again, name), getattr(static, name)):
             np.testing.assert_array_equal(a, b)
     np.testing.assert_allclose(again.paint, static.paint, atol=1e-4)
+
+
+def test_a_map_built_without_paint_is_the_same_map_but_for_the_paint():
+    """The closed loop skips the paint quads where no sensor is rendered; nothing else may change."""
+    scene = build_road("proc_road", np.random.default_rng(3))
+    painted, bare = (build_static_map(scene, np.random.default_rng(4), 6.0, 1.0, 8.0, paint=paint)
+                     for paint in (True, False))
+    assert len(painted.paint) and not len(bare.paint)
+    for name, value in painted.to_arrays().items():
+        if name != "map_paint":
+            assert np.array_equal(value, bare.to_arrays()[name]), name
