@@ -37,6 +37,10 @@ from sim.closedloop.scoring import proposal_scores, time_to_contact
 from sim.closedloop.trace import Trace, Traces
 from vmn.types import VectorMap
 
+#: m added to the corridor's half-width where agents far from every path are left out of the
+#: IDM rollouts: far more than rounding, so that only agents that cannot matter are.
+BOUNDS_SLACK = 1e-6
+
 
 @dataclass
 class PlannerConfig:
@@ -208,8 +212,12 @@ def _idm_rollouts(paths: list[np.ndarray], agents, speed, targets, times, cfg):
     count, steps = len(paths) * len(targets), len(times)
     s, v, accel = np.zeros((count, steps)), np.zeros((count, steps)), np.zeros((count, steps))
     v[:, 0] = speed
+    # An agent that never comes within a corridor's half-width of any path's bounding box is never in
+    # a corridor, and never brakes a rollout: it is left out before the projections.
+    bounds = [(path.min(axis=0), path.max(axis=0)) for path in paths]
+    agents = [a for a in agents if _near_any(a.trajectory, bounds, _corridor_half_width(a, cfg) + BOUNDS_SLACK)]
     if agents:
-        half = np.array([(cfg.ego_width + a.width) / 2 + cfg.corridor_margin for a in agents])   # [A]
+        half = np.array([_corridor_half_width(a, cfg) for a in agents])                          # [A]
         reach = np.array([(cfg.ego_length + a.length) / 2 for a in agents])                     # [A]
         trajectories = np.stack([a.trajectory for a in agents])                                  # [A, T, 2]
         along, in_corridor = [], []
@@ -245,6 +253,18 @@ def _idm_rollouts(paths: list[np.ndarray], agents, speed, targets, times, cfg):
         s[:, k + 1] = s[:, k] + 0.5 * (v[:, k] + v[:, k + 1]) * cfg.step
     accel[:, -1] = accel[:, -2] if steps > 1 else 0.0
     return s, v, accel
+
+
+def _corridor_half_width(agent: AgentForecast, cfg: PlannerConfig) -> float:
+    """m from a path within which ``agent`` is in the ego's corridor on it."""
+    return (cfg.ego_width + agent.width) / 2 + cfg.corridor_margin
+
+
+def _near_any(trajectory: np.ndarray, bounds: list, margin: float) -> bool:
+    """Whether a point of ``trajectory`` [T, 2] lies within ``margin`` (per axis) of one of the
+    boxes ``bounds``, each ``(low [2], high [2])``."""
+    return any(((trajectory >= low - margin) & (trajectory <= high + margin)).all(axis=1).any()
+               for low, high in bounds)
 
 
 def _yield_to_walkers(agents, along: np.ndarray, lateral: np.ndarray, half: np.ndarray):

@@ -15,6 +15,9 @@ import shapely
 from sim.closedloop.metrics import ScoreConfig, at_fault_collisions, comfort_within, first_contacts, hit_from_behind
 from sim.closedloop.trace import Trace, Traces, boxes_overlap
 
+#: m added to ``within_reach``'s bound: far more than rounding, so that it leaves out only agents
+#: that cannot touch the rollout.
+REACH_SLACK = 1e-6
 #: The weighted terms of a proposal's score, each weighted by ``ScoreConfig.weights[term]``.
 PROPOSAL_TERMS = ("progress", "ttc", "comfort")
 
@@ -29,11 +32,12 @@ def proposal_scores(egos: Traces, agents: list[Trace], drivable, progress: np.nd
     The geometry runs for all rollouts at once; each rollout's score is that of its own
     ``Trace`` among the agents within its reach.
     """
-    near = within_reach(egos, agents, cfg)                                                 # [R, A]
-    touching = touches(egos, agents, near)                                                 # [R]
+    close = within_reach(egos, agents, cfg)                                                # [R, A, T]
+    touching = touches(egos, agents, close)                                                # [R]
     leaves = leaves_drivable(egos, drivable, drivable_margin)                              # [R]
-    ttc = ~collides_within(egos, agents, near, cfg.ttc_threshold, cfg)                     # [R]
+    ttc = ~collides_within(egos, agents, close, cfg.ttc_threshold, cfg)                    # [R]
     comfort = comfort_within(egos, cfg)                                                    # [R]
+    near = close.any(axis=-1)                                                              # [R, A]
     weights = [cfg.weights[term] for term in PROPOSAL_TERMS]
     scores = np.zeros(len(egos))
     for row in range(len(egos)):
@@ -50,49 +54,53 @@ def _kept(agents: list, keep: np.ndarray) -> list:
 
 
 def within_reach(egos: Traces, agents: list[Trace], cfg: ScoreConfig) -> np.ndarray:
-    """[R, A] whether agent a comes close enough to rollout r, at the same time, to touch it or to
-    matter for time to collision; the box tests are spent on these pairs alone."""
+    """[R, A, T] whether agent a at step t is close enough to rollout r for their boxes to touch
+    within the time-to-collision horizon: their centres no farther apart than their boxes' half
+    diagonals and the distance both drive in that time. The box tests are spent on these alone."""
     if not agents:
-        return np.zeros((len(egos), 0), dtype=bool)
+        return np.zeros((len(egos), 0, len(egos.timestamps)), dtype=bool)
     x, y, speed = (np.stack([getattr(agent, name) for agent in agents]) for name in ("x", "y", "speed"))   # [A, T]
-    lengths = np.array([agent.length for agent in agents])                                 # [A]
+    radii = np.hypot(egos.length, egos.width) / 2 + np.array([np.hypot(a.length, a.width) / 2 for a in agents])
     gap = np.hypot(x - egos.x[:, None], y - egos.y[:, None])                              # [R, A, T]
-    reach = ((egos.length + lengths) / 2)[:, None] + (egos.speed[:, None] + speed) * cfg.ttc_horizon + 1.0
-    return (gap < reach).any(axis=-1)
+    return gap <= radii[:, None] + (egos.speed[:, None] + speed) * cfg.ttc_horizon + REACH_SLACK
 
 
-def touches(egos: Traces, agents: list[Trace], near: np.ndarray) -> np.ndarray:
-    """[R] whether rollout r's box touches that of an agent within its reach at some step."""
-    rows, cols = np.nonzero(near)
+def touches(egos: Traces, agents: list[Trace], close: np.ndarray) -> np.ndarray:
+    """[R] whether rollout r's box touches an agent's at some step where they are ``close`` [R, A, T]."""
+    rows, cols, steps = np.nonzero(close)
     touching = np.zeros(len(egos), dtype=bool)
     if len(rows):
-        agent_corners = np.stack([agent.corners() for agent in agents])                   # [A, T, 4, 2]
-        valid = np.stack([agent.valid for agent in agents])                               # [A, T]
-        hit = (boxes_overlap(egos.corners()[rows], agent_corners[cols]) & valid[cols]).any(axis=-1)   # [P]
+        used, index = np.unique(cols, return_inverse=True)
+        agent_corners = np.stack([agents[a].corners() for a in used])                     # [U, T, 4, 2]
+        valid = np.stack([agents[a].valid for a in used])                                 # [U, T]
+        hit = boxes_overlap(egos.corners()[rows, steps], agent_corners[index, steps]) & valid[index, steps]   # [Q]
         np.logical_or.at(touching, rows, hit)
     return touching
 
 
-def collides_within(egos: Traces, agents: list[Trace], near: np.ndarray, seconds: float,
+def collides_within(egos: Traces, agents: list[Trace], close: np.ndarray, seconds: float,
                     cfg: ScoreConfig) -> np.ndarray:
-    """[R] whether ``metrics.min_time_to_collision`` of rollout r among the agents within its reach
-    falls below ``seconds`` at some step, without computing the rest of it: a step's time to
-    collision is its first projection horizon that overlaps, so it is below ``seconds`` exactly
-    when one of the horizons below ``seconds`` overlaps."""
+    """[R] whether ``metrics.min_time_to_collision`` of rollout r falls below ``seconds`` at some
+    step, counting the agents at the steps where they are ``close`` [R, A, T] to it (all of them,
+    or ``within_reach``: the others cannot touch it), without computing the rest of it: a step's
+    time to collision is its first projection horizon that overlaps, so it is below ``seconds``
+    exactly when one of the horizons below ``seconds`` overlaps."""
     horizons = np.arange(0.0, cfg.ttc_horizon + 1e-9, cfg.ttc_step)
     horizons = horizons[horizons < seconds]
     moving = egos.speed > cfg.stopped_speed                                                # [R, T]
-    rows, cols = np.nonzero(near & moving.any(axis=1)[:, None])
+    rows, cols, steps = np.nonzero(close & moving[:, None])
     collides = np.zeros(len(egos), dtype=bool)
     if not len(horizons) or not len(rows):
         return collides
-    agent_boxes = np.stack([agent.projected(horizons) for agent in agents])               # [A, H, T, 4, 2]
-    x, y, valid = (np.stack([getattr(agent, name) for agent in agents]) for name in ("x", "y", "valid"))   # [A, T]
-    heading = egos.heading[rows]                                                           # [P, T]
+    used, index = np.unique(cols, return_inverse=True)
+    agent_boxes = np.stack([agents[a].projected(horizons) for a in used])                 # [U, H, T, 4, 2]
+    x, y, valid = (np.stack([getattr(agents[a], name) for a in used]) for name in ("x", "y", "valid"))   # [U, T]
+    heading = egos.heading[rows, steps]                                                    # [Q]
     # The agent ahead of the ego's front, as nuPlan counts time to collision.
-    ahead = np.cos(heading) * (x[cols] - egos.x[rows]) + np.sin(heading) * (y[cols] - egos.y[rows]) > 0
-    overlap = boxes_overlap(egos.projected(horizons)[rows], agent_boxes[cols])             # [P, H, T]
-    hit = (overlap & (valid[cols] & ahead & moving[rows])[:, None]).any(axis=(1, 2))      # [P]
+    ahead = (np.cos(heading) * (x[index, steps] - egos.x[rows, steps])
+             + np.sin(heading) * (y[index, steps] - egos.y[rows, steps]) > 0)              # [Q]
+    overlap = boxes_overlap(egos.projected(horizons)[rows, :, steps], agent_boxes[index, :, steps])   # [Q, H]
+    hit = overlap.any(axis=1) & valid[index, steps] & ahead                                # [Q]
     np.logical_or.at(collides, rows, hit)
     return collides
 

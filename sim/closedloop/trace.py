@@ -136,13 +136,20 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     overlap = np.hypot(*(centre_a - centre_b).T) <= radius_a + radius_b + CIRCLE_SLACK
     if overlap.any():
         a, b = a[overlap], b[overlap]
-        edges = np.concatenate([a[:, 1:3] - a[:, 0:2], b[:, 1:3] - b[:, 0:2]], axis=1)
-        normals = np.stack([-edges[..., 1], edges[..., 0]], axis=-1)                 # [N, 4 axes, 2]
-        on_a = np.einsum("nac,nkc->nak", normals, a)                                  # [N, 4 axes, 4 corners]
-        on_b = np.einsum("nac,nkc->nak", normals, b)
-        apart = (on_a.max(-1) < on_b.min(-1)) | (on_b.max(-1) < on_a.min(-1))
-        overlap[overlap] = ~apart.any(-1)
+        edges = np.concatenate([a[:, 1:3] - a[:, 0:2], b[:, 1:3] - b[:, 0:2]], axis=1)  # [N, 4 axes, 2]
+        (low_a, high_a), (low_b, high_b) = (_extent_along(edges, box) for box in (a, b))   # [N, 4 axes]
+        overlap[overlap] = ~((high_a < low_b) | (high_b < low_a)).any(-1)
     return overlap.reshape(shape)
+
+
+def _extent_along(edges: np.ndarray, box: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The lowest and highest projections ([N, E]) of the four corners of each ``box`` [N, 4, 2]
+    onto the normals of its ``edges`` [N, E, 2] (unnormalised: only their order matters). Plain
+    products and the four corners compared pairwise: a small reduction axis costs numpy more than
+    the arithmetic."""
+    on = [box[:, None, k, 1] * edges[..., 0] - box[:, None, k, 0] * edges[..., 1] for k in range(4)]   # 4 x [N, E]
+    return (np.minimum(np.minimum(on[0], on[1]), np.minimum(on[2], on[3])),
+            np.maximum(np.maximum(on[0], on[1]), np.maximum(on[2], on[3])))
 
 
 def overlaps_each(boxes: np.ndarray, others: list[np.ndarray]) -> list[np.ndarray]:

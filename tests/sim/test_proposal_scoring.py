@@ -39,7 +39,7 @@ def test_collides_within_is_each_rollouts_min_time_to_collision_below_the_bound(
     agents = [random_agent(rng) for _ in range(rng.integers(0, 5))]
     cfg = ScoreConfig()
     expected = [bool(min_time_to_collision(egos.trace(r), agents, cfg).min() < seconds) for r in range(len(egos))]
-    every = np.ones((len(egos), len(agents)), dtype=bool)
+    every = np.ones((len(egos), len(agents), len(TIMES)), dtype=bool)
     assert collides_within(egos, agents, every, seconds, cfg).tolist() == expected
     assert collides_within(egos, agents, within_reach(egos, agents, cfg), seconds, cfg).tolist() == expected
 
