@@ -9,7 +9,6 @@ seconds.
 """
 from __future__ import annotations
 
-import copy
 
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -136,8 +135,8 @@ class MapElement:
         map element into each agent's frame (over 800,000 of them in one benchmark run)."""
         if not isinstance(points, np.ndarray) or points.shape != self.points.shape or points.dtype != np.float64:
             raise ValueError(f"points: expected a float64 array of shape {self.points.shape}")
-        moved = copy.copy(self)
-        moved.points = points
+        moved = object.__new__(type(self))   # copy.copy, without the cost of its generic protocol
+        moved.__dict__.update(self.__dict__, points=points)
         return moved
 
     @property
