@@ -7,7 +7,8 @@ Without a checkpoint it times an untrained model of the default preset (speed
 does not depend on the weights). The samples are those of ``--data``'s test split
 (ground-truth maps as the forecaster reads them, ``forecaster_source``, for a map model),
 or of small synthetic scenes without it. Timed: collating the samples (map encoding
-included) and the forward pass with mode selection; not timed: sample extraction, which
+included) and the forward pass with mode selection, and collation on its own; not timed:
+sample extraction, which
 is where a forecaster that derives lane centres derives them (their cost per frame is
 printed on its own line).
 
@@ -104,6 +105,7 @@ def main() -> None:
         expected = reference_predict(model, samples, args.batch_size)
     model.predict_samples(samples[:64])  # warm-up
     model_wall, model_cpu = timed(lambda: model.predict_samples(samples, args.batch_size))
+    collate_wall, collate_cpu = timed(lambda: collate_for(model.model, samples, model.data_config, with_future=False))
     cv_wall, cv_cpu = timed(lambda: constant_velocity(samples, config.num_modes, model.data_config.dt))
     load_after = os.getloadavg()
 
@@ -113,6 +115,7 @@ def main() -> None:
     if args.reference:
         report("reference:", reference_wall, reference_cpu)
     report("forecaster:", model_wall, model_cpu)
+    report("  collation:", collate_wall, collate_cpu)
     report("CV baseline:", cv_wall, cv_cpu)
     print(f"forecaster / CV CPU-time ratio: {statistics.median(model_cpu) / statistics.median(cv_cpu):.1f}x")
     if args.reference:
