@@ -25,7 +25,10 @@ from vmn.types import VectorMap  # noqa: E402
 def default_device_meta():
     torch.set_default_device("meta")
     yield
-    torch.set_default_device("cpu")
+    # None, not "cpu": a default device leaves a torch-function mode on the stack, which turns off
+    # nn.MultiheadAttention's fused path in this thread alone (the forecaster's fast-path tests
+    # then compare two kernels).
+    torch.set_default_device(None)
 
 
 @pytest.mark.slow
