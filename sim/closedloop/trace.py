@@ -53,11 +53,7 @@ class Trace:
         """[H, T, 4, 2] the boxes moved ahead at constant velocity by each horizon (s) (read-only)."""
         key = ("projected", horizons.tobytes())
         if key not in self._boxes:
-            reach = self.speed * horizons[:, None]
-            x = self.x + np.cos(self.heading) * reach
-            y = self.y + np.sin(self.heading) * reach
-            self._boxes[key] = _read_only(box_corners(x, y, np.broadcast_to(self.heading, x.shape), self.length,
-                                                      self.width))
+            self._boxes[key] = _read_only(projected_boxes(self, horizons))
         return self._boxes[key]
 
 
@@ -94,10 +90,7 @@ class Traces:
 
     def projected(self, horizons: np.ndarray) -> np.ndarray:
         """[R, H, T, 4, 2]: ``Trace.projected`` of every row."""
-        reach = self.speed[:, None] * horizons[:, None]                                   # [R, H, T]
-        x = self.x[:, None] + np.cos(self.heading)[:, None] * reach
-        y = self.y[:, None] + np.sin(self.heading)[:, None] * reach
-        return box_corners(x, y, np.broadcast_to(self.heading[:, None], x.shape), self.length, self.width)
+        return projected_boxes(self, horizons)
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:
@@ -108,6 +101,15 @@ def _read_only(array: np.ndarray) -> np.ndarray:
 #: m by which the circumcircle cut in ``boxes_overlap`` is widened: far more than its rounding,
 #: so that only the separating-axis test decides whether boxes touch.
 CIRCLE_SLACK = 1e-6
+
+
+def projected_boxes(trace: Trace | Traces, horizons: np.ndarray) -> np.ndarray:
+    """[..., H, T, 4, 2] the boxes of ``trace`` (states [..., T]) moved ahead at constant velocity
+    by each of the H horizons (s)."""
+    reach = trace.speed[..., None, :] * horizons[:, None]                                   # [..., H, T]
+    x = trace.x[..., None, :] + np.cos(trace.heading)[..., None, :] * reach
+    y = trace.y[..., None, :] + np.sin(trace.heading)[..., None, :] * reach
+    return box_corners(x, y, np.broadcast_to(trace.heading[..., None, :], x.shape), trace.length, trace.width)
 
 
 def box_corners(x, y, heading, length, width) -> np.ndarray:
