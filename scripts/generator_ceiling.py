@@ -3,10 +3,11 @@ the model's own maps, beside the maps its generator draws from the ground-truth 
 keypoints (a perfect detector; every line scored by its mean vertex probability).
 
     .venv/bin/python scripts/generator_ceiling.py --checkpoint checkpoints/default/map.pt \\
-        --data DATA [--split test] [--score-threshold 0.1]
+        --data DATA [--split test] [--config configs/default.toml] [--score-threshold 0.1]
 
 The second column is an upper bound on what a better detector alone could give; the gap between
-it and 100 is the generator's.
+it and 100 is the generator's. ``--config`` decodes with that config's inference settings (as
+``predict-map --config`` does; e.g. the preset's vertex window), else with the checkpoint's.
 """
 from __future__ import annotations
 
@@ -59,11 +60,18 @@ def main() -> int:
     parser.add_argument("--checkpoint", required=True, type=Path)
     parser.add_argument("--data", required=True, type=Path, help="a dataset root from `vmnbench generate`")
     parser.add_argument("--split", default="test")
+    parser.add_argument("--config", type=Path, default=None,
+                        help="a config whose [map_model] inference settings replace the checkpoint's")
     parser.add_argument("--score-threshold", type=float, default=None,
                         help="the detector's threshold for the model's own maps (default: the checkpoint's)")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    model = load_model(args.checkpoint)
+    inference = None
+    if args.config is not None:
+        from eval.config import load_config
+
+        inference = load_config(args.config).map_inference
+    model = load_model(args.checkpoint, inference=inference)
     if args.score_threshold is not None:
         model.config.detector.score_threshold = args.score_threshold
     frames = open_dataset(args.data, args.split)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
 from pathlib import Path
 
 import torch
@@ -30,6 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=positive_int, default=1,
                         help="processes of one torch thread each, one batch at a time (default: 1); on a "
                              "small CPU model more processes beat more threads")
+    parser.add_argument("--bev-out", type=Path, default=None, metavar="DIR",
+                        help="also write each frame's level-0 BEV features (float16, one .npy and its .json "
+                             "card per shard; vmn/model/bev_features.py) into DIR, from the same encoder pass")
     parser.add_argument("--shard", metavar="i/N", help="predict only shard i of N of the frames (see vmn/shards.py); "
                         "the shards' files together cover the split, and `vmnbench run --pred-maps` or "
                         "`vmnbench evaluate --pred` take them all")
@@ -39,7 +43,8 @@ def run(args: argparse.Namespace, config: RunConfig) -> int:
     from vmn.datasets import open_dataset
     from vmn.io import write_maps
     from vmn.model import load_model, predict_frames
-    from vmn.shards import ShardView, parse_shard
+    from vmn.model.bev_features import BevFeatureWriter
+    from vmn.shards import ShardView, parse_shard, shard_suffix
 
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -52,8 +57,15 @@ def run(args: argparse.Namespace, config: RunConfig) -> int:
     if len(frames) == 0:
         raise ValueError(f"{args.data}: the {args.split} split has no frames")
     frames = ShardView(frames, shard)
+    writer = None
+    if args.bev_out is not None:
+        checkpoint_sha256 = hashlib.sha256(args.checkpoint.read_bytes()).hexdigest()
+        writer = BevFeatureWriter(args.bev_out, model, len(frames), shard_suffix(shard), checkpoint_sha256)
     maps = predict_frames(model, frames, args.batch_size, progress=True, workers=args.workers,
-                          seed=args.seed)   # only top-p decoding draws random numbers
+                          seed=args.seed, bev_writer=writer)   # only top-p decoding draws random numbers
     write_maps(args.out, maps)
     print(f"wrote {args.out} ({len(maps)} frames, {sum(len(m.elements) for m in maps)} elements)")
+    if writer is not None:
+        path = writer.close()
+        print(f"wrote {path} ({len(maps)} frames, {path.stat().st_size / 2**20:.1f} MiB)")
     return 0

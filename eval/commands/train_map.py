@@ -34,6 +34,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="start from the weights of a finished map.pt with the same [map_model], where only "
                              "inference settings, dropout, vertex noise and the generator's box sampling may differ "
                              "(a warm restart: fresh optimizer and schedule; recorded in the cards)")
+    parser.add_argument("--bev-features", type=Path, default=None, metavar="DIR",
+                        help="the training frames' cached BEV features (`vmnbench predict-map --split train "
+                             "--bev-out DIR` with the --init-from checkpoint), read by stage 3 "
+                             "(map_train.generator_epochs)")
     add_device_argument(parser)
     parser.add_argument("--threads", type=positive_int, default=None,
                         help="torch CPU threads (default: torch's choice)")
@@ -43,6 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace, config: RunConfig) -> int:
     from eval.config import git_commit, write_run_info
     from vmn.datasets import open_dataset
+    from vmn.model.bev_features import BevFeatures
     from vmn.model.train import train
 
     if args.threads is not None:
@@ -61,9 +66,13 @@ def run(args: argparse.Namespace, config: RunConfig) -> int:
     if args.extra_data:
         card["extra_data"] = [{"data": str(root), "data_manifest_sha256": _manifest_hash(root),
                                "train_frames": len(frames)} for root, frames in zip(args.extra_data, splits[1:])]
+    bev_features = None
+    if args.bev_features is not None:
+        bev_features = BevFeatures(args.bev_features)
+        card["bev_features"] = str(args.bev_features)
     summary = train(model_cfg, train_cfg, train_frames, val_frames, args.out, seed=args.seed, resume=args.resume,
                     progress=not args.no_progress, stop_after_epochs=args.stop_after, card=card,
-                    init_from=args.init_from, device=args.device)
+                    init_from=args.init_from, device=args.device, bev_features=bev_features)
     if summary["complete"]:
         print(f"wrote {args.out / 'map.pt'} ({len(summary['history'])} epochs)")
     else:

@@ -77,6 +77,10 @@ class GeneratorConfig:
     box_margin: float = 2.0                            # metres added around the keypoint box
     noise_prob: float = 0.3                            # vertex-noise augmentation (paper: p = 0.3)
     noise_std: float = 1.0                             # in grid cells
+    # Training on true keypoints (stages 1 and 3): Gaussian noise of this std (metres) on every
+    # keypoint, along and across the axis of the element's larger extent, so that the generator
+    # learns to draw from a box as the detector finds it (0, 0: off, as the paper).
+    keypoint_noise: tuple[float, float] = (0.0, 0.0)
     sampling: str = "curvature"                        # GT vertex sampling: curvature | fixed | none
     decoding: str = "greedy"                           # greedy | top_p
     top_p: float = 0.9
@@ -124,6 +128,10 @@ class MapModelConfig:
             raise ConfigError(f"[map_model.detector] max_elements: expected at least 1, got {self.detector.max_elements}")
         if not 0.0 < self.generator.top_p <= 1.0:
             raise ConfigError(f"[map_model.generator] top_p: expected a probability in (0, 1], got {self.generator.top_p}")
+        if len(self.generator.keypoint_noise) != 2 or not all(0 <= v < float("inf")
+                                                                for v in self.generator.keypoint_noise):
+            raise ConfigError(f"[map_model.generator] keypoint_noise: expected [along, across] metres >= 0, "
+                              f"got {list(self.generator.keypoint_noise)}")
         if self.generator.vertex_window < 0:
             raise ConfigError(f"[map_model.generator] vertex_window: expected a cell count >= 0, "
                               f"got {self.generator.vertex_window}")
@@ -136,6 +144,11 @@ class MapModelConfig:
 class MapTrainConfig:
     epochs: int = 60                                   # stage 1: teacher forcing on GT keypoints
     finetune_epochs: int = 0                           # stage 2: generator on predicted keypoints
+    # Stage 3: the generator alone, teacher-forced on true keypoints, reading the BEV features that
+    # `predict-map --bev-out` cached for the training frames (`train-map --bev-features`): an
+    # encoder-free step costs about a tenth of a stage-1 step. The features must come from this
+    # model's BEV extractor, so stage 3 follows a warm start (--init-from), not a stage 1.
+    generator_epochs: int = 0
     # Stage 2 draws a line from its matched prediction's keypoints only where each of them is within
     # this many metres (per axis) of the truth, and from the true keypoints elsewhere; 0: always
     # from the prediction (the paper). Hungarian matching pairs every true line with some query,
@@ -153,6 +166,8 @@ class MapTrainConfig:
     num_workers: int = 0
 
     def __post_init__(self):
+        if self.generator_epochs < 0:
+            raise ConfigError(f"[map_train] generator_epochs: expected a count >= 0, got {self.generator_epochs}")
         if not 0.0 <= self.finetune_keypoint_gate < float("inf"):
             raise ConfigError(f"[map_train] finetune_keypoint_gate: expected metres >= 0 (0: off), "
                               f"got {self.finetune_keypoint_gate}")
@@ -181,7 +196,8 @@ def _without(table: dict, fields: dict[str, tuple[str, ...]]) -> dict:
 # Fields that shape no weight and only change how a model trains or reads its memory: a warm
 # restart (``train-map --init-from``) may change them, e.g. a finer generator memory grid.
 WARM_START_FIELDS = {"detector": ("dropout",),
-                     "generator": ("dropout", "box_samples", "box_margin", "noise_prob", "noise_std")}
+                     "generator": ("dropout", "box_samples", "box_margin", "noise_prob", "noise_std",
+                                   "keypoint_noise")}
 
 
 def without_warm_start_fields(table: dict) -> dict:

@@ -78,6 +78,21 @@ def augment_vertices(tokens: torch.Tensor, lengths: torch.Tensor, prob: float, s
     return torch.where(is_vertex, noisy.clamp(min=1).minimum(upper), tokens)
 
 
+def jitter_keypoints(keypoints: torch.Tensor, noise: tuple[float, float],
+                     window_size: tuple[float, float]) -> torch.Tensor:
+    """Keypoints as a detector would find them: i.i.d. Gaussian noise with std ``noise[0]``
+    metres along the axis of each element's larger keypoint extent and ``noise[1]`` along the
+    other (a line's ends are less certain than its lateral position).
+    keypoints [n, k, 2] in [0, 1] window coordinates -> the same shape, clamped to the window."""
+    size = keypoints.new_tensor(window_size)                                  # [2] metres
+    extent = (keypoints.amax(1) - keypoints.amin(1)) * size                   # [n, 2] metres
+    along_x = (extent[:, 0] >= extent[:, 1])[:, None]                         # [n, 1]
+    along, across = noise
+    std = torch.where(along_x, keypoints.new_tensor([along, across]),
+                      keypoints.new_tensor([across, along]))                 # [n, 2] metres
+    return (keypoints + torch.randn_like(keypoints) * std[:, None] / size).clamp(0.0, 1.0)
+
+
 class SelfAttention(nn.Module):
     """Causal self-attention with an optional key/value cache.
 

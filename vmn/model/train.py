@@ -3,7 +3,9 @@ validation, atomic checkpoints, ``resume``, the two-stage schedule and DDP.
 
 Stage 1 (``epochs``) trains everything with teacher forcing on ground-truth
 keypoints; stage 2 (``finetune_epochs``) fine-tunes the generator alone on the
-detector's matched predicted keypoints. Under ``torchrun`` (WORLD_SIZE > 1) each
+detector's matched predicted keypoints; stage 3 (``generator_epochs``) trains the
+generator alone on true keypoints over the training frames' cached BEV features
+(``vmn/model/bev_features.py``), no encoder pass. Under ``torchrun`` (WORLD_SIZE > 1) each
 process trains on its shard of every epoch's batches with DistributedDataParallel
 (gloo on CPU); rank 0 writes the checkpoints.
 """
@@ -24,6 +26,7 @@ from tqdm import tqdm
 
 from vmn.device import cuda_rng_state, restore_cuda_rng, to_cpu, training_device
 from vmn.distributed import deal, rank_and_world
+from vmn.model.bev_features import BevFeatureError, BevFeatures
 from vmn.model.checkpoint import load_checkpoint, model_from_state, save_checkpoint
 from vmn.model.config import MapModelConfig, MapTrainConfig, to_dict, without_warm_start_fields
 from vmn.model.config import model_config as parse_model_config
@@ -46,20 +49,49 @@ def epoch_batches(n: int, config: MapTrainConfig, seed: int, epoch: int, rank: i
     return deal([order[i: i + config.batch_size] for i in range(0, n, config.batch_size)], rank, world)
 
 
+def stage_of(config: MapTrainConfig, epoch: int) -> int:
+    """The stage (1, 2 or 3) that trains epoch ``epoch`` (0-based) of the schedule."""
+    if epoch < config.epochs:
+        return 1
+    return 2 if epoch < config.epochs + config.finetune_epochs else 3
+
+
 def _set_stage(model: VectorMapNet, stage: int) -> None:
-    """Stage 2 freezes the BEV extractor and the detector (weights and BatchNorm statistics)."""
+    """Stages 2 and 3 freeze the BEV extractor and the detector (weights and BatchNorm statistics)."""
     model.train()
     for module in (model.bev, model.detector):
         module.requires_grad_(stage == 1)
-        if stage == 2:
+        if stage != 1:
             module.eval()
+
+
+class CachedBevTargets:
+    """Stage 3's training set: the frames' targets, encoded once, beside their cached BEV features.
+    ``batch(indices)`` -> (bev [B, d, H, W], targets)."""
+
+    def __init__(self, model: VectorMapNet, frames: Sequence[Frame], features: BevFeatures, progress: bool):
+        features.check_model(model)
+        self.features = features
+        self.frame_ids, self.targets = [], []
+        for i in tqdm(range(len(frames)), desc="stage 3 targets", disable=not progress, leave=False):
+            frame = frames[i]
+            self.frame_ids.append(frame.frame_id)
+            self.targets.append(model.encoder.targets(frame))
+        missing = [f for f in self.frame_ids if f not in features]
+        if missing:
+            raise BevFeatureError(f"{features.folder}: no BEV features for {len(missing)} of the "
+                                  f"{len(self.frame_ids)} training frames (e.g. {missing[0]})")
+
+    def batch(self, indices: list[int]) -> tuple[torch.Tensor, list]:
+        return self.features.features([self.frame_ids[i] for i in indices]), [self.targets[i] for i in indices]
 
 
 def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_frames: Sequence[Frame],
           val_frames: Sequence[Frame], out_dir: str | os.PathLike, seed: int = 0, resume: bool = False,
           progress: bool = True, log: Callable[[str], None] = print,
           stop_after_epochs: int | None = None, card: dict | None = None,
-          init_from: str | os.PathLike | None = None, device: torch.device | str = "cpu") -> dict:
+          init_from: str | os.PathLike | None = None, device: torch.device | str = "cpu",
+          bev_features: BevFeatures | None = None) -> dict:
     """Train and return the summary written to ``out_dir/map.json`` (config, history, final metrics).
 
     Writes ``out_dir/last.pt`` (full training state, after every ``checkpoint_every`` epochs)
@@ -70,10 +102,14 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
     a fresh schedule (new optimizer, warm-up, decays) from a finished ``map.pt`` of the same
     ``[map_model]``: a warm restart, recorded in the cards as ``init_from`` with that model's history.
     ``device`` is where the model trains (``vmn.device``); frames are encoded on the CPU and each
-    batch is moved there. Checkpoints hold CPU tensors whatever the device.
+    batch is moved there. Checkpoints hold CPU tensors whatever the device. ``bev_features``:
+    the training frames' cached BEV features, which stage 3 (``generator_epochs``) needs.
     """
     if len(train_frames) == 0:
         raise ValueError("train_frames: the training split is empty")
+    if train_config.generator_epochs and bev_features is None:
+        raise ValueError("map_train.generator_epochs: stage 3 reads the training frames' cached BEV features; "
+                         "give them with --bev-features (written by `vmnbench predict-map --bev-out`)")
     out_dir = Path(out_dir)
     rank, world = rank_and_world()
     device = training_device(device, world)
@@ -110,25 +146,38 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
             log(f"initialised from {init_from} ({len(warm_start['history'])} epochs of training)")
     if warm_start is not None:
         card = {**(card or {}), "init_from": warm_start}
-    total_epochs = train_config.epochs + train_config.finetune_epochs
+    total_epochs = train_config.epochs + train_config.finetune_epochs + train_config.generator_epochs
+    cached = None
     steps_per_epoch = len(epoch_batches(len(train_frames), train_config, seed, 0, rank, world))
     wrapped, wrapped_stage = model, None
     end_epoch = total_epochs if stop_after_epochs is None else min(total_epochs, start_epoch + stop_after_epochs)
     for epoch in range(start_epoch, end_epoch):
-        stage = 1 if epoch < train_config.epochs else 2
+        stage = stage_of(train_config, epoch)
+        if stage == 3 and world > 1:
+            raise ValueError("map_train.generator_epochs: stage 3 trains in one process (no torchrun)")
+        if stage == 3 and cached is None:
+            cached = CachedBevTargets(model, train_frames, bev_features, progress and rank == 0)
         _set_stage(model, stage)
         if world > 1 and wrapped_stage != stage:
             wrapped, wrapped_stage = DistributedDataParallel(model), stage
         batches = epoch_batches(len(train_frames), train_config, seed, epoch, rank, world)
-        loader = DataLoader(train_frames, batch_sampler=batches, collate_fn=model.encoder,
-                            num_workers=train_config.num_workers)
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{total_epochs} (stage {stage})",
+        if stage == 3:
+            loader = (cached.batch(indices) for indices in batches)
+        else:
+            loader = DataLoader(train_frames, batch_sampler=batches, collate_fn=model.encoder,
+                                num_workers=train_config.num_workers)
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{total_epochs} (stage {stage})", total=len(batches),
                    disable=not progress or rank != 0, leave=False)
         sums: dict[str, float] = {}
         for batch in bar:
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate(train_config, step, steps_per_epoch)
-            loss, terms = wrapped(batch.to(device), stage, train_config.finetune_keypoint_gate)
+            if stage == 3:
+                bev, targets = batch
+                loss = model.generation_loss(bev.to(device), [t.to(device) for t in targets])
+                terms = {"gen": loss.item()}
+            else:
+                loss, terms = wrapped(batch.to(device), stage, train_config.finetune_keypoint_gate)
             if not math.isfinite(loss.item()):
                 raise FloatingPointError(f"epoch {epoch + 1} step {step}: loss is {loss.item()} ({terms})")
             optimizer.zero_grad(set_to_none=True)
@@ -189,7 +238,7 @@ def _load_init(model: VectorMapNet, path: str | os.PathLike, model_table: dict) 
 
 #: [map_train] fields that may change on --resume: they shape the rest of the schedule, and
 #: _check_schedule_change verifies that the steps already taken are unaffected.
-SCHEDULE_FIELDS = ("epochs", "finetune_epochs", "decay_epochs", "val_every", "checkpoint_every")
+SCHEDULE_FIELDS = ("epochs", "finetune_epochs", "generator_epochs", "decay_epochs", "val_every", "checkpoint_every")
 
 
 def _check_schedule_change(state: dict, config: dict, new: MapTrainConfig, num_frames: int, seed: int,
@@ -208,10 +257,10 @@ def _check_schedule_change(state: dict, config: dict, new: MapTrainConfig, num_f
         raise ValueError(f"{path}: --resume with different [map_train] {', '.join(changed)} than the checkpoint "
                          f"was trained with (only {', '.join(SCHEDULE_FIELDS)} may change)")
     done = state["epoch"]
-    if done > new.epochs + new.finetune_epochs:
+    if done > new.epochs + new.finetune_epochs + new.generator_epochs:
         raise ValueError(f"{path}: the checkpoint has {done} epochs, more than the new schedule's "
-                         f"{new.epochs + new.finetune_epochs}")
-    if any((epoch < old.epochs) != (epoch < new.epochs) for epoch in range(done)):
+                         f"{new.epochs + new.finetune_epochs + new.generator_epochs}")
+    if any(stage_of(old, epoch) != stage_of(new, epoch) for epoch in range(done)):
         raise ValueError(f"{path}: the new schedule would have trained the finished epochs in another stage")
     steps_per_epoch = len(epoch_batches(num_frames, new, seed, 0, 0, world))
     if any(learning_rate(old, s, steps_per_epoch) != learning_rate(new, s, steps_per_epoch)

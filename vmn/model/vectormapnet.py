@@ -14,9 +14,9 @@ from torch import nn
 from vmn.model.bev import BEVFeatureExtractor
 from vmn.model.config import MapModelConfig
 from vmn.model.criterion import SetCriterion
-from vmn.model.data import Batch, FrameEncoder
+from vmn.model.data import Batch, FrameEncoder, Targets
 from vmn.model.detector import MapElementDetector
-from vmn.model.generator import PolylineGenerator, augment_vertices, polyline_from_tokens
+from vmn.model.generator import PolylineGenerator, augment_vertices, jitter_keypoints, polyline_from_tokens
 from vmn.types import Frame, MapElement, VectorMap
 
 
@@ -50,7 +50,8 @@ class VectorMapNet(nn.Module):
         """Training loss. Stage 1: detector + generator teacher-forced on GT keypoints.
         Stage 2: the generator alone, conditioned on the matched predicted keypoints; with
         ``keypoint_gate`` > 0 (metres) only on those within it of the truth on every axis, and on
-        the true keypoints elsewhere (``MapTrainConfig.finetune_keypoint_gate``)."""
+        the true keypoints elsewhere (``MapTrainConfig.finetune_keypoint_gate``). Stage 3 (the
+        generator alone on cached BEV features) calls ``generation_loss`` directly."""
         if stage == 2:
             with torch.no_grad():
                 levels = self.bev(batch)
@@ -60,46 +61,65 @@ class VectorMapNet(nn.Module):
             levels = self.bev(batch)
             outputs = self.detector(levels)
             det_loss, terms, matches = self.criterion.detection(outputs, batch.targets)
-        batch_index, labels, keypoints, tokens, lengths = [], [], [], [], []
+        if stage != 2:
+            gen_loss = self.generation_loss(levels[0], batch.targets)
+            terms = {"det": det_loss.item(), **terms, "gen": gen_loss.item()}
+            return det_loss + gen_loss, terms
+        predicted = []
         for b, (target, (rows, cols)) in enumerate(zip(batch.targets, matches)):
-            if stage == 2:
-                predicted, true = outputs[-1]["keypoints"][b, rows].detach(), target.keypoints[cols]   # [M, k, 2]
-                if keypoint_gate > 0:
-                    error = ((predicted - true).abs() * predicted.new_tensor(self.criterion.window_size))  # metres
-                    near = (error <= keypoint_gate).flatten(1).all(1)                                      # [M]
-                    predicted = torch.where(near[:, None, None], predicted, true)
-                keypoints.append(predicted)
-                order = cols
+            found, true = outputs[-1]["keypoints"][b, rows].detach(), target.keypoints[cols]   # [M, k, 2]
+            if keypoint_gate > 0:
+                error = ((found - true).abs() * found.new_tensor(self.criterion.window_size))  # metres
+                near = (error <= keypoint_gate).flatten(1).all(1)                              # [M]
+                found = torch.where(near[:, None, None], found, true)
+            predicted.append((cols, found))
+        gen_loss = self.generation_loss(levels[0], batch.targets, predicted)
+        return gen_loss, {"det": det_loss.item(), **terms, "gen": gen_loss.item()}
+
+    def generation_loss(self, bev: torch.Tensor, targets: list[Targets],
+                        predicted: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> torch.Tensor:
+        """The generator's token loss over a batch, teacher-forced. bev [B, d, H, W] (level 0);
+        targets: each frame's truth. Lines are drawn from the true keypoints (jittered in training
+        when ``generator.keypoint_noise`` is set) or, with ``predicted`` (stage 2), from each frame's
+        (true element indices [M], their matched predicted keypoints [M, k, 2])."""
+        batch_index, labels, keypoints, tokens, lengths = [], [], [], [], []
+        for b, target in enumerate(targets):
+            if predicted is None:
+                order, points = torch.arange(len(target.labels), device=target.labels.device), target.keypoints
             else:
-                keypoints.append(target.keypoints)
-                order = torch.arange(len(target.labels), device=target.labels.device)
+                order, points = predicted[b]
             batch_index.append(torch.full((len(order),), b, dtype=torch.int64, device=order.device))
             labels.append(target.labels[order])
+            keypoints.append(points)
             tokens.append(target.tokens[order])
             lengths.append(target.lengths[order])
         batch_index, labels = torch.cat(batch_index), torch.cat(labels)
         keypoints, tokens, lengths = torch.cat(keypoints), torch.cat(tokens), torch.cat(lengths)
+        if not len(tokens):  # no ground-truth element in the batch: a zero that still reaches every weight (DDP)
+            return sum(p.sum() for p in self.generator.parameters()) * 0.0
         # Most lines end long before max_vertices: every step past the batch's longest is padding
         # that causal attention never lets an earlier step see, so dropping it changes no logit.
-        tokens = tokens[:, : int(lengths.max())] if len(lengths) else tokens
+        tokens = tokens[:, : int(lengths.max())]
         gen = self.config.generator
         inputs = augment_vertices(tokens, lengths, gen.noise_prob, gen.noise_std, self.config.grid) \
             if self.training and gen.noise_prob > 0 else tokens
-        if len(tokens):
-            logits = self.generator(levels[0], batch_index, labels, keypoints, inputs)
-            gen_loss = self.criterion.generation(logits, tokens, lengths)
-        else:  # no ground-truth element in the batch: a zero that still reaches every generator weight (DDP)
-            gen_loss = sum(p.sum() for p in self.generator.parameters()) * 0.0
-        terms = {"det": det_loss.item(), **terms, "gen": gen_loss.item()}
-        loss = gen_loss if stage == 2 else det_loss + gen_loss
-        return loss, terms
+        if self.training and predicted is None and any(gen.keypoint_noise):
+            keypoints = jitter_keypoints(keypoints, gen.keypoint_noise, self.criterion.window_size)
+        logits = self.generator(bev, batch_index, labels, keypoints, inputs)
+        return self.criterion.generation(logits, tokens, lengths)
 
     @torch.no_grad()
     def predict_batch(self, batch: Batch, rng: torch.Generator | None = None,
                       use_cache: bool = True) -> list[VectorMap]:
         """Detections above ``score_threshold`` (at most ``max_elements`` a frame) -> decoded polylines."""
+        return self.predict_from_bev(batch, self.bev(batch), rng, use_cache)
+
+    @torch.no_grad()
+    def predict_from_bev(self, batch: Batch, levels: list[torch.Tensor], rng: torch.Generator | None = None,
+                         use_cache: bool = True) -> list[VectorMap]:
+        """``predict_batch`` from the BEV levels ``self.bev(batch)`` already computed
+        (``predict-map --bev-out`` keeps level 0)."""
         det, gen = self.config.detector, self.config.generator
-        levels = self.bev(batch)
         last = self.detector(levels)[-1]
         # NaN logits never pass the score threshold and infinite ones always do: either way the
         # map would look like an answer (no element, or every query one).
