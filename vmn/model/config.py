@@ -146,7 +146,7 @@ class MapTrainConfig:
     finetune_epochs: int = 0                           # stage 2: generator on predicted keypoints
     # Stage 3: the generator alone, teacher-forced on true keypoints, reading the BEV features that
     # `predict-map --bev-out` cached for the training frames (`train-map --bev-features`): an
-    # encoder-free step costs about a tenth of a stage-1 step. The features must come from this
+    # encoder-free step takes about a quarter of a stage-1 step's time. The features must come from this
     # model's BEV extractor, so stage 3 follows a warm start (--init-from), not a stage 1.
     generator_epochs: int = 0
     # Stage 2 draws a line from its matched prediction's keypoints only where each of them is within
