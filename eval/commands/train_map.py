@@ -68,6 +68,9 @@ def run(args: argparse.Namespace, config: RunConfig) -> int:
                                "train_frames": len(frames)} for root, frames in zip(args.extra_data, splits[1:])]
     bev_features = None
     if args.bev_features is not None:
+        if not train_cfg.generator_epochs:
+            raise ValueError("--bev-features: only stage 3 reads it, and this schedule has none "
+                             "(set map_train.generator_epochs)")
         bev_features = BevFeatures(args.bev_features)
         card["bev_features"] = str(args.bev_features)
     summary = train(model_cfg, train_cfg, train_frames, val_frames, args.out, seed=args.seed, resume=args.resume,

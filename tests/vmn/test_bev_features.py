@@ -183,6 +183,9 @@ def test_cli_exports_features_and_refuses_a_damaged_folder(frames, trained, tmp_
     (tmp_path / "bev" / "bev.shard-1-of-2.npy").write_bytes(b"not an array")
     capsys.readouterr()
     config = str(Path(__file__).resolve().parents[2] / "configs" / "quick.toml")
-    assert cli.main(["train-map", "--config", config, "--data", str(tmp_path), "--out", str(tmp_path / "run"),
-                     "--bev-features", str(tmp_path / "bev"), "--no-progress"]) == 2
+    train_map = ["train-map", "--config", config, "--data", str(tmp_path), "--out", str(tmp_path / "run"),
+                 "--bev-features", str(tmp_path / "bev"), "--no-progress"]
+    assert cli.main(train_map) == 2
+    assert "only stage 3 reads it" in capsys.readouterr().err
+    assert cli.main([*train_map, "--set", "map_train.epochs=0", "--set", "map_train.generator_epochs=1"]) == 2
     assert "unreadable BEV features" in capsys.readouterr().err
