@@ -41,6 +41,8 @@ def main() -> int:
     if not frames:
         parser.error(f"{args.data}: the {args.split} split has no frames")
 
+    sizes: list[float] = []   # bytes a frame, one per exported run
+
     def plain() -> None:
         predict_frames(model, frames)
 
@@ -51,7 +53,6 @@ def main() -> int:
             size = writer.close().stat().st_size
             sizes.append(size / len(frames))
 
-    sizes: list[float] = []
     plain()   # warm-up
     times = {"predict-map": [], "predict-map --bev-out": []}
     for _ in range(args.repeats):

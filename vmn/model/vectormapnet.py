@@ -52,12 +52,7 @@ class VectorMapNet(nn.Module):
         ``keypoint_gate`` > 0 (metres) only on those within it of the truth on every axis, and on
         the true keypoints elsewhere (``MapTrainConfig.finetune_keypoint_gate``). Stage 3 (the
         generator alone on cached BEV features) calls ``generation_loss`` directly."""
-        if stage == 2:
-            with torch.no_grad():
-                levels = self.bev(batch)
-                outputs = self.detector(levels)
-                det_loss, terms, matches = self.criterion.detection(outputs, batch.targets)
-        else:
+        with torch.set_grad_enabled(torch.is_grad_enabled() and stage != 2):   # stage 2: encoder and detector frozen
             levels = self.bev(batch)
             outputs = self.detector(levels)
             det_loss, terms, matches = self.criterion.detection(outputs, batch.targets)
