@@ -6,7 +6,8 @@ Stages (each skipped when its inputs have not changed, see ``eval/stages.py``):
    hash of its config and seed;
 2. ``train-map``: VectorMapNet, unless ``benchmark.checkpoints`` holds a ``map.pt``
    trained for this map config, or ``--pred-maps`` brings another model's maps;
-3. ``predict-map``: predicted maps for every split (``maps/pred-<split>.jsonl``);
+3. ``predict-map``: predicted maps for every split (``maps/pred-<split>.jsonl``), and with
+   ``benchmark.bev_settings`` the map model's BEV features from the same pass (``maps/bev-<split>/``);
 4. ``train-forecast-<source>``: one forecaster per map setting (or the shipped one);
 5. ``evaluate``: map AP; every forecaster and the constant-velocity / turn-rate
    baselines on the *same* test samples; paired comparisons; gap closure; the
@@ -17,6 +18,7 @@ Stages (each skipped when its inputs have not changed, see ``eval/stages.py``):
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import shutil
 import time
@@ -38,10 +40,11 @@ from eval.sensitivity import sensitivity_sweep
 from eval.stages import Stages, key_hash
 from eval.stats import gap_closure
 from forecasting.baselines import BASELINES
+from forecasting.bev_tokens import with_bev
 from forecasting.evaluate import score
 from forecasting.frames_io import load_split
 from forecasting.inference import load_model as load_forecaster
-from forecasting.map_sources import PREDICTED_SOURCES, NoMap, forecaster_source
+from forecasting.map_sources import PREDICTED_SOURCES, NoMap, forecaster_source, reads_bev
 from forecasting.metrics import forecast_errors
 from forecasting.samples import extract_samples, extract_training_samples, with_maps
 from forecasting.train import train as train_forecaster
@@ -52,6 +55,7 @@ from vmn.datasets import open_dataset
 from vmn.datasets.synthetic import split_fingerprint
 from vmn.io import atomic_output, file_hash, read_maps, write_json, write_maps
 from vmn.metrics import map_ap
+from vmn.model.bev_features import BevFeatures, BevFeatureWriter
 from vmn.model.checkpoint import load_model as load_map_model
 from vmn.model.predict import predict_frames
 from vmn.model.train import train as train_map_model
@@ -65,7 +69,13 @@ SPLITS = ("train", "val", "test")
 # (name, baseline, setting): the paired differences setting - baseline; a pair with a setting the run
 # lacks is left out.
 PAIRED = (("pred_vs_none", "none", "pred"), ("gt_vs_none", "none", "gt"), ("pred_vs_gt", "gt", "pred"),
-          ("pred_vs_pred-noscore", "pred-noscore", "pred"))
+          ("pred_vs_pred-noscore", "pred-noscore", "pred"), ("pred+bev_vs_pred", "pred", "pred+bev"),
+          ("pred+bev_vs_none", "none", "pred+bev"), ("bev_vs_none", "none", "bev"))
+# The forecaster each warm-started setting begins from ([forecast_pred] init = "gt"): its twin
+# without what it adds, the predicted-map ones from the GT-map model, bev from the no-map one.
+WARM_START_FROM = {"pred": "gt", "pred-noscore": "gt", "pred+bev": "gt", "bev": "none"}
+# The settings whose gap closure (traj - setting) / (traj - gt) the run reports beside pred's.
+BEV_GAP_SETTINGS = ("pred+bev", "bev")
 GAP_METRICS = ("minADE", "minFDE", "MR")
 
 
@@ -127,13 +137,18 @@ def _run_benchmark(config: RunConfig, out_dir: str | Path, seed: int, retrain: b
 
     forecaster_paths: dict[str, Path] = {}
     for source in bench.forecast_settings:   # gt before pred: a warm-started pred begins from it
-        forecaster_paths[source] = _forecaster(run, source, frames, pred_paths, map_pt, forecaster_paths.get("gt"))
+        forecaster_paths[source] = _forecaster(run, source, frames, pred_paths, map_pt,
+                                               forecaster_paths.get(WARM_START_FROM.get(source)))
     metrics["run"]["forecasters"] = {source: file_hash(path) for source, path in forecaster_paths.items()}
     forecasters = {source: load_forecaster(path) for source, path in forecaster_paths.items()}
-    forecasting, errors, test_samples = _evaluate_forecasters(run, forecasters, frames["test"], pred_paths["test"])
+    forecasting, errors, test_samples = _evaluate_forecasters(run, forecasters, frames["test"], pred_paths)
     metrics["forecasting"] = forecasting
     metrics["gap_closure"] = {m: gap_closure(forecasting["none"][m], forecasting["pred"][m], forecasting["gt"][m])
                               for m in GAP_METRICS}
+    bev_gap = {setting: {m: gap_closure(forecasting["none"][m], forecasting[setting][m], forecasting["gt"][m])
+                         for m in GAP_METRICS} for setting in BEV_GAP_SETTINGS if setting in forecasting}
+    if bev_gap:
+        metrics["gap_closure_bev"] = bev_gap
     metrics["paired"] = {name: {m: paired_comparison(errors[a][m], errors[b][m], seed=seed)
                                 for m in ("minADE", "minFDE", "MR")} for name, a, b in PAIRED if a in errors and b in errors}
     metrics["sensitivity"] = sensitivity_sweep(run, forecasters["gt"], frames["test"], test_samples["none"], gt_test)
@@ -207,8 +222,12 @@ def _generate(run: RunContext, splits: tuple[str, ...], stage: str = "generate")
 
 def _predicted_maps(run: RunContext, pred_maps) -> tuple[dict, Path | None]:
     """Paths of predicted maps per split (a given file holding all splits, or VectorMapNet's), and
-    the VectorMapNet checkpoint (None with ``--pred-maps``)."""
+    the VectorMapNet checkpoint (None with ``--pred-maps``). With ``benchmark.bev_settings`` the
+    paths also name each predicted split's BEV feature folder, ``bev-<split>``."""
     if pred_maps is not None:
+        if run.bench.bev_settings:
+            raise ValueError("benchmark.bev_settings: maps given with --pred-maps come without the mapper's BEV "
+                             "features; run the BEV settings on VectorMapNet's maps (no --pred-maps)")
         given = [Path(p) for p in ([pred_maps] if isinstance(pred_maps, (str, Path)) else pred_maps)]
         for path in given:
             if not path.is_file():
@@ -221,10 +240,13 @@ def _predicted_maps(run: RunContext, pred_maps) -> tuple[dict, Path | None]:
     map_pt = _map_checkpoint(run)
     # Train and val maps only feed the training of the predicted-map forecaster: with a shipped
     # one, the test split is all there is to predict.
-    predicted = [source for source in run.bench.forecast_settings if source in PREDICTED_SOURCES]
+    predicted = [source for source in run.bench.forecast_settings if source in PREDICTED_SOURCES or reads_bev(source)]
     needed = ("test",) if all(shipped_forecaster(source, run.config, run.stages, map_pt)
                               for source in predicted) else SPLITS
     paths = {split: run.out_dir / "maps" / f"pred-{split}.jsonl" for split in needed}
+    bev = run.bench.bev_settings
+    if bev:
+        paths.update({f"bev-{split}": run.out_dir / "maps" / f"bev-{split}" for split in needed})
     inference = run.config.map_model   # the run's score threshold and decoding
     device = run.bench.torch_device
 
@@ -232,14 +254,23 @@ def _predicted_maps(run: RunContext, pred_maps) -> tuple[dict, Path | None]:
         model = load_map_model(map_pt, inference=inference).to(device)
         workers = run.bench.workers if device.type == "cpu" else 1
         for split in needed:
-            write_maps(paths[split], predict_frames(model, open_dataset(run.data_dir, split), progress=True,
-                                                    workers=workers, seed=run.seed))
+            frames = open_dataset(run.data_dir, split)
+            writer = BevFeatureWriter(paths[f"bev-{split}"], model, len(frames),
+                                      checkpoint_sha256=hashlib.sha256(map_pt.read_bytes()).hexdigest()) if bev else None
+            write_maps(paths[split], predict_frames(model, frames, progress=True, workers=workers, seed=run.seed,
+                                                    bev_writer=writer))
+            if writer is not None:
+                writer.close()
 
     key = {"checkpoint": file_hash(map_pt), "data": run.data_hash, "splits": list(needed),
            "inference": map_inference(run.config)}
     if inference.generator.decoding == "top_p":
         key["seed"] = run.seed   # the maps are drawn with it
-    run.stages.run("predict-map", key, list(paths.values()), predict)
+    outputs = [paths[split] for split in needed]
+    if bev:   # a run without the BEV settings keeps the key and outputs it had before them
+        key["bev_features"] = True
+        outputs += [paths[f"bev-{split}"] / "bev.json" for split in needed]
+    run.stages.run("predict-map", key, outputs, predict)
     return paths, map_pt
 
 
@@ -260,18 +291,23 @@ def _map_checkpoint(run: RunContext) -> Path:
 
 
 def _forecaster(run: RunContext, source: str, frames: dict, pred_paths: dict, map_pt: Path | None,
-                gt_model: Path | None) -> Path:
+                warm_model: Path | None) -> Path:
     """The ``source`` forecaster's checkpoint: the shipped one if it matches this run, else
-    trained (``pred`` as ``[forecast_pred]`` says: from scratch or from ``gt_model``)."""
+    trained (``pred`` and the BEV settings as ``[forecast_pred]`` says: from scratch or from
+    ``warm_model``, the ``WARM_START_FROM`` forecaster)."""
     config, bench, seed = run.config, run.bench, run.seed
     shipped = shipped_forecaster(source, config, run.stages, map_pt)
     if shipped is not None:
         return shipped
     init_from = None
-    predicted = source in PREDICTED_SOURCES
-    if predicted:
+    predicted, bev = source in PREDICTED_SOURCES, reads_bev(source)
+    if predicted or bev:
         config, init = pred_forecast_setup(config)
-        init_from = gt_model if init == "gt" else None
+        init_from = warm_model if init == "gt" else None
+    features = {split: BevFeatures(pred_paths[f"bev-{split}"]) for split in ("train", "val")} if bev else {}
+    if bev:   # the attention reads as many channels as the run's map model writes
+        channels = features["train"].shape[0]
+        config = config.with_tables(forecast_model={**config.table("forecast_model"), "bev_channels": channels})
     init_hash = file_hash(init_from) if init_from is not None else None
     tables = {name: config.table(name) for name in ("forecast_model", "forecast_train", "forecast_data")}
     run_dir = run.out_dir / f"forecast-{source}"
@@ -279,7 +315,9 @@ def _forecaster(run: RunContext, source: str, frames: dict, pred_paths: dict, ma
            "pred": file_hash(pred_paths["train"]) if predicted else None}
     if init_hash is not None:   # a model that begins from nothing keeps the key it had before warm starts
         key["init_from"] = init_hash
-    extra = bench.extra_scenes(seed) if not predicted else None
+    if bev:
+        key["bev_weights"] = features["train"].fingerprint
+    extra = bench.extra_scenes(seed) if not (predicted or bev) else None
     if extra is not None:       # without extra scenes a model keeps the key it had before them
         key["extra_scenes"] = extra
 
@@ -292,19 +330,23 @@ def _forecaster(run: RunContext, source: str, frames: dict, pred_paths: dict, ma
             extra_run = dataclasses.replace(run, config=extra_scenes_config(config, extra["scenes"]), seed=extra["seed"])
             extra_dir = _generate(extra_run, ("train",), stage="generate-extra")
             train_frames = train_frames + load_split(extra_dir, "train")
-        train_forecaster(extract_training_samples(train_frames, map_source, run.forecast_data),
-                         extract_samples(frames["val"], val_source, run.forecast_data), model_config,
-                         config.forecast_train,
+        train_samples = extract_training_samples(train_frames, map_source, run.forecast_data)
+        val_samples = extract_samples(frames["val"], val_source, run.forecast_data)
+        if bev:
+            train_samples = with_bev(train_samples, features["train"], model_config.bev_points)
+            val_samples = with_bev(val_samples, features["val"], model_config.bev_points)
+        train_forecaster(train_samples, val_samples, model_config, config.forecast_train,
                          run.forecast_data, run_dir, source, seed=seed, resume=True, init_from=init_from,
-                         device=bench.torch_device)
+                         device=bench.torch_device, bev_weights=key.get("bev_weights"))
 
     run.stages.run(f"train-forecast-{source}", key, [run_dir / "model.pt"], work, work_dir=run_dir)
     return run_dir / "model.pt"
 
 
-def _evaluate_forecasters(run: RunContext, forecasters: dict, test_frames: list, pred_test_path: Path):
+def _evaluate_forecasters(run: RunContext, forecasters: dict, test_frames: list, pred_paths: dict):
     """Every model and baseline on the same test samples (same frames, same agents)."""
     data_config, seed = run.forecast_data, run.seed
+    pred_test_path = pred_paths["test"]
     results, errors, samples_by_source = {}, {}, {}
     # Cut once: every setting scores the same agents, only their maps differ.
     without_map = extract_samples(test_frames, NoMap(), data_config)
@@ -313,6 +355,10 @@ def _evaluate_forecasters(run: RunContext, forecasters: dict, test_frames: list,
         map_source = forecaster_source(model.model.config, source,
                                        pred_maps=pred_test_path if source in PREDICTED_SOURCES else None)
         samples = with_maps(without_map, test_frames, map_source)
+        if model.uses_bev:
+            features = BevFeatures(pred_paths["bev-test"])
+            model.check_bev(features.fingerprint)
+            samples = with_bev(samples, features, model.model.config.bev_points)
         samples_by_source[source] = samples
         trajs, probs = model.predict_samples(samples)
         results[source] = score(trajs, probs, gt, seed)

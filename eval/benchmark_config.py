@@ -58,6 +58,13 @@ class BenchmarkConfig:
     # on the predicted maps with every score set to 1, so that the report says what the mapper's
     # instance and vertex confidences buy the forecaster. The closed loop keeps the scored maps.
     score_ablation: bool = False
+    # The settings pred+bev and bev (forecasting/map_sources.py, forecasting/bev_tokens.py): two more
+    # forecasters that attend to the map model's BEV features, with and without its vector map.
+    # predict-map writes the features in the same pass as the maps (maps/bev-<split>/); pred+bev
+    # begins like pred (from the GT-map forecaster, [forecast_pred]), bev from the no-map one. Not
+    # with --pred-maps (another mapper's maps come without features). The closed loop stays on
+    # vector maps.
+    bev_settings: bool = False
 
     def __post_init__(self):
         from eval.resources import resolve_path
@@ -105,8 +112,9 @@ class BenchmarkConfig:
     @property
     def forecast_settings(self) -> tuple[str, ...]:
         """The map settings the run trains a forecaster for, in training order (gt before the
-        predicted ones: a warm-started predicted-map forecaster begins from it)."""
-        return ("none", "gt", "pred") + (("pred-noscore",) if self.score_ablation else ())
+        predicted ones: a warm-started predicted-map forecaster begins from it; none before bev)."""
+        return (("none", "gt", "pred") + (("pred-noscore",) if self.score_ablation else ())
+                + (("pred+bev", "bev") if self.bev_settings else ()))
 
     def extra_scenes(self, seed: int) -> dict | None:
         """The forecasters' extra training scenes of a run with ``seed``: {"scenes", "seed"}, or None."""

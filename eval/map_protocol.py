@@ -48,9 +48,11 @@ def with_protocol(config: RunConfig, classes: tuple[str, ...]) -> RunConfig:
 
 def protocol_summary(config: RunConfig, classes: tuple[str, ...]) -> dict:
     """What ``metrics.json`` says of the protocol: its name, classes, and what each setting reads."""
+    from forecasting.map_sources import reads_vector_map
+
     lanes = config.forecast_model.lane_centres
     return {"name": protocol_name(classes), "classes": list(classes), "lane_centres": lanes,
-            "settings": {source: [] if source == "none" else list(classes)
+            "settings": {source: list(classes) if reads_vector_map(source) else []
                          for source in (*config.benchmark.forecast_settings, "perturbed")}}
 
 

@@ -102,6 +102,10 @@ def shipped_forecaster(source: str, config: RunConfig, stages, map_pt: Path | No
     predictions of this run's map checkpoint (a new map model makes the old predicted-map
     forecaster stale), so none is shipped for another mapper's maps (``--pred-maps``).
     """
+    from forecasting.map_sources import reads_bev
+
+    if reads_bev(source):   # it learnt on one map model's BEV features: a run trains its own
+        return None
     bench, init_hash = config.benchmark, None
     predicted = source in PREDICTED_SOURCES
     if predicted:

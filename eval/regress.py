@@ -37,8 +37,8 @@ BASELINE_SCHEMA_VERSION = 1
 #: (pattern on the dotted path, better direction, abs_tol, rel_tol)
 DEFAULT_TRACKED = [
     (r"map\.(chamfer|frechet)\.mAP", "higher", 0.02, 0.0),
-    (r"forecasting\.[a-z_0-9-]+\.(minADE|minFDE|brier_minFDE)", "lower", 0.02, 0.03),
-    (r"forecasting\.[a-z_0-9-]+\.(MR|MR_nuscenes)", "lower", 0.02, 0.0),
+    (r"forecasting\.[a-z_0-9+-]+\.(minADE|minFDE|brier_minFDE)", "lower", 0.02, 0.03),
+    (r"forecasting\.[a-z_0-9+-]+\.(MR|MR_nuscenes)", "lower", 0.02, 0.0),
     (r"closed_loop\.[a-z_0-9]+\.score", "higher", 0.03, 0.0),
 ]
 #: The values a metric can take, by pattern on the last part of its dotted path: (pattern, low,

@@ -14,7 +14,9 @@ from eval.verdict import PAPER_GAP_CLOSURE, PAPER_TABLE_4, render_verdict
 
 SETTING_NAMES = {"cv": "constant velocity (no learning)", "ctrv": "constant turn rate (no learning)",
                  "none": "trajectories only", "gt": "+ ground-truth map", "pred": "+ predicted map",
-                 "pred-noscore": "+ predicted map, scores set to 1"}
+                 "pred-noscore": "+ predicted map, scores set to 1",
+                 "pred+bev": "+ predicted map + the mapper's BEV features",
+                 "bev": "+ the mapper's BEV features, no vector map"}
 FORECAST_COLUMNS = ("minADE", "minFDE", "MR", "MR_nuscenes", "brier_minFDE")
 CLOSED_LOOP_COLUMNS = ("episodes", "score", "at_fault_collisions", "drivable_area_compliance",
                        "progress", "min_ttc", "comfort")
@@ -121,11 +123,17 @@ def _forecast_section(metrics: dict) -> list[str]:
         changed = ", ".join(f"{k} {v}" for k, v in warm.get("train", {}).items()) or "none"
         lines += ["", "The predicted-map forecaster began from the ground-truth-map one (`[forecast_pred] init = "
                   f"\"gt\"`; its own `[forecast_train]` fields: {changed})."]
+        if "bev" in settings:
+            lines += ["The BEV forecasters began the same way: the predicted map + BEV one from the ground-truth-map "
+                      "forecaster, the BEV-only one from the trajectories-only forecaster, their BEV attention fresh."]
     closure = metrics.get("gap_closure")
     if closure:
         lines += ["", "Gap closure (traj - pred) / (traj - gt): "
                   + ", ".join(f"{k} {_num(v, 2)} (paper {PAPER_GAP_CLOSURE.get(k, float('nan')):.2f})"
                               for k, v in closure.items())]
+    for setting, values in (metrics.get("gap_closure_bev") or {}).items():
+        lines += ["", f"Gap closure of {SETTING_NAMES.get(setting, setting)}, (traj - {setting}) / (traj - gt): "
+                  + ", ".join(f"{k} {_num(v, 2)}" for k, v in values.items())]
     lines += ["", "The paper's nuScenes numbers, for the shape: "
               + "; ".join(f"{SETTING_NAMES[k]} {v['minADE']:.3f} / {v['minFDE']:.3f} / {100 * v['MR']:.1f}"
                           for k, v in PAPER_TABLE_4.items()) + " (minADE / minFDE / MR%)."]

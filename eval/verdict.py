@@ -82,6 +82,35 @@ def headline(metrics: dict) -> str | None:
     if found is not None:
         text += (f" The mapper's confidences (instance and vertex scores) against the same maps with every "
                  f"score 1: {found}.")
+    return text + _bev_sentence(metrics)
+
+
+#: The ways a forecaster can consume the mapper, as the verdict names them.
+CONSUMERS = {"pred": "its vector map", "pred-noscore": "its vector map without scores",
+             "pred+bev": "its vector map and its BEV features", "bev": "its BEV features alone"}
+
+
+def _bev_sentence(metrics: dict) -> str:
+    """What attending to the mapper's BEV features buys (benchmark.bev_settings), and which way of
+    consuming the mapper gives the lowest minFDE; "" for a run without the BEV settings."""
+    settings, paired = metrics.get("forecasting", {}), metrics.get("paired", {})
+    if "pred+bev" not in settings and "bev" not in settings:
+        return ""
+    text = ""
+    found = _paired_finding(paired.get("pred+bev_vs_pred", {}).get("minFDE"),
+                            ("not significant", "the BEV features help", "the BEV features hurt"))
+    if found is not None:
+        text += f" The mapper's BEV features on top of its vector map, against the vector map alone: {found}."
+    found = _paired_finding(paired.get("bev_vs_none", {}).get("minFDE"),
+                            ("not significant", "they help", "they hurt"))
+    if found is not None:
+        text += f" The BEV features alone, against trajectories only: {found}."
+    scored = {name: settings[name]["minFDE"] for name in CONSUMERS
+              if _finite(settings.get(name, {}).get("minFDE"))}
+    if scored:
+        best = min(scored, key=scored.get)
+        text += (f" Of the ways to consume the mapper, {CONSUMERS[best]} gives the lowest minFDE "
+                 f"({scored[best]:.3f} m); the closed loop drives on vector maps only.")
     return text
 
 

@@ -10,10 +10,11 @@ Two files per run:
   ``train_config``.
 
 ``meta`` holds what rebuilds the model: ``model_config`` and ``data_config``
-(dicts of the dataclasses), ``use_map``, ``map_source``, ``history_steps``,
-``future_steps``; and ``init_from``, the file hash (``vmn.io.file_hash``) of the
-model a warm-started run began from, or None. Only tensors and plain Python values
-are stored, so the safe loader reads everything.
+(dicts of the dataclasses), ``use_map``, ``use_bev`` (absent before the BEV attention: False),
+``map_source``, ``history_steps``, ``future_steps``; ``bev_weights``, the fingerprint of the
+BEV extractor whose features a BEV-reading model learnt on (else None); and ``init_from``, the
+file hash (``vmn.io.file_hash``) of the model a warm-started run began from, or None. Only
+tensors and plain Python values are stored, so the safe loader reads everything.
 """
 from __future__ import annotations
 

@@ -10,6 +10,11 @@ steps, P polylines, V vertices per polyline):
 - ``map``             [B, P, V, MAP_FEATURES] per-vertex features (below); absent without a map
 - ``map_valid``       [B, P]        bool
 - ``future``          [B, F, 2]     ground truth, when the samples have it
+- ``bev``             [B, T, C]     float16, the mapper's BEV features at T agent-frame points
+                                    (``bev_tokens.py``); only for a forecaster that reads them
+- ``bev_valid``       [B, T]        bool; False where a point lies outside the mapper's window
+- ``bev_points``      [B, T, 2]     those points, agent frame, metres (the same for every sample
+                                    until mirroring flips their y)
 
 Per-vertex map features: x, y, the unit direction to the next vertex (dx, dy),
 the vertex's score, the element's instance score, and a one-hot of its label
@@ -146,8 +151,11 @@ def encode_maps(maps: Sequence[VectorMap], max_polylines: int, points_per_polyli
 
 def collate(samples: Sequence[ForecastSample], max_neighbors: int, max_polylines: int,
             points_per_polyline: int, with_future: bool = True,
-            forward_classes: Sequence[str] = ()) -> dict[str, torch.Tensor]:
-    """Stack samples into one batch (see the module docstring; ``forward_classes`` as in ``encode_maps``)."""
+            forward_classes: Sequence[str] = (), bev_points: np.ndarray | None = None) -> dict[str, torch.Tensor]:
+    """Stack samples into one batch (see the module docstring; ``forward_classes`` as in ``encode_maps``).
+
+    ``bev_points`` [T, 2]: the points the samples' BEV features were read at; given, every sample
+    must carry them (``bev_tokens.with_bev``)."""
     if len(samples) == 0:
         raise ValueError("collate: no samples")
     has_map = {s.map is not None for s in samples}
@@ -178,6 +186,13 @@ def collate(samples: Sequence[ForecastSample], max_neighbors: int, max_polylines
             features[first:first + len(chunk)], valid[first:first + len(chunk)] = encode_maps(
                 [s.map for s in chunk], max_polylines, points_per_polyline, forward_classes)
         batch["map"], batch["map_valid"] = torch.from_numpy(features), torch.from_numpy(valid)
+    if bev_points is not None:
+        if any(s.bev is None or len(s.bev) != len(bev_points) for s in samples):
+            raise ValueError(f"collate: every sample needs BEV features at the forecaster's {len(bev_points)} points")
+        batch["bev"] = torch.from_numpy(np.stack([s.bev for s in samples]))
+        batch["bev_valid"] = torch.from_numpy(np.stack([s.bev_valid for s in samples]))
+        batch["bev_points"] = torch.from_numpy(np.broadcast_to(bev_points.astype(np.float32),
+                                                               (b, *bev_points.shape)).copy())
     if with_future:
         batch["future"] = torch.from_numpy(np.stack([s.future for s in samples]).astype(np.float32))
     return batch
@@ -188,8 +203,9 @@ def index_batch(batch: dict[str, torch.Tensor], index: torch.Tensor) -> dict[str
 
 
 # The features that change sign when a sample is mirrored across its agent's heading (y -> -y):
-# y and sin(heading) of histories, y and the direction's dy of map vertices, y of the future.
-MIRRORED_COLUMNS = {"history": (1, 3), "neighbors": (1, 3), "map": (1, 3), "future": (1,)}
+# y and sin(heading) of histories, y and the direction's dy of map vertices, y of the future, y of
+# the points the BEV features were read at (the features themselves stay: bev_tokens.py).
+MIRRORED_COLUMNS = {"history": (1, 3), "neighbors": (1, 3), "map": (1, 3), "future": (1,), "bev_points": (1,)}
 
 
 def mirrored(batch: dict[str, torch.Tensor], flip: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -41,10 +41,22 @@ FORECAST_SCHEMA_VERSION = 1
 class ForecastModel:
     """A trained forecaster with its sample settings; see the module docstring."""
 
-    def __init__(self, model: Forecaster, data_config: ForecastDataConfig, map_source: str):
+    def __init__(self, model: Forecaster, data_config: ForecastDataConfig, map_source: str,
+                 bev_weights: str | None = None):
         self.model = model.eval()
         self.data_config = data_config
         self.map_source = map_source
+        self.bev_weights = bev_weights   # the BEV extractor whose features it reads, or None
+
+    @property
+    def uses_bev(self) -> bool:
+        return self.model.use_bev
+
+    def check_bev(self, fingerprint: str | None) -> None:
+        """Refuse BEV features of another extractor than the one this forecaster learnt on."""
+        if self.uses_bev and fingerprint != self.bev_weights:
+            raise ValueError(f"this forecaster (map source {self.map_source!r}) learnt on the BEV features of "
+                             f"another map model's extractor; give it the features of that model, or retrain it")
 
     @property
     def uses_map(self) -> bool:
@@ -59,6 +71,9 @@ class ForecastModel:
                 ego_pose: np.ndarray | None = None, batch_size: int = INFERENCE_BATCH) -> list[Forecast]:
         if not histories:
             return []
+        if self.uses_bev:
+            raise ValueError(f"this forecaster (map source {self.map_source!r}) reads the mapper's BEV features, "
+                             f"which live forecasting (the closed loop) does not give; use a vector-map forecaster")
         if self.uses_map and vector_map is None:
             raise ValueError(f"this forecaster was trained with map source {self.map_source!r}: give it a map")
         world_from_ego = se2_from_pose(np.eye(4) if ego_pose is None else ego_pose)
@@ -88,11 +103,12 @@ def load_model(path: str | os.PathLike) -> ForecastModel:
     try:
         model_config = from_dict(ForecastModelConfig, meta["model_config"], "forecast_model")
         data_config = from_dict(ForecastDataConfig, meta["data_config"], "forecast_data")
-        model = build(model_config, meta["history_steps"], meta["future_steps"], meta["use_map"])
+        model = build(model_config, meta["history_steps"], meta["future_steps"], meta["use_map"],
+                      meta.get("use_bev", False))
         model.load_state_dict(payload["model"])
     except (KeyError, RuntimeError, ValueError) as err:
         raise checkpoint.CheckpointError(f"{path}: checkpoint does not match the model ({err})") from None
-    return ForecastModel(model, data_config, meta["map_source"])
+    return ForecastModel(model, data_config, meta["map_source"], meta.get("bev_weights"))
 
 
 def forecast_records(samples: Sequence[ForecastSample], trajs: np.ndarray, probs: np.ndarray) -> list[dict]:

@@ -1,4 +1,4 @@
-"""Where the forecaster's map comes from: one interface, five sources.
+"""Where the forecaster's map comes from: one interface, seven sources.
 
 A map source is a callable ``source(frame) -> VectorMap | None`` giving the ego's
 map of that frame in its ego frame:
@@ -10,6 +10,13 @@ map of that frame in its ego frame:
   ground truth carries them: the ablation that says what the mapper's confidence buys.
 - ``perturbed``: the ground truth degraded by a named perturbation (``perturb.py``),
   seeded per frame so the same frame always gets the same degraded map.
+- ``pred+bev``: the ``pred`` map, and the forecaster also reads the mapper's BEV features
+  (``bev_tokens.py``: what the mapper saw, not only what it drew);
+- ``bev``: the mapper's BEV features alone, no vector map (the vector source is ``none``).
+
+The BEV features do not come through ``source(frame)``: they join the samples afterwards
+(``bev_tokens.with_bev``), from a folder of ``predict-map --bev-out``; ``reads_bev`` says which
+sources need them and ``reads_vector_map`` which have a vector map at all.
 
 Every source hands out only the classes of its class set (``classes``, the run's protocol,
 ``vmn/protocol.py``): a perturbation acts on the ground truth already cut to them.
@@ -31,12 +38,24 @@ from vmn.lanes import with_lane_centres
 from vmn.protocol import keep_classes
 from vmn.types import LABELS, Frame, VectorMap
 
-MAP_SOURCES = ("none", "gt", "pred", "pred-noscore", "perturbed")
-PREDICTED_SOURCES = ("pred", "pred-noscore")   # the sources that read a predicted-map file
+MAP_SOURCES = ("none", "gt", "pred", "pred-noscore", "perturbed", "pred+bev", "bev")
+PREDICTED_SOURCES = ("pred", "pred-noscore", "pred+bev")   # the sources that read a predicted-map file
+BEV_SOURCES = ("pred+bev", "bev")                          # the sources that read the mapper's BEV features
 
 
+def reads_vector_map(source: str) -> bool:
+    """Whether a forecaster of map source ``source`` has a vector map (and its map aggregator)."""
+    return source not in ("none", "bev")
+
+
+def reads_bev(source: str) -> bool:
+    """Whether a forecaster of map source ``source`` attends to the mapper's BEV features."""
+    return source in BEV_SOURCES
+
+
+@dataclass
 class NoMap:
-    name = "none"
+    name: str = "none"
 
     def __call__(self, frame: Frame) -> None:
         return None
@@ -58,15 +77,13 @@ class PredictedMap:
     score 1, no vertex scores), like a ground-truth element: the source ``pred-noscore``.
     """
 
-    def __init__(self, path: str | Path, classes: tuple[str, ...] = LABELS, scores: bool = True):
+    def __init__(self, path: str | Path, classes: tuple[str, ...] = LABELS, scores: bool = True,
+                 name: str | None = None):
         self.path = Path(path)
         self.classes = classes
         self.scores = scores
+        self.name = name or ("pred" if scores else "pred-noscore")
         self.maps = {m.frame_id: m for m in read_maps(self.path)}
-
-    @property
-    def name(self) -> str:
-        return "pred" if self.scores else "pred-noscore"
 
     def __call__(self, frame: Frame) -> VectorMap:
         try:
@@ -151,14 +168,14 @@ class ForecasterMap:
 
 def build_map_source(name: str, pred_maps: str | Path | None = None, perturbation: str | None = None,
                      strength: float = 0.0, seed: int = 0, classes: tuple[str, ...] = LABELS):
-    if name == "none":
-        return NoMap()
+    if not reads_vector_map(name):
+        return NoMap(name)
     if name == "gt":
         return GroundTruthMap(classes)
     if name in PREDICTED_SOURCES:
         if pred_maps is None:
             raise ValueError(f"map source {name!r} needs a predicted-map file (--pred-maps FILE.jsonl)")
-        return PredictedMap(pred_maps, classes, scores=name == "pred")
+        return PredictedMap(pred_maps, classes, scores=name != "pred-noscore", name=name)
     if name == "perturbed":
         if perturbation is None:
             raise ValueError(f"map source 'perturbed' needs a perturbation: one of {', '.join(PERTURBATIONS)}")

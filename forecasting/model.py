@@ -8,10 +8,15 @@ Stacked transformers refine a fixed set of learned proposal queries:
    token through a VectorNet polyline subgraph; the proposals cross-attend to
    the tokens. Built without a map, the model has no such module and never reads
    ``batch["map"]``;
-3. social constructor: an encoder across the agent and its neighbours (each
+3. BEV attention (only when the model reads the mapper's BEV features, map sources
+   ``pred+bev`` and ``bev``): each of the agent's BEV tokens (``bev_tokens.py``: the
+   features at fixed agent-frame points, plus an embedding of the point) is a key the
+   proposals cross-attend to, beside an always-present empty token. This is the direct
+   BEV attention of Gu et al. (ECCV 2024), at a few points per agent;
+4. social constructor: an encoder across the agent and its neighbours (each
    history a polyline-subgraph token, as in VectorNet), then the proposals
    cross-attend to the result;
-4. heads: regression (per-step offsets, summed cumulatively into a trajectory)
+5. heads: regression (per-step offsets, summed cumulatively into a trajectory)
    and confidence (one logit per proposal, softmax across proposals).
 
 Coordinates enter and leave in metres, agent frame; inside they are divided by
@@ -21,6 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -42,6 +48,8 @@ MIN_GEMM_ROWS = 12
 
 # Fields only the map aggregator reads: a no-map forecaster is the same model whatever they are.
 MAP_BRANCH_FIELDS = ("map_layers", "max_polylines", "polyline_points", "map_classes", "lane_centres")
+# Fields only the BEV attention reads: a forecaster without it is the same model whatever they are.
+BEV_BRANCH_FIELDS = ("bev_ahead", "bev_across", "bev_layers", "bev_channels")
 LANE_CENTRES = ("none", "derived", "derived_forward")
 
 
@@ -78,6 +86,21 @@ class ForecastModelConfig:
     # direction of the agent's heading (reversed where its end lies behind its start in the agent
     # frame), since a centre derived from undirected lines has no travel direction of its own.
     lane_centres: str = "none"
+    # The mapper's BEV features (map sources pred+bev and bev): the agent-frame points each sample
+    # reads them at, metres along the agent's heading x across it (6 m behind to 34 m ahead: the
+    # ground its 3 s future covers; the lane beside it on each side), the decoder layers that
+    # attend to them, and their channels (the map model's d_model).
+    bev_ahead: tuple[float, ...] = (-6.0, 2.0, 10.0, 18.0, 26.0, 34.0)
+    bev_across: tuple[float, ...] = (-4.0, 0.0, 4.0)
+    bev_layers: int = 1
+    bev_channels: int = 128
+
+    @property
+    def bev_points(self) -> np.ndarray:
+        """The agent-frame points the BEV features are read at -> [T, 2] metres, ahead-major."""
+        x, y = np.meshgrid(np.asarray(self.bev_ahead, dtype=np.float64),
+                           np.asarray(self.bev_across, dtype=np.float64), indexing="ij")
+        return np.stack([x.ravel(), y.ravel()], axis=-1)
 
     @property
     def derives_lane_centres(self) -> bool:
@@ -97,6 +120,11 @@ class ForecastModelConfig:
             raise ValueError("forecast_model.lane_centres: derived_forward turns lane centres along each agent's "
                              "heading, which would reverse a map's own directed centerlines; use it with a class "
                              "set without centerline")
+        self.bev_ahead, self.bev_across = tuple(self.bev_ahead), tuple(self.bev_across)
+        if (not self.bev_ahead or not self.bev_across or self.bev_layers < 1 or self.bev_channels < 1
+                or not np.isfinite(self.bev_points).all()):
+            raise ValueError("forecast_model: bev_ahead and bev_across need finite points, bev_layers and "
+                             "bev_channels at least 1")
         if self.d_model % self.num_heads or self.d_model % 2:
             raise ValueError("forecast_model: d_model must be even and divisible by num_heads")
         if self.num_modes > self.num_regions * self.proposals_per_region:
@@ -131,9 +159,11 @@ class HistoryEncoder(nn.Module):
 
 
 class Forecaster(nn.Module):
-    def __init__(self, config: ForecastModelConfig, history_steps: int, future_steps: int, use_map: bool):
+    def __init__(self, config: ForecastModelConfig, history_steps: int, future_steps: int, use_map: bool,
+                 use_bev: bool = False):
         super().__init__()
         self.config, self.history_steps, self.future_steps, self.use_map = config, history_steps, future_steps, use_map
+        self.use_bev = use_bev
         d, p = config.d_model, config.num_regions * config.proposals_per_region
         self.history_encoder = HistoryEncoder(config, history_steps)
         self.proposals = nn.Embedding(p, d)
@@ -143,6 +173,13 @@ class Forecaster(nn.Module):
             # Attended alongside the map tokens so that an agent whose map is empty still has a key.
             self.empty_map_token = nn.Parameter(torch.zeros(1, 1, d))
             self.map_decoder = _decoder(config, config.map_layers)
+        if use_bev:
+            # Every parameter of the branch is named bev_*: a model with it can start from one without.
+            self.bev_norm = nn.LayerNorm(config.bev_channels)
+            self.bev_features = nn.Linear(config.bev_channels, d)
+            self.bev_position = nn.Sequential(nn.Linear(2, d), nn.ReLU(), nn.Linear(d, d))
+            self.bev_empty_token = nn.Parameter(torch.zeros(1, 1, d))
+            self.bev_decoder = _decoder(config, config.bev_layers)
         self.agent_subgraph = PolylineSubgraph(HISTORY_FEATURES, d, config.subgraph_layers)
         self.social_encoder = _encoder(config, config.social_layers)
         self.social_decoder = _decoder(config, config.social_layers)
@@ -204,6 +241,17 @@ class Forecaster(nn.Module):
                 proposals = _lean_decoder(self.map_decoder.layers, proposals, keys, ~key_valid)
             else:
                 proposals = self.map_decoder(proposals, keys, memory_key_padding_mask=~key_valid)
+
+        if self.use_bev:
+            features = self.bev_features(self.bev_norm(batch["bev"].float()))                # [B, T, d]
+            tokens = features + self.bev_position(self._scaled(batch["bev_points"]))         # [B, T, d]
+            keys = torch.cat([self.bev_empty_token.expand(b, -1, -1), tokens], dim=1)        # [B, 1+T, d]
+            key_valid = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=tokens.device),
+                                   batch["bev_valid"]], dim=1)                               # [B, 1+T]
+            if lean:
+                proposals = _lean_decoder(self.bev_decoder.layers, proposals, keys, ~key_valid)
+            else:
+                proposals = self.bev_decoder(proposals, keys, memory_key_padding_mask=~key_valid)
 
         # The agent itself is token 0 of the social graph, its neighbours follow.
         neighbors, neighbors_valid = _drop_padding(batch["neighbors"], batch["neighbors_valid"])
@@ -357,5 +405,6 @@ def _drop_padding(items: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tenso
     return items[:, used], valid[:, used]
 
 
-def build(config: ForecastModelConfig, history_steps: int, future_steps: int, use_map: bool) -> Forecaster:
-    return Forecaster(config, history_steps, future_steps, use_map)
+def build(config: ForecastModelConfig, history_steps: int, future_steps: int, use_map: bool,
+          use_bev: bool = False) -> Forecaster:
+    return Forecaster(config, history_steps, future_steps, use_map, use_bev)

@@ -79,6 +79,8 @@ class ForecastSample:
             shared by all samples of a frame, so that memory grows with frames, not samples.
         agent_from_ego: [3, 3] ego frame -> agent frame.
         future_timestamps: [F] seconds.
+        bev, bev_valid: [T, C] float16 and [T] bool, the mapper's BEV features at T agent-frame
+            points (``forecasting/bev_tokens.py``), or None for a forecaster that does not read them.
         map (property): ``ego_map`` in the agent frame, computed on each access.
     """
 
@@ -94,6 +96,8 @@ class ForecastSample:
     ego_map: VectorMap | None
     agent_from_ego: np.ndarray
     future_timestamps: np.ndarray
+    bev: np.ndarray | None = None
+    bev_valid: np.ndarray | None = None
 
     @property
     def map(self) -> VectorMap | None:

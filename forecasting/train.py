@@ -31,9 +31,9 @@ from tqdm import tqdm
 
 from forecasting import checkpoint
 from forecasting.encoding import collate, index_batch, mirrored
-from forecasting.map_sources import check_classes
+from forecasting.map_sources import check_classes, reads_bev, reads_vector_map
 from forecasting.metrics import forecast_metrics
-from forecasting.model import MIN_GEMM_ROWS, ForecastModelConfig, Forecaster, build
+from forecasting.model import BEV_BRANCH_FIELDS, MIN_GEMM_ROWS, ForecastModelConfig, Forecaster, build
 from forecasting.rts import assign_regions, fit_region_centers, rts_loss
 from forecasting.samples import ForecastDataConfig, ForecastSample
 from vmn.device import cuda_rng_state, restore_cuda_rng, to_cpu, training_device
@@ -81,8 +81,12 @@ def collate_for(model: Forecaster, samples: Sequence[ForecastSample], data_confi
     if model.use_map:
         for sample in samples:
             check_classes(sample.ego_map, c)   # a transform keeps the classes
+    if model.use_bev and any(s.bev is None or s.bev.shape != (len(c.bev_points), c.bev_channels) for s in samples):
+        raise ValueError(f"this forecaster reads the mapper's BEV features, {c.bev_channels} channels at "
+                         f"{len(c.bev_points)} points a sample (forecasting/bev_tokens.py); its samples lack them "
+                         f"or have another shape")
     batch = collate(samples, data_config.max_neighbors, c.max_polylines, c.polyline_points, with_future,
-                    forward_classes=c.forward_classes)
+                    forward_classes=c.forward_classes, bev_points=c.bev_points if model.use_bev else None)
     if not model.use_map:
         batch.pop("map", None)
         batch.pop("map_valid", None)
@@ -183,28 +187,38 @@ def evaluate(model: Forecaster, batch: dict[str, torch.Tensor]) -> dict[str, flo
     return forecast_metrics(trajs, probs, batch["future"].cpu().numpy())
 
 
-def _meta(model: Forecaster, data_config: ForecastDataConfig, map_source: str, init_from: str | None) -> dict:
+def _meta(model: Forecaster, data_config: ForecastDataConfig, map_source: str, init_from: str | None,
+          bev_weights: str | None) -> dict:
     return {"model_config": asdict(model.config), "data_config": asdict(data_config), "use_map": model.use_map,
-            "map_source": map_source, "history_steps": model.history_steps, "future_steps": model.future_steps,
-            "init_from": init_from}
+            "use_bev": model.use_bev, "bev_weights": bev_weights, "map_source": map_source,
+            "history_steps": model.history_steps, "future_steps": model.future_steps, "init_from": init_from}
 
 
 def _initial_weights(path: str | Path, model: Forecaster) -> dict:
-    """The state dict of ``path``, refused unless it was trained as the same model."""
+    """The state dict of ``path``, refused unless it was trained as the same model, or as the same
+    model without the BEV attention (whose parameters, all ``bev_*``, then start from ``model``'s own)."""
     payload = checkpoint.load(path)
     meta = payload["meta"]
-    same = (meta.get("model_config") == asdict(model.config) and meta.get("use_map") == model.use_map
+    init_bev = meta.get("use_bev", False)
+    ignored = BEV_BRANCH_FIELDS if model.use_bev and not init_bev else ()
+    recorded = {k: v for k, v in (meta.get("model_config") or {}).items() if k not in ignored}
+    wanted = {k: v for k, v in asdict(model.config).items() if k not in ignored}
+    same = (recorded == wanted and meta.get("use_map") == model.use_map and (init_bev == model.use_bev or ignored)
             and (meta.get("history_steps"), meta.get("future_steps")) == (model.history_steps, model.future_steps))
     if not same:
         raise ValueError(f"{path}: --init-from needs a forecaster with this run's [forecast_model], history and "
-                         f"future steps, and map use (it has use_map={meta.get('use_map')})")
-    return payload["model"]
+                         f"future steps, and map use (it has use_map={meta.get('use_map')}, use_bev={init_bev})")
+    weights = payload["model"]
+    if ignored:
+        weights = {**{k: v for k, v in model.state_dict().items() if k.startswith("bev_")}, **weights}
+    return weights
 
 
 def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[ForecastSample],
           model_config: ForecastModelConfig, train_config: ForecastTrainConfig, data_config: ForecastDataConfig,
           out_dir: str | Path, map_source: str, seed: int = 0, resume: bool = False,
-          progress: bool = True, init_from: str | Path | None = None, device: torch.device | str = "cpu") -> dict:
+          progress: bool = True, init_from: str | Path | None = None, device: torch.device | str = "cpu",
+          bev_weights: str | None = None) -> dict:
     """Train (or resume) and return ``{"epochs": n, "best": {...val metrics...}, "last": {...}}``.
 
     ``init_from`` starts a fresh run from another forecaster's weights and RTS regions (a
@@ -220,7 +234,11 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
     device = training_device(device, world)
     torch.set_num_threads(train_config.num_threads)
     torch.manual_seed(seed)
-    model = build(model_config, data_config.history_steps, data_config.future_steps, map_source != "none").to(device)
+    if reads_bev(map_source) != (bev_weights is not None):
+        raise ValueError(f"map source {map_source!r}: " + ("needs BEV features" if reads_bev(map_source)
+                                                            else "reads no BEV features"))
+    model = build(model_config, data_config.history_steps, data_config.future_steps, reads_vector_map(map_source),
+                  reads_bev(map_source)).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=train_config.lr, weight_decay=train_config.weight_decay)
     batches_per_epoch = math.ceil(len(train_samples) / train_config.batch_size)
     total_steps = train_config.epochs * len(deal(range(batches_per_epoch), rank, world))   # this rank's steps
@@ -256,7 +274,7 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
     train_batch = {key: value.to(device) for key, value in collate_for(model, train_samples, data_config).items()}
     val_batch = {key: value.to(device) for key, value in collate_for(model, val_samples, data_config).items()}
     regions = assign_regions(train_batch["future"][:, -1], model.region_centers)
-    meta = _meta(model, data_config, map_source, started_from)
+    meta = _meta(model, data_config, map_source, started_from, bev_weights)
     log_path = out_dir / "log.jsonl"
     out_dir.mkdir(parents=True, exist_ok=True)
     if start_epoch == 0 and rank == 0:

@@ -9,7 +9,8 @@ A training run keeps two models: ``model.pt`` (the one ``[forecast_train] keep``
 samples, so the choice between them can be checked without retraining. Prints one line a
 checkpoint: minADE, minFDE, MR and the minFDE's 95% bootstrap interval. ``--paired`` adds
 each checkpoint's minFDE minus the first one's on the same agents, with its interval and
-p-value (``vmn.stats.paired_comparison``, as ``vmnbench run`` reports them).
+p-value (``vmn.stats.paired_comparison``, as ``vmnbench run`` reports them). Models that read
+the mapper's BEV features (``pred+bev``, ``bev``) need ``--bev-features DIR`` of the split.
 """
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ from eval.commands.train_forecast import _split_frames
 from forecasting.evaluate import score
 from forecasting.frames_io import load_split
 from forecasting.inference import load_model
-from forecasting.map_sources import PREDICTED_SOURCES, forecaster_source
+from forecasting.map_sources import PREDICTED_SOURCES, forecaster_source, reads_bev
 from forecasting.metrics import forecast_errors
 from forecasting.samples import extract_samples
 from vmn.stats import paired_comparison
@@ -38,6 +39,9 @@ def main(argv=None) -> int:
     parser.add_argument("--map-source", choices=("gt", *PREDICTED_SOURCES),
                         help="score map models with this source instead of the one each was trained on "
                              "(e.g. a GT-map model on predicted maps)")
+    parser.add_argument("--bev-features", action="append", type=Path, default=[], metavar="DIR",
+                        help="the split's BEV features (`vmnbench predict-map --bev-out`), for models that read "
+                             "them (repeatable)")
     parser.add_argument("--split", default="test", choices=("val", "test"),
                         help="the split to score on (default: test; choose settings on val)")
     parser.add_argument("--seed", type=int, default=0, help="bootstrap seed (default: 0)")
@@ -50,19 +54,31 @@ def main(argv=None) -> int:
         test = load_split(args.data, args.split)
     else:
         test = _split_frames(args.data, args.kind, models[0][1].data_config)[args.split]
-    samples_by_source, first = {}, None
+    samples_by_source, first, bev = {}, None, None
     for path, model in models:
         source = model.map_source
         if args.map_source and source != "none":
             source = args.map_source
         if source in PREDICTED_SOURCES and args.pred_maps is None:
             parser.error(f"{path}: a model trained on predicted maps needs --pred-maps")
+        if reads_bev(source) and not args.bev_features:
+            parser.error(f"{path}: a model that reads BEV features needs --bev-features")
         # Each model reads the maps as it was trained to: its class set, its derived lane centres.
-        view = (source, model.model.config.map_classes, model.model.config.lane_centres)
+        config = model.model.config
+        view = (source, config.map_classes, config.lane_centres) + ((config.bev_points.tobytes(),)
+                                                                   if reads_bev(source) else ())
         if view not in samples_by_source:
-            map_source = forecaster_source(model.model.config, source,
+            map_source = forecaster_source(config, source,
                                            pred_maps=args.pred_maps if source in PREDICTED_SOURCES else None)
             samples_by_source[view] = extract_samples(test, map_source, model.data_config)
+            if reads_bev(source):
+                from forecasting.bev_tokens import with_bev
+                from vmn.model.bev_features import BevFeatures
+
+                bev = bev or BevFeatures(*args.bev_features)
+                samples_by_source[view] = with_bev(samples_by_source[view], bev, config.bev_points)
+        if reads_bev(source):
+            model.check_bev(bev.fingerprint)
         samples = samples_by_source[view]
         trajs, probs = model.predict_samples(samples)
         futures = np.stack([s.future for s in samples])

@@ -10,6 +10,13 @@ Every map source is cut to the class protocol's classes, as in ``vmnbench run``
 (``benchmark.map_classes``; by default the classes ``map_model`` predicts), and the
 model records them (``forecast_model.map_classes``).
 
+``--map-source pred+bev`` and ``bev`` also read the mapper's BEV features at points around
+each agent (``forecasting/bev_tokens.py``): ``--bev-features DIR`` (repeatable, e.g. one folder
+per split) names the folders of ``vmnbench predict-map --bev-out``, which must cover every
+frame used and come from one map model. ``--init-from`` may then name the same forecaster
+without BEV attention (e.g. the GT-map model for ``pred+bev``, the no-map one for ``bev``): the
+attention starts fresh.
+
 ``--extra-data ROOT`` (repeatable) adds another dataset's train split to the training
 scenes; validation and test stay on ``--data``'s.
 
@@ -43,7 +50,7 @@ from forecasting.baselines import BASELINES
 from forecasting.evaluate import score
 from forecasting.frames_io import load_split
 from forecasting.inference import forecast_records, load_model, write_forecasts
-from forecasting.map_sources import MAP_SOURCES, PREDICTED_SOURCES, forecaster_source
+from forecasting.map_sources import MAP_SOURCES, PREDICTED_SOURCES, forecaster_source, reads_bev, reads_vector_map
 from forecasting.model import ForecastModelConfig
 from forecasting.perturb import PERTURBATIONS
 from forecasting.samples import ForecastDataConfig, extract_samples, extract_training_samples
@@ -54,7 +61,8 @@ from vmn.types import Frame
 
 NAME = "train-forecast"
 KINDS = ("synthetic", "av2", "av2-scenarios", "nuscenes")
-HELP = "Train the mmTransformer-style forecaster with a map source (none, gt, pred, perturbed) and score it"
+HELP = ("Train the mmTransformer-style forecaster with a map source (none, gt, pred, perturbed, pred+bev, bev) "
+        "and score it")
 METRICS_SCHEMA_VERSION = 1
 
 
@@ -93,6 +101,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="map the test split is scored with (default: the training one)")
     parser.add_argument("--pred-maps", type=Path,
                         help="predicted maps, JSON Lines by frame id, covering every split used (for 'pred')")
+    parser.add_argument("--bev-features", action="append", type=Path, default=[], metavar="DIR",
+                        help="for 'pred+bev' and 'bev': a folder of `vmnbench predict-map --bev-out` features "
+                             "(repeatable, e.g. one per split); together they cover every frame used")
     parser.add_argument("--perturbation", choices=PERTURBATIONS, help="degradation for 'perturbed'")
     parser.add_argument("--strength", type=float, default=None, help="perturbation strength (default: 1.0)")
     parser.add_argument("--resume", action="store_true",
@@ -112,12 +123,16 @@ def run(args: argparse.Namespace, config: RunConfig) -> int:
     config = with_protocol(config, protocol_classes(config, args.pred_maps))
     data_config, model_config, train_config = config.forecast_data, config.forecast_model, config.forecast_train
     eval_source_name = args.eval_map_source or args.map_source
-    if (args.map_source == "none") != (eval_source_name == "none"):
+    if ((reads_vector_map(args.map_source), reads_bev(args.map_source))
+            != (reads_vector_map(eval_source_name), reads_bev(eval_source_name))):
         raise ValueError(f"--eval-map-source {eval_source_name}: a model trained with map source "
                          f"{args.map_source!r} cannot be scored with {eval_source_name!r}")
-    if args.extra_data and args.map_source in PREDICTED_SOURCES:
-        raise ValueError("--extra-data: predicted maps (--pred-maps) cover DATA's frames only; train a pred-map "
-                         "forecaster on DATA alone")
+    if reads_bev(args.map_source) != bool(args.bev_features):
+        raise ValueError(f"--bev-features goes with --map-source pred+bev or bev, and they need it; "
+                         f"this run uses {args.map_source!r}")
+    if args.extra_data and (args.map_source in PREDICTED_SOURCES or reads_bev(args.map_source)):
+        raise ValueError("--extra-data: predicted maps (--pred-maps) and BEV features cover DATA's frames only; "
+                         "train a pred-map or BEV forecaster on DATA alone")
     if args.test_kind and not args.test_data:
         raise ValueError("--test-kind goes with --test-data")
     sources = {args.map_source, eval_source_name}
@@ -159,6 +174,18 @@ def run(args: argparse.Namespace, config: RunConfig) -> int:
     train_samples = extract_training_samples(frames["train"], train_source, data_config)
     val_samples = extract_samples(frames["val"], train_source, data_config)
     test_samples = extract_samples(frames["test"], eval_source, data_config)
+    bev_weights = None
+    if args.bev_features:
+        from forecasting.bev_tokens import with_bev
+        from vmn.model.bev_features import BevFeatures
+
+        bev = BevFeatures(*args.bev_features)
+        if bev.shape[0] != model_config.bev_channels:
+            raise ValueError(f"--bev-features: the features have {bev.shape[0]} channels and the forecaster reads "
+                             f"{model_config.bev_channels}; give --set forecast_model.bev_channels={bev.shape[0]}")
+        bev_weights = bev.fingerprint
+        train_samples, val_samples, test_samples = (with_bev(samples, bev, model_config.bev_points)
+                                                    for samples in (train_samples, val_samples, test_samples))
     if rank == 0:
         print(f"samples: {len(train_samples)} train, {len(val_samples)} val, {len(test_samples)} test "
               f"(map source {args.map_source}, scored with {eval_source_name} on {test_kind} {test_root})")
@@ -167,12 +194,13 @@ def run(args: argparse.Namespace, config: RunConfig) -> int:
 
     result = train(train_samples, val_samples, model_config, train_config, data_config, args.out,
                    args.map_source, seed=args.seed, resume=args.resume, progress=not args.no_progress,
-                   init_from=args.init_from, device=args.device)
+                   init_from=args.init_from, device=args.device, bev_weights=bev_weights)
     train_seconds = time.time() - started
     if rank != 0:   # rank 0 scores the model and writes the files
         return 0
 
     model = load_model(args.out / "model.pt")
+    model.check_bev(bev_weights)
     started = time.time()
     trajs, probs = model.predict_samples(test_samples)
     predict_seconds = time.time() - started

@@ -440,6 +440,43 @@ def test_the_score_ablation_adds_a_forecaster_on_maps_without_scores(quick_run, 
     assert without.returncode == 0 and not (tmp_path / "three" / "forecast-pred-noscore.pt").exists()
 
 
+@pytest.mark.slow
+def test_the_bev_settings_add_two_forecasters_on_the_mappers_bev_features(quick_run, tmp_path):
+    """``benchmark.bev_settings``: predict-map also writes the BEV features, the same maps come out,
+    pred+bev and bev train (the rest is reused) and are scored on the same agents; the report
+    pairs them with pred and with no map, and names the best way to consume the mapper."""
+    from eval.provenance import shipped_forecaster
+    from eval.stages import Stages
+    from vmn.model.bev_features import BevFeatures
+
+    config, _, out, metrics, _ = quick_run
+    with_bev = config.with_table("benchmark", bev_settings=True)
+    run = tmp_path / "run"
+    result, logs, ran = rerun(with_bev, out, run)
+    assert ran == ["[train-forecast-pred+bev] running", "[train-forecast-bev] running"]
+    assert (run / "maps" / "pred-test.jsonl").read_bytes() == (out / "maps" / "pred-test.jsonl").read_bytes()
+    features = BevFeatures(run / "maps" / "bev-test")
+    assert len(features.rows) == len(read_maps(run / "maps" / "pred-test.jsonl"))
+    assert list(result["run"]["forecasters"]) == ["none", "gt", "pred", "pred+bev", "bev"]
+    for name in ("none", "gt", "pred"):
+        assert result["forecasting"][name] == metrics["forecasting"][name]
+    assert result["forecasting"]["bev"]["num_samples"] == metrics["forecasting"]["pred"]["num_samples"]
+    pair = result["paired"]["pred+bev_vs_pred"]["minFDE"]
+    difference = result["forecasting"]["pred+bev"]["minFDE"] - result["forecasting"]["pred"]["minFDE"]
+    assert pair["mean_diff"] == pytest.approx(difference, abs=1e-9)
+    assert set(result["gap_closure_bev"]) == {"pred+bev", "bev"} and "gap_closure_bev" not in metrics
+    settings = result["protocol"]["settings"]
+    assert settings["bev"] == [] and settings["pred+bev"] == settings["pred"]   # bev has no vector map
+    report = (run / "report.md").read_text()
+    assert "| + predicted map + the mapper's BEV features |" in report and "| pred+bev vs pred | minFDE |" in report
+    assert "Of the ways to consume the mapper" in report and "Of the ways" not in (out / "report.md").read_text()
+    stages = Stages(tmp_path / "stages")
+    assert shipped_forecaster("bev", with_bev, stages, out / "map" / "map.pt") is None   # a run trains its own
+    with pytest.raises(ValueError, match="come without the mapper's BEV features"):
+        run_benchmark(with_bev, tmp_path / "given", seed=0, pred_maps=out / "maps" / "pred-test.jsonl",
+                      config_path=str(QUICK), log=lambda line: None)
+
+
 @pytest.mark.parametrize("table, message", [
     ({"init": "map"}, "forecast_pred.init: expected one of scratch, gt"),
     ({"train": {"epoch": 3}}, "unknown key 'epoch'"),

@@ -36,6 +36,14 @@ def test_update_tracks_the_default_metrics(baseline):
     assert tracked["map.chamfer.mAP"]["better"] == "higher"
 
 
+def test_the_bev_settings_are_tracked_too(tmp_path):
+    run = json.loads(json.dumps(RUN))
+    run["forecasting"]["pred+bev"] = {"minFDE": 1.5, "MR": 0.19}
+    path = tmp_path / "baseline.json"
+    assert main(["regress", "--baseline", str(path), "--run", str(write_run(tmp_path, run)), "--update"]) == 0
+    assert {"forecasting.pred+bev.minFDE", "forecasting.pred+bev.MR"} <= set(read_baseline(path))
+
+
 def degraded(**changes):
     run = json.loads(json.dumps(RUN))
     for path, value in changes.items():

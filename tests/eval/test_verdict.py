@@ -140,3 +140,19 @@ def test_no_share_of_a_gain_that_is_not_significant_is_claimed():
     text = headline(metrics)
     assert "is not significant, so a share of it recovered (gap closure) would say nothing" in text
     assert "recovers" not in text
+
+
+def test_the_bev_settings_get_a_sentence_naming_the_best_consumer():
+    metrics = copy.deepcopy(GOOD)
+    assert "BEV" not in headline(metrics)       # a run without the BEV settings says nothing of them
+    metrics["forecasting"]["pred+bev"] = {"minADE": 0.8, "minFDE": 1.45, "MR": 0.2}
+    metrics["forecasting"]["bev"] = {"minADE": 0.9, "minFDE": 1.8, "MR": 0.25}
+    metrics["paired"]["pred+bev_vs_pred"] = {"minFDE": {"mean_diff": -0.15, "ci95": [-0.2, -0.1], "p_value": 0.001}}
+    metrics["paired"]["bev_vs_none"] = {"minFDE": {"mean_diff": -0.2, "ci95": [-0.45, 0.05], "p_value": 0.2}}
+    text = headline(metrics)
+    assert ("BEV features on top of its vector map, against the vector map alone: -0.150 m (95% [-0.200, -0.100], "
+            "p = 0.001), the BEV features help.") in text
+    assert "The BEV features alone, against trajectories only: -0.200 m" in text and "p = 0.2), not significant" in text
+    assert "its vector map and its BEV features gives the lowest minFDE (1.450 m)" in text
+    metrics["forecasting"]["pred+bev"]["minFDE"] = float("nan")     # a NaN setting is never the best
+    assert "its vector map gives the lowest minFDE (1.600 m)" in headline(metrics)

@@ -7,9 +7,11 @@ One pair of files per shard of the split (``vmn/shards.py``; no suffix without a
   shard's F frames in eval mode: the tensor the detector's first level and the generator read
   (rows follow y, columns follow x; C = ``map_model.d_model``, H x W = grid / bev_downsample).
   The CPU preset's 128 x 25 x 50 is 320 KB a frame.
-- ``bev[...].json``: its card: ``frame_ids`` (row order), ``shape``, ``dtype``, the checkpoint's
-  SHA-256 and ``bev_weights``, a fingerprint of the BEV extractor's weights. Features are valid
-  only for a model with the same extractor, and readers check that fingerprint.
+- ``bev[...].json``: its card: ``frame_ids`` (row order), ``shape``, ``dtype``, ``window`` (the
+  ego-frame area the grid covers, metres: xmin, xmax, ymin, ymax), the checkpoint's SHA-256 and
+  ``bev_weights``, a fingerprint of the BEV extractor's weights. Features are valid only for a
+  model with the same extractor, and readers check that fingerprint. A card without ``window``
+  covers the default window, as every model did before the field.
 
 Both are written atomically; a folder may hold every shard of one split.
 """
@@ -25,6 +27,7 @@ import torch
 
 from vmn.io import atomic_output
 from vmn.model.vectormapnet import VectorMapNet
+from vmn.types import DEFAULT_WINDOW, Window
 
 DTYPE = np.float16
 STEM = "bev"
@@ -58,7 +61,9 @@ class BevFeatureWriter:
         self.array = np.lib.format.open_memmap(self.partial, mode="w+", dtype=DTYPE,
                                                shape=(num_frames, *self.shape))  # [F, C, H, W]
         self.frame_ids: list[str] = []
+        window = Window(*model.config.window)
         self.card = {"shape": list(self.shape), "dtype": np.dtype(DTYPE).name,
+                     "window": [window.xmin, window.xmax, window.ymin, window.ymax],
                      "checkpoint_sha256": checkpoint_sha256, "bev_weights": bev_weights_fingerprint(model)}
 
     def add(self, frame_ids: list[str], features: np.ndarray) -> None:
@@ -82,15 +87,23 @@ class BevFeatureWriter:
 
 
 class BevFeatures:
-    """Every shard's features in a folder, memory-mapped; ``features(frame_ids)`` -> float32 tensor."""
+    """Every shard's features in one or more folders (e.g. one per split), memory-mapped;
+    ``features(frame_ids)`` -> float32 tensor. All must come from one BEV extractor and cover one
+    window, ``window``."""
 
-    def __init__(self, folder: str | os.PathLike):
-        folder = Path(folder)
-        cards = sorted(folder.glob(f"{STEM}*.json"))
-        if not cards:
-            raise BevFeatureError(f"{folder}: no BEV feature files (write them with `vmnbench predict-map "
-                                  f"--bev-out {folder}`)")
-        self.folder, self.arrays, self.rows, self.fingerprints = folder, [], {}, set()
+    def __init__(self, *folders: str | os.PathLike):
+        if not folders:
+            raise BevFeatureError("BEV features: no folder given")
+        cards = []
+        for folder in map(Path, folders):
+            found = sorted(folder.glob(f"{STEM}*.json"))
+            if not found:
+                raise BevFeatureError(f"{folder}: no BEV feature files (write them with `vmnbench predict-map "
+                                      f"--bev-out {folder}`)")
+            cards += found
+        self.folder = " ".join(str(folder) for folder in folders)
+        self.arrays, self.rows, self.fingerprints, windows, shapes = [], {}, set(), set(), set()
+        default_window = [DEFAULT_WINDOW.xmin, DEFAULT_WINDOW.xmax, DEFAULT_WINDOW.ymin, DEFAULT_WINDOW.ymax]
         for card_path in cards:
             try:
                 card = json.loads(card_path.read_text())
@@ -101,13 +114,23 @@ class BevFeatures:
             if array.dtype != DTYPE or array.shape != expected:
                 raise BevFeatureError(f"{card_path.with_suffix('.npy')}: holds {array.dtype} {list(array.shape)}, "
                                       f"its card says {np.dtype(DTYPE).name} {list(expected)}")
+            if not isinstance(card.get("bev_weights"), str):
+                raise BevFeatureError(f"{card_path}: the card has no bev_weights fingerprint (damaged card)")
             self.fingerprints.add(card["bev_weights"])
+            windows.add(tuple(card.get("window", default_window)))
+            shapes.add(array.shape[1:])
             for row, frame_id in enumerate(card["frame_ids"]):
+                if frame_id in self.rows:
+                    raise BevFeatureError(f"{card_path}: frame {frame_id} has features in another file too")
                 self.rows[frame_id] = (len(self.arrays), row)
             self.arrays.append(array)
-        if len(self.fingerprints) != 1:
-            raise BevFeatureError(f"{folder}: its feature files come from {len(self.fingerprints)} different "
-                                  f"BEV extractors")
+        if len(self.fingerprints) != 1 or len(windows) != 1 or len(shapes) != 1:
+            raise BevFeatureError(f"{self.folder}: its feature files come from {len(self.fingerprints)} different "
+                                  f"BEV extractors, {len(windows)} windows and {len(shapes)} shapes; give one "
+                                  f"model's features")
+        self.fingerprint = next(iter(self.fingerprints))
+        self.window = Window(*next(iter(windows)))
+        self.shape = next(iter(shapes))   # (C, H, W)
 
     def check_model(self, model: VectorMapNet) -> None:
         """Refuse features that another BEV extractor computed."""
