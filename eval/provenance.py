@@ -37,7 +37,8 @@ def card_matches(checkpoint: Path, config: RunConfig, model: str, source: str | 
     The card's tables are resolved like the run's: a field the card predates takes its default,
     which by this repository's rule keeps the behaviour models had before the field existed. A
     card naming a field the code no longer has matches nothing. A no-map forecaster (``source``
-    "none") matches whatever the map aggregator's fields are, since it has no aggregator.
+    "none") matches whatever the map aggregator's fields are, since it has no aggregator, and a
+    forecaster without BEV attention whatever the BEV fields are.
     """
     card = checkpoint.with_suffix(".json")
     if not card.is_file():
@@ -52,11 +53,13 @@ def card_matches(checkpoint: Path, config: RunConfig, model: str, source: str | 
 
         recorded = {**recorded, "map_model": without_inference(recorded.get("map_model", {}))}
         tables["map_model"] = without_inference(tables["map_model"])
-    if source == "none":
-        from forecasting.model import MAP_BRANCH_FIELDS
+    if model == "forecast":   # the fields of a branch the forecaster lacks say nothing about it
+        from forecasting.map_sources import reads_bev
+        from forecasting.model import BEV_BRANCH_FIELDS, MAP_BRANCH_FIELDS
 
+        unread = (MAP_BRANCH_FIELDS if source == "none" else ()) + (() if reads_bev(source) else BEV_BRANCH_FIELDS)
         for fields in (recorded["forecast_model"], tables["forecast_model"]):
-            for name in MAP_BRANCH_FIELDS:
+            for name in unread:
                 fields.pop(name)
     return all(recorded.get(name) == value for name, value in tables.items())
 

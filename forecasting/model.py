@@ -11,8 +11,9 @@ Stacked transformers refine a fixed set of learned proposal queries:
 3. BEV attention (only when the model reads the mapper's BEV features, map sources
    ``pred+bev`` and ``bev``): each of the agent's BEV tokens (``bev_tokens.py``: the
    features at fixed agent-frame points, plus an embedding of the point) is a key the
-   proposals cross-attend to, beside an always-present empty token. This is the direct
-   BEV attention of Gu et al. (ECCV 2024), at a few points per agent;
+   proposals cross-attend to, beside an always-present empty token, their update gated by a
+   learnt scalar that starts shut (``bev_gate``). This is the direct BEV attention of Gu et
+   al. (ECCV 2024), at a few points per agent;
 4. social constructor: an encoder across the agent and its neighbours (each
    history a polyline-subgraph token, as in VectorNet), then the proposals
    cross-attend to the result;
@@ -49,7 +50,7 @@ MIN_GEMM_ROWS = 12
 # Fields only the map aggregator reads: a no-map forecaster is the same model whatever they are.
 MAP_BRANCH_FIELDS = ("map_layers", "max_polylines", "polyline_points", "map_classes", "lane_centres")
 # Fields only the BEV attention reads: a forecaster without it is the same model whatever they are.
-BEV_BRANCH_FIELDS = ("bev_ahead", "bev_across", "bev_layers", "bev_channels")
+BEV_BRANCH_FIELDS = ("bev_ahead", "bev_across", "bev_layers", "bev_channels", "bev_gate")
 LANE_CENTRES = ("none", "derived", "derived_forward")
 
 
@@ -94,6 +95,10 @@ class ForecastModelConfig:
     bev_across: tuple[float, ...] = (-4.0, 0.0, 4.0)
     bev_layers: int = 1
     bev_channels: int = 128
+    # Gate the BEV attention's update (Flamingo's gated cross-attention): proposals move to the
+    # attention's output by tanh(g), g a learnt scalar starting at 0, so a forecaster warm-started
+    # from its twin without BEV attention starts as that twin, not from a freshly disturbed one.
+    bev_gate: bool = True
 
     @property
     def bev_points(self) -> np.ndarray:
@@ -180,6 +185,8 @@ class Forecaster(nn.Module):
             self.bev_position = nn.Sequential(nn.Linear(2, d), nn.ReLU(), nn.Linear(d, d))
             self.bev_empty_token = nn.Parameter(torch.zeros(1, 1, d))
             self.bev_decoder = _decoder(config, config.bev_layers)
+            if config.bev_gate:
+                self.bev_gate = nn.Parameter(torch.zeros(()))
         self.agent_subgraph = PolylineSubgraph(HISTORY_FEATURES, d, config.subgraph_layers)
         self.social_encoder = _encoder(config, config.social_layers)
         self.social_decoder = _decoder(config, config.social_layers)
@@ -249,9 +256,12 @@ class Forecaster(nn.Module):
             key_valid = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=tokens.device),
                                    batch["bev_valid"]], dim=1)                               # [B, 1+T]
             if lean:
-                proposals = _lean_decoder(self.bev_decoder.layers, proposals, keys, ~key_valid)
+                attended = _lean_decoder(self.bev_decoder.layers, proposals, keys, ~key_valid)
             else:
-                proposals = self.bev_decoder(proposals, keys, memory_key_padding_mask=~key_valid)
+                attended = self.bev_decoder(proposals, keys, memory_key_padding_mask=~key_valid)
+            if self.config.bev_gate:
+                attended = proposals + torch.tanh(self.bev_gate) * (attended - proposals)
+            proposals = attended
 
         # The agent itself is token 0 of the social graph, its neighbours follow.
         neighbors, neighbors_valid = _drop_padding(batch["neighbors"], batch["neighbors_valid"])

@@ -578,3 +578,17 @@ def test_a_shipped_forecaster_is_reused_only_for_its_own_class_set(tmp_path):
     assert card_matches(tmp_path / "gt.pt", four, "forecast", "gt")
     assert not card_matches(tmp_path / "gt.pt", paper, "forecast", "gt")
     assert card_matches(tmp_path / "none.pt", paper, "forecast", "none")
+
+
+def test_the_bev_fields_decide_only_the_cards_of_bev_forecasters(tmp_path):
+    """A forecaster without BEV attention matches whatever the BEV fields say; one with it does not."""
+    from eval.provenance import card_matches, model_tables
+
+    config = load_config(QUICK)
+    for source in ("gt", "pred+bev"):
+        (tmp_path / f"{source}.pt").write_bytes(b"")
+        (tmp_path / f"{source}.json").write_text(json.dumps({"config": model_tables(config, "forecast")}))
+    deeper = config.with_table("forecast_model", bev_layers=2)
+    assert card_matches(tmp_path / "gt.pt", deeper, "forecast", "gt")
+    assert card_matches(tmp_path / "pred+bev.pt", config, "forecast", "pred+bev")
+    assert not card_matches(tmp_path / "pred+bev.pt", deeper, "forecast", "pred+bev")

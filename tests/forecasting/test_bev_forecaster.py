@@ -150,6 +150,7 @@ def test_masked_tokens_change_nothing_and_features_do(bev_samples):
     model = build(TINY, 11, 30, use_map=False, use_bev=True).eval()
     batch = bev_batch(bev_samples[:16])
     with torch.no_grad():
+        model.bev_gate.fill_(0.5)          # open: a new model's gate is shut (next test)
         base = model(batch)[0]
         masked = dict(batch, bev_valid=torch.zeros_like(batch["bev_valid"]))
         other = dict(masked, bev=torch.randn_like(batch["bev"].float()).half())
@@ -157,9 +158,25 @@ def test_masked_tokens_change_nothing_and_features_do(bev_samples):
         assert not torch.allclose(model(dict(batch, bev=other["bev"]))[0], base)
 
 
+def test_a_warm_started_gated_forecaster_predicts_exactly_as_its_twin(bev_samples):
+    torch.manual_seed(0)
+    twin = build(TINY, 11, 30, use_map=False).eval()
+    model = build(TINY, 11, 30, use_map=False, use_bev=True).eval()
+    model.load_state_dict({**model.state_dict(), **twin.state_dict()})
+    batch = bev_batch(bev_samples[:16])
+    with torch.no_grad():
+        assert torch.equal(model(batch)[0], twin(batch)[0]) and torch.equal(model(batch)[1], twin(batch)[1])
+    ungated = build(dataclasses.replace(TINY, bev_gate=False), 11, 30, use_map=False, use_bev=True).eval()
+    ungated.load_state_dict({**ungated.state_dict(), **twin.state_dict()})
+    with torch.no_grad():
+        assert not torch.allclose(ungated(batch)[0], twin(batch)[0])
+
+
 def test_inference_fast_path_gives_the_same_bits(bev_samples):
     torch.manual_seed(1)
     model = build(TINY, 11, 30, use_map=False, use_bev=True).eval()
+    with torch.no_grad():
+        model.bev_gate.fill_(0.3)
     batch = bev_batch(bev_samples[:24])
     with torch.inference_mode():
         expected = select_modes(*model(batch), TINY.num_modes)
