@@ -14,8 +14,10 @@ Why points rather than pooled tokens of the whole map: a forecaster needs the ma
 agent can go, in its own frame; 18 points of 128 channels are 4.6 KB a sample in float16, and
 sampling them once, before training, costs one pass over the frames' features.
 
-Mirroring (``forecast_train.mirror_prob``) flips the points' y, not the features: a mirrored
-sample sees the same feature at the mirrored place, which is where it now lies.
+Mirroring (``forecast_train.mirror_prob``) cannot mirror the features (a CNN's channels are
+not mirror-symmetric), so a mirrored training sample reads none (``encoding.mirrored``): the
+other parts of the model still learn from mirrored samples, the BEV attention from unmirrored
+ones only.
 """
 from __future__ import annotations
 

@@ -204,7 +204,7 @@ def index_batch(batch: dict[str, torch.Tensor], index: torch.Tensor) -> dict[str
 
 # The features that change sign when a sample is mirrored across its agent's heading (y -> -y):
 # y and sin(heading) of histories, y and the direction's dy of map vertices, y of the future, y of
-# the points the BEV features were read at (the features themselves stay: bev_tokens.py).
+# the points the BEV features were read at (``mirrored`` masks the features themselves).
 MIRRORED_COLUMNS = {"history": (1, 3), "neighbors": (1, 3), "map": (1, 3), "future": (1,), "bev_points": (1,)}
 
 
@@ -216,6 +216,11 @@ def mirrored(batch: dict[str, torch.Tensor], flip: torch.Tensor) -> dict[str, to
     the map's geometry rather than which side of the agent things tend to be.
     """
     out = dict(batch)
+    if "bev_valid" in batch:
+        # A CNN's channels are not mirror-symmetric (one answers to a line turning left, another
+        # to one turning right), so a mirrored sample would read features of the unmirrored road:
+        # it reads none, and the BEV attention learns from unmirrored samples only.
+        out["bev_valid"] = batch["bev_valid"] & ~flip.view(-1, 1)
     for key, columns in MIRRORED_COLUMNS.items():
         if key not in batch:
             continue

@@ -131,14 +131,15 @@ def bev_batch(samples, config=TINY):
     return collate(samples, 4, config.max_polylines, config.polyline_points, bev_points=config.bev_points)
 
 
-def test_collate_and_mirroring_flip_the_points_not_the_features(bev_samples):
+def test_collate_and_a_mirrored_sample_reads_no_features(bev_samples):
     batch = bev_batch(bev_samples[:5])
     t = len(TINY.bev_points)
     assert batch["bev"].shape == (5, t, 4) and batch["bev"].dtype == torch.float16
     assert batch["bev_valid"].shape == (5, t) and batch["bev_points"].shape == (5, t, 2)
     flip = torch.tensor([True, False, True, False, False])
     out = mirrored(batch, flip)
-    assert torch.equal(out["bev"], batch["bev"]) and torch.equal(out["bev_valid"], batch["bev_valid"])
+    assert batch["bev_valid"][flip].any() and not out["bev_valid"][flip].any()
+    assert torch.equal(out["bev_valid"][~flip], batch["bev_valid"][~flip])
     assert torch.equal(out["bev_points"][flip, :, 1], -batch["bev_points"][flip, :, 1])
     assert torch.equal(out["bev_points"][~flip], batch["bev_points"][~flip])
     with pytest.raises(ValueError, match="BEV features"):
