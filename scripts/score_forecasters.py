@@ -10,7 +10,9 @@ samples, so the choice between them can be checked without retraining. Prints on
 checkpoint: minADE, minFDE, MR and the minFDE's 95% bootstrap interval. ``--paired`` adds
 each checkpoint's minFDE minus the first one's on the same agents, with its interval and
 p-value (``vmn.stats.paired_comparison``, as ``vmnbench run`` reports them). Models that read
-the mapper's BEV features (``pred+bev``, ``bev``) need ``--bev-features DIR`` of the split.
+the mapper's BEV features (``pred+bev``, ``bev``) need ``--bev-features DIR`` of the split;
+``--mask-bev`` also scores each of them with every BEV token masked, and prints its minFDE with
+the features minus without them, paired: what the features buy the trained model.
 """
 from __future__ import annotations
 
@@ -42,6 +44,8 @@ def main(argv=None) -> int:
     parser.add_argument("--bev-features", action="append", type=Path, default=[], metavar="DIR",
                         help="the split's BEV features (`vmnbench predict-map --bev-out`), for models that read "
                              "them (repeatable)")
+    parser.add_argument("--mask-bev", action="store_true",
+                        help="also score models that read BEV features with every BEV token masked")
     parser.add_argument("--split", default="test", choices=("val", "test"),
                         help="the split to score on (default: test; choose settings on val)")
     parser.add_argument("--seed", type=int, default=0, help="bootstrap seed (default: 0)")
@@ -86,6 +90,8 @@ def main(argv=None) -> int:
         low, high = metrics["ci95"]["minFDE"]
         print(f"{path}  map {source:5s}  minADE {metrics['minADE']:.3f}  minFDE {metrics['minFDE']:.3f} "
               f"[{low:.3f}, {high:.3f}]  MR {100 * metrics['MR']:.1f}%  ({len(samples)} agents)", flush=True)
+        if args.mask_bev and reads_bev(source):
+            _print_masked(model, samples, args.seed)
         if not args.paired:
             continue
         errors = forecast_errors(trajs, probs, futures)["minFDE"]
@@ -100,6 +106,21 @@ def main(argv=None) -> int:
         print(f"    minFDE minus {first[0]}'s: {paired['mean_diff']:+.3f} [{low:+.3f}, {high:+.3f}], "
               f"p = {paired['p_value']:.3g}", flush=True)
     return 0
+
+
+def _print_masked(model, samples, seed: int) -> None:
+    """One line: ``model``'s minFDE with every BEV token of ``samples`` masked, and its minFDE
+    with them minus without, paired over the agents."""
+    import dataclasses
+
+    futures = np.stack([s.future for s in samples])
+    masked = [dataclasses.replace(s, bev_valid=np.zeros_like(s.bev_valid)) for s in samples]
+    errors = {name: forecast_errors(*model.predict_samples(batch), futures)["minFDE"]
+              for name, batch in (("read", samples), ("masked", masked))}
+    paired = paired_comparison(errors["masked"], errors["read"], seed=seed)
+    low, high = paired["ci95"]
+    print(f"    BEV tokens masked: minFDE {errors['masked'].mean():.3f}; read minus masked "
+          f"{paired['mean_diff']:+.3f} [{low:+.3f}, {high:+.3f}], p = {paired['p_value']:.3g}", flush=True)
 
 
 if __name__ == "__main__":

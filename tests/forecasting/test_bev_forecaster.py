@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from test_forecast_cli import _script
 
 from eval.cli import main
 from forecasting import checkpoint
@@ -256,6 +257,16 @@ def test_cli_trains_and_scores_a_bev_forecaster(dataset, tmp_path, capsys):
         model.check_bev("e" * 64)
     with pytest.raises(ValueError, match="live forecasting"):
         model.predict([make_frames(1, 3, "test")[0].agents[1]])
+    # What the features buy the trained model: the same agents with every token masked.
+    script = _script("score_forecasters")
+    capsys.readouterr()
+    assert script.main(["--data", str(dataset), "--bev-features", str(dataset / "bev-test"), str(out / "model.pt"),
+                        "--mask-bev"]) == 0
+    read_line, masked_line = capsys.readouterr().out.splitlines()
+    read = float(read_line.split("minFDE ")[1].split()[0])
+    masked = float(masked_line.split("minFDE ")[1].split(";")[0])
+    difference = float(masked_line.split("read minus masked ")[1].split()[0])
+    assert difference == pytest.approx(read - masked, abs=1.5e-3)
     # Scored again on another extractor's features: one line, exit 2.
     others = []
     for split in ("train", "val", "test"):
