@@ -351,14 +351,20 @@ def _evaluate_forecasters(run: RunContext, forecasters: dict, test_frames: list,
     # Cut once: every setting scores the same agents, only their maps differ.
     without_map = extract_samples(test_frames, NoMap(), data_config)
     gt = np.stack([s.future for s in without_map])
+    # The BEV tokens do not depend on the map: read once per set of points, for every BEV setting.
+    features, with_tokens = None, {}
     for source, model in forecasters.items():
         map_source = forecaster_source(model.model.config, source,
                                        pred_maps=pred_test_path if source in PREDICTED_SOURCES else None)
-        samples = with_maps(without_map, test_frames, map_source)
+        cut = without_map
         if model.uses_bev:
-            features = BevFeatures(pred_paths["bev-test"])
+            features = features or BevFeatures(pred_paths["bev-test"])
             model.check_bev(features.fingerprint)
-            samples = with_bev(samples, features, model.model.config.bev_points)
+            points = model.model.config.bev_points
+            if points.tobytes() not in with_tokens:
+                with_tokens[points.tobytes()] = with_bev(without_map, features, points)
+            cut = with_tokens[points.tobytes()]
+        samples = with_maps(cut, test_frames, map_source)
         samples_by_source[source] = samples
         trajs, probs = model.predict_samples(samples)
         results[source] = score(trajs, probs, gt, seed)
