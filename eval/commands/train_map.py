@@ -37,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bev-features", type=Path, default=None, metavar="DIR",
                         help="the training frames' cached BEV features (`vmnbench predict-map --split train "
                              "--bev-out DIR` with the --init-from checkpoint), read by stage 3 "
-                             "(map_train.generator_epochs)")
+                             "(map_train.generator_epochs); without it stage 3 writes its own into OUT/bev-train")
     add_device_argument(parser)
     parser.add_argument("--threads", type=positive_int, default=None,
                         help="torch CPU threads (default: torch's choice)")

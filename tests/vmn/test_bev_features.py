@@ -17,7 +17,7 @@ from vmn.model.checkpoint import load_model  # noqa: E402
 from vmn.model.generator import jitter_keypoints  # noqa: E402
 from vmn.model.predict import predict_frames  # noqa: E402
 from vmn.model.synthetic import toy_frames  # noqa: E402
-from vmn.model.train import stage_of, train  # noqa: E402
+from vmn.model.train import BEV_FEATURE_DIR, stage_of, train  # noqa: E402
 
 torch.set_num_threads(1)
 QUIET = dict(progress=False, log=lambda line: None)
@@ -109,9 +109,7 @@ def test_a_writer_refuses_a_short_or_overfull_shard(frames, trained, tmp_path):
 def test_stage_3_trains_the_generator_alone_on_cached_features(frames, trained, tmp_path):
     out, model, _ = trained
     start = out / "run" / "map.pt"
-    config = tiny_train_config(0, generator_epochs=2)
-    with pytest.raises(ValueError, match="--bev-features"):
-        train(tiny_model_config("lidar"), config, frames, [], tmp_path / "none", init_from=start, **QUIET)
+    config = dataclasses.replace(tiny_train_config(0, generator_epochs=2), batch_size=2)   # the export's batches
     summary = train(tiny_model_config("lidar"), config, frames, [], tmp_path / "gen", init_from=start,
                     bev_features=BevFeatures(out / "features"), **QUIET)
     assert [r["stage"] for r in summary["history"]] == [3, 3]
@@ -123,6 +121,26 @@ def test_stage_3_trains_the_generator_alone_on_cached_features(frames, trained, 
     with pytest.raises(BevFeatureError, match="another model's BEV extractor"):
         train(tiny_model_config("lidar"), tiny_train_config(1, generator_epochs=1), frames, [], tmp_path / "after",
               seed=1, bev_features=BevFeatures(out / "features"), **QUIET)   # another stage 1: another extractor
+
+
+def test_stage_3_without_features_writes_its_own_and_trains_as_with_them(frames, trained, tmp_path):
+    out, _, _ = trained
+    start = out / "run" / "map.pt"
+    config = dataclasses.replace(tiny_train_config(0, generator_epochs=2), batch_size=2)
+    given = train(tiny_model_config("lidar"), config, frames, [], tmp_path / "given", init_from=start,
+                  bev_features=BevFeatures(out / "features"), **QUIET)
+    own = train(tiny_model_config("lidar"), config, frames, [], tmp_path / "own", init_from=start, **QUIET)
+    ids = [f.frame_id for f in frames]
+    written = tmp_path / "own" / BEV_FEATURE_DIR
+    assert torch.equal(BevFeatures(written).features(ids), BevFeatures(out / "features").features(ids))
+    assert [r["train"] for r in own["history"]] == [r["train"] for r in given["history"]]
+    a, b = (torch.load(run / "map.pt", weights_only=True)["model"] for run in (tmp_path / "given", tmp_path / "own"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    stamp = (written / "bev.npy").stat().st_mtime_ns
+    (tmp_path / "own" / "map.pt").unlink()
+    again = train(tiny_model_config("lidar"), dataclasses.replace(config, generator_epochs=3), frames, [],
+                  tmp_path / "own", init_from=start, resume=True, **QUIET)   # one more epoch, same extractor
+    assert len(again["history"]) == 3 and (written / "bev.npy").stat().st_mtime_ns == stamp
 
 
 def test_stage_3_loss_is_stage_1s_generator_loss_on_the_same_features(frames, trained):

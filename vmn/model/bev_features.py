@@ -13,7 +13,8 @@ One pair of files per shard of the split (``vmn/shards.py``; no suffix without a
   model with the same extractor, and readers check that fingerprint. A card without ``window``
   covers the default window, as every model did before the field.
 
-Both are written atomically; a folder may hold every shard of one split.
+Both are written atomically; a folder may hold every shard of one split. ``export_features``
+writes a whole split's features with no decoding (what stage 3 does when it is given none).
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from vmn.io import atomic_output
 from vmn.model.vectormapnet import VectorMapNet
@@ -84,6 +86,32 @@ class BevFeatureWriter:
         with atomic_output(self.path.with_suffix(".json")) as handle:
             handle.write(json.dumps({**self.card, "frame_ids": self.frame_ids}, indent=1) + "\n")
         return self.path
+
+
+def export_features(model: VectorMapNet, frames, out_dir: str | os.PathLike, batch_size: int = 4,
+                    progress: bool = False) -> "BevFeatures":
+    """Write every frame's eval-mode level-0 features into ``out_dir`` (one unsharded pair) and
+    return them; features already there from this very BEV extractor are reused, not rewritten.
+    Leaves the model in eval mode."""
+    out_dir = Path(out_dir)
+    if (out_dir / f"{STEM}.json").is_file():
+        try:
+            existing = BevFeatures(out_dir)
+        except BevFeatureError:
+            existing = None
+        frame_ids = [frames[i].frame_id for i in range(len(frames))]
+        if existing is not None and existing.fingerprint == bev_weights_fingerprint(model) \
+                and all(frame_id in existing for frame_id in frame_ids):
+            return existing
+    model.eval()
+    writer = BevFeatureWriter(out_dir, model, len(frames))
+    for start in tqdm(range(0, len(frames), batch_size), desc="BEV features", disable=not progress, leave=False):
+        batch = [frames[i] for i in range(start, min(start + batch_size, len(frames)))]
+        with torch.no_grad():
+            levels = model.bev(model.encoder(batch).to(model.device))
+        writer.add([frame.frame_id for frame in batch], levels[0].cpu().numpy().astype(DTYPE))   # [B, C, H, W]
+    writer.close()
+    return BevFeatures(out_dir)
 
 
 class BevFeatures:

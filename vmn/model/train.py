@@ -5,7 +5,8 @@ Stage 1 (``epochs``) trains everything with teacher forcing on ground-truth
 keypoints; stage 2 (``finetune_epochs``) fine-tunes the generator alone on the
 detector's matched predicted keypoints; stage 3 (``generator_epochs``) trains the
 generator alone on true keypoints over the training frames' cached BEV features
-(``vmn/model/bev_features.py``), no encoder pass. Under ``torchrun`` (WORLD_SIZE > 1) each
+(``vmn/model/bev_features.py``; given, or written into ``out_dir/bev-train`` by the model as it
+stands when stage 3 begins), no encoder pass. Under ``torchrun`` (WORLD_SIZE > 1) each
 process trains on its shard of every epoch's batches with DistributedDataParallel
 (gloo on CPU); rank 0 writes the checkpoints.
 """
@@ -26,13 +27,16 @@ from tqdm import tqdm
 
 from vmn.device import cuda_rng_state, restore_cuda_rng, to_cpu, training_device
 from vmn.distributed import deal, rank_and_world
-from vmn.model.bev_features import BevFeatureError, BevFeatures
+from vmn.model.bev_features import BevFeatureError, BevFeatures, export_features
 from vmn.model.checkpoint import load_checkpoint, model_from_state, save_checkpoint
 from vmn.model.config import MapModelConfig, MapTrainConfig, to_dict, without_warm_start_fields
 from vmn.model.config import model_config as parse_model_config
 from vmn.model.predict import evaluate_model
 from vmn.model.vectormapnet import VectorMapNet
 from vmn.types import Frame
+
+#: Where stage 3 writes the training frames' BEV features when it is given none.
+BEV_FEATURE_DIR = "bev-train"
 
 
 def learning_rate(config: MapTrainConfig, step: int, steps_per_epoch: int) -> float:
@@ -103,13 +107,11 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
     ``[map_model]``: a warm restart, recorded in the cards as ``init_from`` with that model's history.
     ``device`` is where the model trains (``vmn.device``); frames are encoded on the CPU and each
     batch is moved there. Checkpoints hold CPU tensors whatever the device. ``bev_features``:
-    the training frames' cached BEV features, which stage 3 (``generator_epochs``) needs.
+    the training frames' cached BEV features, which stage 3 (``generator_epochs``) reads; without
+    them stage 3 first writes its own (``BEV_FEATURE_DIR`` in ``out_dir``, kept for ``resume``).
     """
     if len(train_frames) == 0:
         raise ValueError("train_frames: the training split is empty")
-    if train_config.generator_epochs and bev_features is None:
-        raise ValueError("map_train.generator_epochs: stage 3 reads the training frames' cached BEV features; "
-                         "give them with --bev-features (written by `vmnbench predict-map --bev-out`)")
     out_dir = Path(out_dir)
     rank, world = rank_and_world()
     device = training_device(device, world)
@@ -156,6 +158,10 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
         if stage == 3 and world > 1:
             raise ValueError("map_train.generator_epochs: stage 3 trains in one process (no torchrun)")
         if stage == 3 and cached is None:
+            if bev_features is None:
+                log(f"stage 3: writing the training frames' BEV features into {out_dir / BEV_FEATURE_DIR}")
+                bev_features = export_features(model, train_frames, out_dir / BEV_FEATURE_DIR,
+                                               train_config.batch_size, progress and rank == 0)
             cached = CachedBevTargets(model, train_frames, bev_features, progress and rank == 0)
         _set_stage(model, stage)
         if world > 1 and wrapped_stage != stage:
