@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from forecasting.samples import ForecastSample
+from forecasting.transforms import apply, check_finite
 from vmn.types import LABELS, VectorMap
 
 MAP_FEATURES = 6 + len(LABELS)
@@ -68,6 +69,34 @@ def _flatten(maps: Sequence[VectorMap]) -> dict[str, np.ndarray]:
             "start": start, "count": counts, "owner": owner,
             "score": np.fromiter((element.score for element in elements), dtype=np.float64, count=e),
             "label": np.fromiter((label_index[element.label] for element in elements), dtype=np.int64, count=e)}
+
+
+def _flatten_in_agent_frames(samples: Sequence[ForecastSample]) -> dict[str, np.ndarray]:
+    """``_flatten([s.map for s in samples])``, to the bit, without building each agent-frame map:
+    each frame's ego map (shared by its samples) is flattened once, and its points are moved
+    into each sample's agent frame in one product (``apply`` on them all gives each point the
+    bits it gets element by element)."""
+    flat_of: dict[int, dict[str, np.ndarray]] = {}
+    parts = []
+    for sample in samples:
+        check_finite(sample.agent_from_ego)
+        flat = flat_of.get(id(sample.ego_map))
+        if flat is None:
+            flat = flat_of[id(sample.ego_map)] = _flatten([sample.ego_map])
+        parts.append(flat)
+    elements = np.fromiter((len(part["count"]) for part in parts), dtype=np.int64, count=len(parts))   # [B]
+    points = np.fromiter((len(part["points"]) for part in parts), dtype=np.int64, count=len(parts))    # [B]
+    point_offset = np.repeat(np.cumsum(points) - points, elements)     # [E] where each map's points begin
+    moved = [apply(sample.agent_from_ego, part["points"]) for sample, part in zip(samples, parts)]
+    return {"points": np.concatenate(moved) if len(moved) else np.zeros((0, 2)),
+            "point_scores": np.concatenate([part["point_scores"] for part in parts]),
+            "element_of_point": np.repeat(np.arange(int(elements.sum())), np.concatenate(
+                [part["count"] for part in parts])),
+            "start": np.concatenate([part["start"] for part in parts]) + point_offset,
+            "count": np.concatenate([part["count"] for part in parts]),
+            "owner": np.repeat(np.arange(len(parts)), elements),
+            "score": np.concatenate([part["score"] for part in parts]),
+            "label": np.concatenate([part["label"] for part in parts])}
 
 
 def distances_to_origin(points: np.ndarray, element_of_point: np.ndarray, start: np.ndarray) -> np.ndarray:
@@ -117,10 +146,15 @@ def encode_maps(maps: Sequence[VectorMap], max_polylines: int, points_per_polyli
     Elements of ``forward_classes`` whose last vertex lies behind their first (smaller x, the
     agent's heading being +x) are reversed, so that they run the way the agent drives.
     """
-    b, p, v = len(maps), max_polylines, points_per_polyline
+    return _encode_flat(_flatten(maps), len(maps), max_polylines, points_per_polyline, forward_classes)
+
+
+def _encode_flat(flat: dict[str, np.ndarray], b: int, max_polylines: int, points_per_polyline: int,
+                 forward_classes: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """``encode_maps`` of the ``b`` maps whose elements ``flat`` holds (``_flatten``)."""
+    p, v = max_polylines, points_per_polyline
     features = np.zeros((b, p, v, MAP_FEATURES), dtype=np.float32)
     valid = np.zeros((b, p), dtype=bool)
-    flat = _flatten(maps)
     if len(flat["count"]) == 0:
         return features, valid
     distance = distances_to_origin(flat["points"], flat["element_of_point"], flat["start"])
@@ -158,7 +192,7 @@ def collate(samples: Sequence[ForecastSample], max_neighbors: int, max_polylines
     must carry them (``bev_tokens.with_bev``)."""
     if len(samples) == 0:
         raise ValueError("collate: no samples")
-    has_map = {s.map is not None for s in samples}
+    has_map = {s.ego_map is not None for s in samples}
     if len(has_map) > 1:
         raise ValueError("collate: some samples have a map and some do not; use one map source per batch")
     b, h = len(samples), samples[0].history.shape[0]
@@ -179,12 +213,12 @@ def collate(samples: Sequence[ForecastSample], max_neighbors: int, max_polylines
     if has_map == {True}:
         features = np.zeros((b, max_polylines, points_per_polyline, MAP_FEATURES), dtype=np.float32)
         valid = np.zeros((b, max_polylines), dtype=bool)
-        # A chunk at a time: each sample's agent-frame map is built on access, and a training
-        # split's half a million of them at once do not fit in memory.
+        # A chunk at a time: a training split's half a million agent-frame maps at once do not
+        # fit in memory.
         for first in range(0, b, MAP_CHUNK):
             chunk = samples[first:first + MAP_CHUNK]
-            features[first:first + len(chunk)], valid[first:first + len(chunk)] = encode_maps(
-                [s.map for s in chunk], max_polylines, points_per_polyline, forward_classes)
+            features[first:first + len(chunk)], valid[first:first + len(chunk)] = _encode_flat(
+                _flatten_in_agent_frames(chunk), len(chunk), max_polylines, points_per_polyline, forward_classes)
         batch["map"], batch["map_valid"] = torch.from_numpy(features), torch.from_numpy(valid)
     if bev_points is not None:
         if any(s.bev is None or len(s.bev) != len(bev_points) for s in samples):

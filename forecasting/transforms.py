@@ -46,13 +46,18 @@ def wrap_angle(angle):
     return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
 
 
+def check_finite(transform: np.ndarray) -> None:
+    """Refuse a transform with a NaN or inf entry (it would move every point to NaN silently)."""
+    if not np.all(np.isfinite(transform)):
+        raise ValueError(f"transform_map: the transform has a non-finite entry (NaN or inf pose?): {transform.tolist()}")
+
+
 def transform_map(vector_map: VectorMap, transform: np.ndarray) -> VectorMap:
     """The map's elements mapped by ``transform``; labels and scores kept.
 
     The returned map keeps the source map's window, which stays the window of the
     frame the map was made in (the window is not a box in the new frame).
     """
-    if not np.all(np.isfinite(transform)):
-        raise ValueError(f"transform_map: the transform has a non-finite entry (NaN or inf pose?): {transform.tolist()}")
+    check_finite(transform)
     elements = [e.with_points(apply(transform, e.points)) for e in vector_map.elements]
     return VectorMap(vector_map.frame_id, elements, vector_map.window)

@@ -100,6 +100,27 @@ def test_maps_encoded_in_chunks_as_one_call_per_chunk(samples, monkeypatch):
     np.testing.assert_allclose(chunked["map"].numpy(), whole, atol=1e-5)
 
 
+def test_collation_moves_each_shared_ego_map_as_its_agent_frame_map(samples):
+    """collate encodes the samples' ego maps moved into their agent frames to the bit as
+    ``encode_maps`` of each sample's own agent-frame map, an empty map and the points of
+    elements with vertex scores included; a non-finite transform is refused."""
+    import dataclasses
+
+    assert len({id(s.ego_map) for s in samples}) < len(samples)   # frames share their ego map
+    empty = dataclasses.replace(samples[0], ego_map=VectorMap(samples[0].frame_id, []))
+    scored = VectorMap("s/1", [MapElement("divider", [[0.0, 1.0], [10.0, 1.0], [12.0, 3.0]], score=0.5,
+                                          point_scores=[1.0, 0.2, 0.0])])
+    mixed = [*samples[:4], empty, dataclasses.replace(samples[1], ego_map=scored), *samples[4:]]
+    batch = batch_of(mixed)
+    features, valid = encode_maps([s.map for s in mixed], TINY.max_polylines, TINY.polyline_points)
+    np.testing.assert_array_equal(batch["map"].numpy(), features)
+    np.testing.assert_array_equal(batch["map_valid"].numpy(), valid)
+    assert not valid[4].any() and valid[5, 0] and features[5, 0, -1, 4] == 0.0
+    broken = dataclasses.replace(samples[2], agent_from_ego=np.full((3, 3), np.nan))
+    with pytest.raises(ValueError, match="non-finite"):
+        batch_of([samples[0], broken])
+
+
 def test_shapes_and_cumulative_offsets(samples):
     torch.manual_seed(0)
     model = build(TINY, 11, 30, use_map=True)
