@@ -14,7 +14,7 @@ from forecasting.encoding import collate, mirrored
 from forecasting.frames_io import write_frames
 from forecasting.inference import load_model
 from forecasting.map_sources import NoMap, reads_bev, reads_vector_map
-from forecasting.model import ForecastModelConfig, build
+from forecasting.model import BEV_BRANCH_FIELDS, ForecastModelConfig, build
 from forecasting.rts import select_modes
 from forecasting.samples import ForecastDataConfig, extract_samples
 from forecasting.synthetic import make_frames
@@ -278,3 +278,25 @@ def test_cli_trains_and_scores_a_bev_forecaster(dataset, tmp_path, capsys):
                  "--no-progress", *others, *QUICK]) == 2
     err = capsys.readouterr().err
     assert "another map model's extractor" in err and "Traceback" not in err
+
+
+def test_a_forecaster_starts_from_a_checkpoint_older_than_the_bev_fields(tmp_path):
+    """A GT-map model saved before the BEV fields existed (its config lacks them) warm-starts the
+    same forecaster: fields a checkpoint predates take their defaults, and the BEV fields say
+    nothing about a model without BEV attention. A BEV model does not start a model without it."""
+    torch.manual_seed(0)
+    gt = build(TINY, 11, 30, use_map=True)
+    older = {k: v for k, v in dataclasses.asdict(TINY).items() if k not in BEV_BRANCH_FIELDS}
+    meta = {"model_config": older, "data_config": dataclasses.asdict(ForecastDataConfig()),
+            "use_map": True, "map_source": "gt", "history_steps": 11, "future_steps": 30, "init_from": None}
+    checkpoint.save(tmp_path / "gt.pt", {"meta": meta, "model": gt.state_dict()})
+    other_points = dataclasses.replace(TINY, bev_ahead=(0.0, 10.0))
+    for config in (TINY, other_points):
+        model = build(config, 11, 30, use_map=True)
+        model.load_state_dict(_initial_weights(tmp_path / "gt.pt", model))
+        assert all(torch.equal(model.state_dict()[name], value) for name, value in gt.state_dict().items())
+    with_bev = build(TINY, 11, 30, use_map=True, use_bev=True)
+    checkpoint.save(tmp_path / "bev.pt", {"meta": {**meta, "model_config": dataclasses.asdict(TINY), "use_bev": True},
+                                          "model": with_bev.state_dict()})
+    with pytest.raises(ValueError, match="--init-from"):
+        _initial_weights(tmp_path / "bev.pt", build(TINY, 11, 30, use_map=True))
