@@ -12,7 +12,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))
 from test_model_helpers import tiny_model_config, tiny_train_config  # noqa: E402
 from vmn.config import ConfigError  # noqa: E402
-from vmn.model.bev_features import BevFeatureError, BevFeatures, BevFeatureWriter  # noqa: E402
+from vmn.model.bev_features import BevFeatureError, BevFeatures, BevFeatureWriter, position_key  # noqa: E402
 from vmn.model.checkpoint import load_model  # noqa: E402
 from vmn.model.generator import jitter_keypoints  # noqa: E402
 from vmn.model.predict import predict_frames  # noqa: E402
@@ -132,7 +132,8 @@ def test_stage_3_without_features_writes_its_own_and_trains_as_with_them(frames,
     own = train(tiny_model_config("lidar"), config, frames, [], tmp_path / "own", init_from=start, **QUIET)
     ids = [f.frame_id for f in frames]
     written = tmp_path / "own" / BEV_FEATURE_DIR
-    assert torch.equal(BevFeatures(written).features(ids), BevFeatures(out / "features").features(ids))
+    keys = [position_key(i, frame_id) for i, frame_id in enumerate(ids)]
+    assert torch.equal(BevFeatures(written).features(keys), BevFeatures(out / "features").features(ids))
     assert [r["train"] for r in own["history"]] == [r["train"] for r in given["history"]]
     a, b = (torch.load(run / "map.pt", weights_only=True)["model"] for run in (tmp_path / "given", tmp_path / "own"))
     assert all(torch.equal(a[k], b[k]) for k in a)
@@ -141,6 +142,17 @@ def test_stage_3_without_features_writes_its_own_and_trains_as_with_them(frames,
     again = train(tiny_model_config("lidar"), dataclasses.replace(config, generator_epochs=3), frames, [],
                   tmp_path / "own", init_from=start, resume=True, **QUIET)   # one more epoch, same extractor
     assert len(again["history"]) == 3 and (written / "bev.npy").stat().st_mtime_ns == stamp
+
+
+def test_stage_3_writes_its_own_features_for_datasets_that_repeat_frame_ids(frames, trained, tmp_path):
+    """Datasets joined with --extra-data name their frames alike (scene-0000/000000 in each):
+    the features stage 3 writes are filed by position, so both copies train."""
+    out, _, _ = trained
+    twice = [*frames, *frames]
+    config = dataclasses.replace(tiny_train_config(0, generator_epochs=1), batch_size=2)
+    summary = train(tiny_model_config("lidar"), config, twice, [], tmp_path / "run", init_from=out / "run" / "map.pt",
+                    **QUIET)
+    assert summary["complete"] and len(BevFeatures(tmp_path / "run" / BEV_FEATURE_DIR).rows) == len(twice)
 
 
 def test_stage_3_loss_is_stage_1s_generator_loss_on_the_same_features(frames, trained):

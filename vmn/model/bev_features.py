@@ -88,28 +88,36 @@ class BevFeatureWriter:
         return self.path
 
 
+def position_key(index: int, frame_id: str) -> str:
+    """The key ``export_features`` files frame ``index`` of a training set under: its position
+    first, since datasets joined with ``--extra-data`` repeat each other's frame ids."""
+    return f"{index:06d} {frame_id}"
+
+
 def export_features(model: VectorMapNet, frames, out_dir: str | os.PathLike, batch_size: int = 4,
                     progress: bool = False) -> "BevFeatures":
-    """Write every frame's eval-mode level-0 features into ``out_dir`` (one unsharded pair) and
-    return them; features already there from this very BEV extractor are reused, not rewritten.
-    Leaves the model in eval mode."""
+    """Write every frame's eval-mode level-0 features into ``out_dir`` (one unsharded pair, each
+    frame under its ``position_key``) and return them. Features already there from this very BEV
+    extractor for as many frames are reused, not rewritten (their keys name the frames, which
+    the reader checks). Leaves the model in eval mode."""
     out_dir = Path(out_dir)
     if (out_dir / f"{STEM}.json").is_file():
         try:
             existing = BevFeatures(out_dir)
         except BevFeatureError:
             existing = None
-        frame_ids = [frames[i].frame_id for i in range(len(frames))]
         if existing is not None and existing.fingerprint == bev_weights_fingerprint(model) \
-                and all(frame_id in existing for frame_id in frame_ids):
+                and len(existing.rows) == len(frames):
             return existing
     model.eval()
     writer = BevFeatureWriter(out_dir, model, len(frames))
     for start in tqdm(range(0, len(frames), batch_size), desc="BEV features", disable=not progress, leave=False):
-        batch = [frames[i] for i in range(start, min(start + batch_size, len(frames)))]
+        indices = range(start, min(start + batch_size, len(frames)))
+        batch = [frames[i] for i in indices]
         with torch.no_grad():
             levels = model.bev(model.encoder(batch).to(model.device))
-        writer.add([frame.frame_id for frame in batch], levels[0].cpu().numpy().astype(DTYPE))   # [B, C, H, W]
+        writer.add([position_key(i, frame.frame_id) for i, frame in zip(indices, batch)],
+                   levels[0].cpu().numpy().astype(DTYPE))                                    # [B, C, H, W]
     writer.close()
     return BevFeatures(out_dir)
 

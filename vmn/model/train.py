@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from vmn.device import cuda_rng_state, restore_cuda_rng, to_cpu, training_device
 from vmn.distributed import deal, rank_and_world
-from vmn.model.bev_features import BevFeatureError, BevFeatures, export_features
+from vmn.model.bev_features import BevFeatureError, BevFeatures, export_features, position_key
 from vmn.model.checkpoint import load_checkpoint, model_from_state, save_checkpoint
 from vmn.model.config import MapModelConfig, MapTrainConfig, to_dict, without_warm_start_fields
 from vmn.model.config import model_config as parse_model_config
@@ -71,15 +71,17 @@ def _set_stage(model: VectorMapNet, stage: int) -> None:
 
 class CachedBevTargets:
     """Stage 3's training set: the frames' targets, encoded once, beside their cached BEV features.
-    ``batch(indices)`` -> (bev [B, d, H, W], targets)."""
+    ``batch(indices)`` -> (bev [B, d, H, W], targets). ``by_position``: the features are filed
+    under ``position_key`` (``export_features``), else under the frames' ids (``predict-map``)."""
 
-    def __init__(self, model: VectorMapNet, frames: Sequence[Frame], features: BevFeatures, progress: bool):
+    def __init__(self, model: VectorMapNet, frames: Sequence[Frame], features: BevFeatures, progress: bool,
+                 by_position: bool = False):
         features.check_model(model)
         self.features = features
         self.frame_ids, self.targets = [], []
         for i in tqdm(range(len(frames)), desc="stage 3 targets", disable=not progress, leave=False):
             frame = frames[i]
-            self.frame_ids.append(frame.frame_id)
+            self.frame_ids.append(position_key(i, frame.frame_id) if by_position else frame.frame_id)
             self.targets.append(model.encoder.targets(frame))
         missing = [f for f in self.frame_ids if f not in features]
         if missing:
@@ -158,11 +160,12 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
         if stage == 3 and world > 1:
             raise ValueError("map_train.generator_epochs: stage 3 trains in one process (no torchrun)")
         if stage == 3 and cached is None:
-            if bev_features is None:
+            exported = bev_features is None
+            if exported:
                 log(f"stage 3: writing the training frames' BEV features into {out_dir / BEV_FEATURE_DIR}")
                 bev_features = export_features(model, train_frames, out_dir / BEV_FEATURE_DIR,
                                                train_config.batch_size, progress and rank == 0)
-            cached = CachedBevTargets(model, train_frames, bev_features, progress and rank == 0)
+            cached = CachedBevTargets(model, train_frames, bev_features, progress and rank == 0, by_position=exported)
         _set_stage(model, stage)
         if world > 1 and wrapped_stage != stage:
             wrapped, wrapped_stage = DistributedDataParallel(model), stage
