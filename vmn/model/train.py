@@ -162,7 +162,8 @@ def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_fram
         if stage == 3 and cached is None:
             exported = bev_features is None
             if exported:
-                log(f"stage 3: writing the training frames' BEV features into {out_dir / BEV_FEATURE_DIR}")
+                log(f"stage 3: the training frames' BEV features in {out_dir / BEV_FEATURE_DIR} "
+                    f"(written now unless this extractor's are there)")
                 bev_features = export_features(model, train_frames, out_dir / BEV_FEATURE_DIR,
                                                train_config.batch_size, progress and rank == 0)
             cached = CachedBevTargets(model, train_frames, bev_features, progress and rank == 0, by_position=exported)
