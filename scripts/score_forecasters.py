@@ -90,11 +90,11 @@ def main(argv=None) -> int:
         low, high = metrics["ci95"]["minFDE"]
         print(f"{path}  map {source:5s}  minADE {metrics['minADE']:.3f}  minFDE {metrics['minFDE']:.3f} "
               f"[{low:.3f}, {high:.3f}]  MR {100 * metrics['MR']:.1f}%  ({len(samples)} agents)", flush=True)
+        errors = forecast_errors(trajs, probs, futures)["minFDE"]
         if args.mask_bev and reads_bev(source):
-            _print_masked(model, samples, args.seed)
+            _print_masked(model, samples, errors, args.seed)
         if not args.paired:
             continue
-        errors = forecast_errors(trajs, probs, futures)["minFDE"]
         agents = [(s.frame_id, s.track_id) for s in samples]
         if first is None:
             first = (path, agents, errors)
@@ -108,18 +108,17 @@ def main(argv=None) -> int:
     return 0
 
 
-def _print_masked(model, samples, seed: int) -> None:
+def _print_masked(model, samples, read_errors: np.ndarray, seed: int) -> None:
     """One line: ``model``'s minFDE with every BEV token of ``samples`` masked, and its minFDE
-    with them minus without, paired over the agents."""
+    with them (``read_errors``, per agent) minus without, paired over the agents."""
     import dataclasses
 
     futures = np.stack([s.future for s in samples])
     masked = [dataclasses.replace(s, bev_valid=np.zeros_like(s.bev_valid)) for s in samples]
-    errors = {name: forecast_errors(*model.predict_samples(batch), futures)["minFDE"]
-              for name, batch in (("read", samples), ("masked", masked))}
-    paired = paired_comparison(errors["masked"], errors["read"], seed=seed)
+    masked_errors = forecast_errors(*model.predict_samples(masked), futures)["minFDE"]
+    paired = paired_comparison(masked_errors, read_errors, seed=seed)
     low, high = paired["ci95"]
-    print(f"    BEV tokens masked: minFDE {errors['masked'].mean():.3f}; read minus masked "
+    print(f"    BEV tokens masked: minFDE {masked_errors.mean():.3f}; read minus masked "
           f"{paired['mean_diff']:+.3f} [{low:+.3f}, {high:+.3f}], p = {paired['p_value']:.3g}", flush=True)
 
 

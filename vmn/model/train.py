@@ -78,18 +78,18 @@ class CachedBevTargets:
                  by_position: bool = False):
         features.check_model(model)
         self.features = features
-        self.frame_ids, self.targets = [], []
+        self.keys, self.targets = [], []   # each frame's key in ``features``
         for i in tqdm(range(len(frames)), desc="stage 3 targets", disable=not progress, leave=False):
             frame = frames[i]
-            self.frame_ids.append(position_key(i, frame.frame_id) if by_position else frame.frame_id)
+            self.keys.append(position_key(i, frame.frame_id) if by_position else frame.frame_id)
             self.targets.append(model.encoder.targets(frame))
-        missing = [f for f in self.frame_ids if f not in features]
+        missing = [key for key in self.keys if key not in features]
         if missing:
             raise BevFeatureError(f"{features.folder}: no BEV features for {len(missing)} of the "
-                                  f"{len(self.frame_ids)} training frames (e.g. {missing[0]})")
+                                  f"{len(self.keys)} training frames (e.g. {missing[0]})")
 
     def batch(self, indices: list[int]) -> tuple[torch.Tensor, list]:
-        return self.features.features([self.frame_ids[i] for i in indices]), [self.targets[i] for i in indices]
+        return self.features.features([self.keys[i] for i in indices]), [self.targets[i] for i in indices]
 
 
 def train(model_config: MapModelConfig, train_config: MapTrainConfig, train_frames: Sequence[Frame],
