@@ -38,7 +38,7 @@ def card_matches(checkpoint: Path, config: RunConfig, model: str, source: str | 
     which by this repository's rule keeps the behaviour models had before the field existed. A
     card naming a field the code no longer has matches nothing. A no-map forecaster (``source``
     "none") matches whatever the map aggregator's fields are, since it has no aggregator, and a
-    forecaster without BEV attention whatever the BEV fields are.
+    forecaster without BEV attention whatever the BEV fields are (of the model and of training).
     """
     card = checkpoint.with_suffix(".json")
     if not card.is_file():
@@ -56,11 +56,15 @@ def card_matches(checkpoint: Path, config: RunConfig, model: str, source: str | 
     if model == "forecast":   # the fields of a branch the forecaster lacks say nothing about it
         from forecasting.map_sources import reads_bev
         from forecasting.model import BEV_BRANCH_FIELDS, MAP_BRANCH_FIELDS
+        from forecasting.train import BEV_TRAIN_FIELDS
 
         unread = (MAP_BRANCH_FIELDS if source == "none" else ()) + (() if reads_bev(source) else BEV_BRANCH_FIELDS)
-        for fields in (recorded["forecast_model"], tables["forecast_model"]):
+        unread_train = () if reads_bev(source) else BEV_TRAIN_FIELDS
+        for fields in (recorded, tables):
             for name in unread:
-                fields.pop(name)
+                fields["forecast_model"].pop(name)
+            for name in unread_train:
+                fields["forecast_train"].pop(name)
     return all(recorded.get(name) == value for name, value in tables.items())
 
 

@@ -12,8 +12,9 @@ Stacked transformers refine a fixed set of learned proposal queries:
    ``pred+bev`` and ``bev``): each of the agent's BEV tokens (``bev_tokens.py``: the
    features at fixed agent-frame points, plus an embedding of the point) is a key the
    proposals cross-attend to, beside an always-present empty token, their update gated by a
-   learnt scalar that starts shut (``bev_gate``). This is the direct BEV attention of Gu et
-   al. (ECCV 2024), at a few points per agent;
+   learnt scalar that starts shut (``bev_gate``), or passed through a learnt d x d map that starts
+   at zero (``bev_projection``). This is the direct BEV attention of Gu et al. (ECCV 2024), at a
+   few points per agent;
 4. social constructor: an encoder across the agent and its neighbours (each
    history a polyline-subgraph token, as in VectorNet), then the proposals
    cross-attend to the result;
@@ -50,7 +51,7 @@ MIN_GEMM_ROWS = 12
 # Fields only the map aggregator reads: a no-map forecaster is the same model whatever they are.
 MAP_BRANCH_FIELDS = ("map_layers", "max_polylines", "polyline_points", "map_classes", "lane_centres")
 # Fields only the BEV attention reads: a forecaster without it is the same model whatever they are.
-BEV_BRANCH_FIELDS = ("bev_ahead", "bev_across", "bev_layers", "bev_channels", "bev_gate")
+BEV_BRANCH_FIELDS = ("bev_ahead", "bev_across", "bev_layers", "bev_channels", "bev_gate", "bev_projection")
 LANE_CENTRES = ("none", "derived", "derived_forward")
 
 
@@ -99,6 +100,11 @@ class ForecastModelConfig:
     # attention's output by tanh(g), g a learnt scalar starting at 0, so a forecaster warm-started
     # from its twin without BEV attention starts as that twin, not from a freshly disturbed one.
     bev_gate: bool = True
+    # Instead of the scalar gate (bev_gate = false), pass the update (the attention's output minus
+    # the proposals) through a d x d linear map that starts at zero (ControlNet's zero convolution):
+    # the warm start is kept as with the gate, and the map can let some directions of the update
+    # through and not others, where the scalar must take all of it or none.
+    bev_projection: bool = False
 
     @property
     def bev_points(self) -> np.ndarray:
@@ -130,6 +136,8 @@ class ForecastModelConfig:
                 or not np.isfinite(self.bev_points).all()):
             raise ValueError("forecast_model: bev_ahead and bev_across need finite points, bev_layers and "
                              "bev_channels at least 1")
+        if self.bev_gate and self.bev_projection:
+            raise ValueError("forecast_model: bev_projection replaces the scalar gate; set bev_gate = false with it")
         if self.d_model % self.num_heads or self.d_model % 2:
             raise ValueError("forecast_model: d_model must be even and divisible by num_heads")
         if self.num_modes > self.num_regions * self.proposals_per_region:
@@ -187,6 +195,10 @@ class Forecaster(nn.Module):
             self.bev_decoder = _decoder(config, config.bev_layers)
             if config.bev_gate:
                 self.bev_gate = nn.Parameter(torch.zeros(()))
+            if config.bev_projection:
+                self.bev_projection = nn.Linear(d, d)
+                nn.init.zeros_(self.bev_projection.weight)
+                nn.init.zeros_(self.bev_projection.bias)
         self.agent_subgraph = PolylineSubgraph(HISTORY_FEATURES, d, config.subgraph_layers)
         self.social_encoder = _encoder(config, config.social_layers)
         self.social_decoder = _decoder(config, config.social_layers)
@@ -261,6 +273,8 @@ class Forecaster(nn.Module):
                 attended = self.bev_decoder(proposals, keys, memory_key_padding_mask=~key_valid)
             if self.config.bev_gate:
                 attended = proposals + torch.tanh(self.bev_gate) * (attended - proposals)
+            elif self.config.bev_projection:
+                attended = proposals + self.bev_projection(attended - proposals)
             proposals = attended
 
         # The agent itself is token 0 of the social graph, its neighbours follow.

@@ -47,6 +47,10 @@ KEEP_CHOICES = ("last", "best_val")
 INFERENCE_BATCH = 256
 
 
+# Fields only the BEV attention's training reads: a forecaster without it trains the same whatever they are.
+BEV_TRAIN_FIELDS = ("bev_lr_scale",)
+
+
 @dataclass
 class ForecastTrainConfig:
     """The ``[forecast_train]`` table. Defaults are the CPU preset."""
@@ -63,12 +67,19 @@ class ForecastTrainConfig:
     # validation split of 4 scenes minFDE moved by more between the last epochs than the epochs
     # differed, so picking by validation picked noise (BENCHMARKS.md, "Forecaster").
     keep: str = "last"
+    # The BEV attention's parameters (all named bev_*) learn at lr x this. A forecaster warm-started
+    # without the branch begins with it shut (forecast_model.bev_gate); at the warm start's small
+    # learning rate the gate barely opens in a few epochs, and raising lr for the whole model costs
+    # the warm start (BENCHMARKS.md, "What the mapper saw").
+    bev_lr_scale: float = 1.0
     # One thread: the preset is timed on a 2-core machine that also trains the map model.
     num_threads: int = 1
 
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.num_threads < 1:
             raise ValueError("forecast_train: epochs, batch_size, num_threads must be >= 1 and lr > 0")
+        if not (math.isfinite(self.bev_lr_scale) and self.bev_lr_scale > 0):
+            raise ValueError(f"forecast_train: bev_lr_scale must be a finite number > 0, got {self.bev_lr_scale}")
         if not 0.0 <= self.mirror_prob <= 1.0:
             raise ValueError(f"forecast_train: mirror_prob must be in [0, 1], got {self.mirror_prob}")
         if self.keep not in KEEP_CHOICES:
@@ -194,6 +205,17 @@ def _meta(model: Forecaster, data_config: ForecastDataConfig, map_source: str, i
             "history_steps": model.history_steps, "future_steps": model.future_steps, "init_from": init_from}
 
 
+def _parameter_groups(model: Forecaster, train_config: ForecastTrainConfig) -> list[dict]:
+    """AdamW's parameter groups: one, or, with ``bev_lr_scale`` != 1, the BEV branch's parameters
+    in a second group at ``lr x bev_lr_scale`` (the cosine schedule scales both alike)."""
+    if train_config.bev_lr_scale == 1.0 or not model.use_bev:
+        return [{"params": list(model.parameters())}]
+    named = list(model.named_parameters())
+    return [{"params": [p for name, p in named if not name.startswith("bev_")]},
+            {"params": [p for name, p in named if name.startswith("bev_")],
+             "lr": train_config.lr * train_config.bev_lr_scale}]
+
+
 def _initial_weights(path: str | Path, model: Forecaster) -> dict:
     """The state dict of ``path``, refused unless it was trained as the same model, or as the same
     model without the BEV attention (whose parameters, all ``bev_*``, then start from ``model``'s own)."""
@@ -243,7 +265,8 @@ def train(train_samples: Sequence[ForecastSample], val_samples: Sequence[Forecas
                                                             else "reads no BEV features"))
     model = build(model_config, data_config.history_steps, data_config.future_steps, reads_vector_map(map_source),
                   reads_bev(map_source)).to(device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=train_config.lr, weight_decay=train_config.weight_decay)
+    optimizer = torch.optim.AdamW(_parameter_groups(model, train_config), lr=train_config.lr,
+                                  weight_decay=train_config.weight_decay)
     batches_per_epoch = math.ceil(len(train_samples) / train_config.batch_size)
     total_steps = train_config.epochs * len(deal(range(batches_per_epoch), rank, world))   # this rank's steps
     floor = train_config.min_lr_fraction

@@ -237,6 +237,10 @@ def test_shipped_checkpoints_are_used_when_their_cards_match(quick_run, tmp_path
     assert not card_matches(shipped / "forecast-gt.pt", more_elements, "forecast", "gt")
     assert card_matches(shipped / "forecast-none.pt", more_elements, "forecast", "none")
     assert not card_matches(shipped / "forecast-none.pt", anchored, "forecast", "none")
+    # Nor do the BEV attention's fields, of the model or of its training, decide one without it.
+    bev_fields = with_shipped.with_table("forecast_model", bev_layers=2).with_table("forecast_train", bev_lr_scale=10.0)
+    assert card_matches(shipped / "forecast-gt.pt", bev_fields, "forecast", "gt")
+    assert not card_matches(shipped / "forecast-gt.pt", bev_fields, "forecast", "pred+bev")
     # A map model's inference settings are the run's to choose; what it learnt is not.
     detector = tables["map_model"].get("detector", {})
     lower = with_shipped.with_table("map_model", detector={**detector, "score_threshold": 0.02})

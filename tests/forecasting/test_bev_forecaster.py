@@ -18,7 +18,7 @@ from forecasting.model import BEV_BRANCH_FIELDS, ForecastModelConfig, build
 from forecasting.rts import select_modes
 from forecasting.samples import ForecastDataConfig, extract_samples
 from forecasting.synthetic import make_frames
-from forecasting.train import _initial_weights, collate_for
+from forecasting.train import ForecastTrainConfig, _initial_weights, _parameter_groups, collate_for
 from forecasting.transforms import apply, invert
 from vmn.model.bev_features import BevFeatureError, BevFeatures
 from vmn.types import DEFAULT_WINDOW, Window
@@ -172,6 +172,15 @@ def test_a_warm_started_gated_forecaster_predicts_exactly_as_its_twin(bev_sample
     ungated.load_state_dict({**ungated.state_dict(), **twin.state_dict()})
     with torch.no_grad():
         assert not torch.allclose(ungated(batch)[0], twin(batch)[0])
+    projected = build(dataclasses.replace(TINY, bev_gate=False, bev_projection=True), 11, 30, use_map=False,
+                      use_bev=True).eval()
+    projected.load_state_dict({**projected.state_dict(), **twin.state_dict()})
+    with torch.no_grad():
+        assert torch.equal(projected(batch)[0], twin(batch)[0]) and torch.equal(projected(batch)[1], twin(batch)[1])
+        projected.bev_projection.weight.fill_(0.01)      # once the projection moves, the features count
+        assert not torch.allclose(projected(batch)[0], twin(batch)[0])
+    with pytest.raises(ValueError, match="bev_projection replaces the scalar gate"):
+        dataclasses.replace(TINY, bev_projection=True)
 
 
 def test_inference_fast_path_gives_the_same_bits(bev_samples):
@@ -203,6 +212,36 @@ def test_a_bev_forecaster_starts_from_its_twin_without_bev(tmp_path):
     wider = dataclasses.replace(TINY, d_model=64, feedforward=128)
     with pytest.raises(ValueError, match="--init-from"):
         _initial_weights(tmp_path / "gt.pt", build(wider, 11, 30, use_map=True, use_bev=True))
+
+
+@pytest.mark.parametrize("scale", [1.0, 10.0])
+def test_the_bev_branch_learns_at_its_own_rate(bev_samples, scale):
+    torch.manual_seed(0)
+    model = build(TINY, 11, 30, use_map=False, use_bev=True)
+    with torch.no_grad():
+        model.bev_gate.fill_(0.5)        # open, so that every BEV parameter has a gradient
+    train_config = ForecastTrainConfig(lr=1e-3, weight_decay=0.0, bev_lr_scale=scale)
+    groups = _parameter_groups(model, train_config)
+    assert len(groups) == (1 if scale == 1.0 else 2)
+    assert sum(len(g["params"]) for g in groups) == len(list(model.parameters()))
+    before = {name: p.detach().clone() for name, p in model.named_parameters()}
+    optimizer = torch.optim.AdamW(groups, lr=train_config.lr, weight_decay=0.0)
+    trajectories, logits = model(bev_batch(bev_samples[:16]))
+    (trajectories.square().mean() + logits.square().mean()).backward()
+    optimizer.step()
+    # Adam's first step moves every parameter with a gradient by about its group's learning rate.
+    for name, p in model.named_parameters():
+        moved = (p.detach() - before[name]).abs().max().item()
+        expected = 1e-3 * (scale if name.startswith("bev_") else 1.0)
+        assert expected * 0.5 < moved < expected * 1.01, name
+
+
+def test_bev_lr_scale_must_be_positive_and_finite():
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="bev_lr_scale"):
+            ForecastTrainConfig(bev_lr_scale=bad)
+    model = build(TINY, 11, 30, use_map=False)       # no BEV branch: one group whatever the scale
+    assert len(_parameter_groups(model, ForecastTrainConfig(bev_lr_scale=10.0))) == 1
 
 
 def test_a_bev_forecaster_refuses_samples_without_features(bev_samples):
