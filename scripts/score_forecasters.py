@@ -1,4 +1,4 @@
-"""Score forecaster checkpoints on a dataset's test (or val) split, each with the map source it was trained on.
+"""Score forecaster checkpoints on a dataset's test, val or train split, each with the map source it was trained on.
 
     .venv/bin/python scripts/score_forecasters.py --data data/default \
         runs/exp-seed1-gt/model.pt runs/exp-seed1-gt/checkpoint.pt [--pred-maps maps/pred-test.jsonl]
@@ -46,8 +46,9 @@ def main(argv=None) -> int:
                              "them (repeatable)")
     parser.add_argument("--mask-bev", action="store_true",
                         help="also score models that read BEV features with every BEV token masked")
-    parser.add_argument("--split", default="test", choices=("val", "test"),
-                        help="the split to score on (default: test; choose settings on val)")
+    parser.add_argument("--split", default="test", choices=("train", "val", "test"),
+                        help="the split to score on (default: test; choose settings on val; train shows what a "
+                             "model does on the frames it learnt from)")
     parser.add_argument("--seed", type=int, default=0, help="bootstrap seed (default: 0)")
     parser.add_argument("--paired", action="store_true",
                         help="also compare each checkpoint with the first on the same agents")

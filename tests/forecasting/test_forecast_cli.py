@@ -190,6 +190,17 @@ def test_score_forecasters_rescores_what_train_forecast_reported(dataset, tmp_pa
     assert paired[0] == "+0.000 [+0.000, +0.000], p = 1"
     assert float(paired[1].split()[0]) == pytest.approx(scored[2] - scored[0], abs=1.5e-3)
     assert scored[2] != scored[0]
+    # --split train scores the training split's keyframe samples, the frames the model learnt from.
+    from forecasting.frames_io import load_split
+    from forecasting.map_sources import NoMap
+    from forecasting.samples import extract_samples
+
+    assert module.main(["--data", str(dataset), "--split", "train", str(out / "model.pt")]) == 0
+    def agents(line: str) -> int:
+        return int(line.split("(")[-1].split()[0])
+
+    train_agents = agents(capsys.readouterr().out)
+    assert train_agents == len(extract_samples(load_split(dataset, "train"), NoMap())) != agents(lines[0])
 
 
 def test_window_reach_by_hand():
