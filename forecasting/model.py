@@ -103,7 +103,8 @@ class ForecastModelConfig:
     # Instead of the scalar gate (bev_gate = false), pass the update (the attention's output minus
     # the proposals) through a d x d linear map that starts at zero (ControlNet's zero convolution):
     # the warm start is kept as with the gate, and the map can let some directions of the update
-    # through and not others, where the scalar must take all of it or none.
+    # through and not others, where the scalar must take all of it or none. It does open, and the
+    # features it lets through fit the training frames more than new ones (BENCHMARKS.md).
     bev_projection: bool = False
 
     @property

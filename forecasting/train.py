@@ -67,10 +67,9 @@ class ForecastTrainConfig:
     # validation split of 4 scenes minFDE moved by more between the last epochs than the epochs
     # differed, so picking by validation picked noise (BENCHMARKS.md, "Forecaster").
     keep: str = "last"
-    # The BEV attention's parameters (all named bev_*) learn at lr x this. A forecaster warm-started
-    # without the branch begins with it shut (forecast_model.bev_gate); at the warm start's small
-    # learning rate the gate barely opens in a few epochs, and raising lr for the whole model costs
-    # the warm start (BENCHMARKS.md, "What the mapper saw").
+    # The BEV attention's parameters (all named bev_*) learn at lr x this, so that the new branch
+    # can move faster than the warm-started rest (raising lr for the whole model costs the warm
+    # start). At 10 the default preset's gate still stayed shut (BENCHMARKS.md, "What the mapper saw").
     bev_lr_scale: float = 1.0
     # One thread: the preset is timed on a 2-core machine that also trains the map model.
     num_threads: int = 1
