@@ -221,6 +221,7 @@ def _initial_weights(path: str | Path, model: Forecaster) -> dict:
     payload = checkpoint.load(path)
     meta = payload["meta"]
     init_bev = meta.get("use_bev", False)
+    adds_bev = model.use_bev and not init_bev   # the branch starts from the model's own weights
     # The BEV fields describe a branch that one of the two lacks unless both have it; a field the
     # checkpoint predates takes its default, the behaviour models had before the field existed.
     ignored = () if model.use_bev and init_bev else BEV_BRANCH_FIELDS
@@ -228,13 +229,13 @@ def _initial_weights(path: str | Path, model: Forecaster) -> dict:
     recorded = {k: v for k, v in {**defaults, **(meta.get("model_config") or {})}.items() if k not in ignored}
     wanted = {k: v for k, v in asdict(model.config).items() if k not in ignored}
     same = (json.loads(json.dumps(recorded)) == json.loads(json.dumps(wanted)) and meta.get("use_map") == model.use_map
-            and (init_bev == model.use_bev or (model.use_bev and not init_bev))
+            and (init_bev == model.use_bev or adds_bev)
             and (meta.get("history_steps"), meta.get("future_steps")) == (model.history_steps, model.future_steps))
     if not same:
         raise ValueError(f"{path}: --init-from needs a forecaster with this run's [forecast_model], history and "
                          f"future steps, and map use (it has use_map={meta.get('use_map')}, use_bev={init_bev})")
     weights = payload["model"]
-    if model.use_bev and not init_bev:
+    if adds_bev:
         weights = {**{k: v for k, v in model.state_dict().items() if k.startswith("bev_")}, **weights}
     return weights
 

@@ -98,16 +98,17 @@ def export_features(model: VectorMapNet, frames, out_dir: str | os.PathLike, bat
                     progress: bool = False) -> "BevFeatures":
     """Write every frame's eval-mode level-0 features into ``out_dir`` (one unsharded pair, each
     frame under its ``position_key``) and return them. Features already there from this very BEV
-    extractor for as many frames are reused, not rewritten (their keys name the frames, which
-    the reader checks). Leaves the model in eval mode."""
+    extractor for these very frames, in this order, are reused, not rewritten. Leaves the model
+    in eval mode."""
     out_dir = Path(out_dir)
     if (out_dir / f"{STEM}.json").is_file():
         try:
             existing = BevFeatures(out_dir)
         except BevFeatureError:
             existing = None
+        keys = [position_key(i, frames[i].frame_id) for i in range(len(frames))]
         if existing is not None and existing.fingerprint == bev_weights_fingerprint(model) \
-                and len(existing.rows) == len(frames):
+                and len(existing.rows) == len(keys) and all(key in existing for key in keys):
             return existing
     model.eval()
     writer = BevFeatureWriter(out_dir, model, len(frames))
