@@ -191,12 +191,12 @@ def forecaster_source(model_config, name: str, **options) -> ForecasterMap:
 
 def forecaster_view(vector_map: VectorMap | None, model_config) -> VectorMap | None:
     """One map as a forecaster of ``model_config`` reads it: cut to its class set, with the lane
-    centres derived from the map's own lines when its ``lane_centres`` is "derived" and the map
+    centres derived from the map's own lines when its ``lane_centres`` asks for them and the map
     has no centerline of its own."""
     vector_map = keep_classes(vector_map, model_config.map_classes)
     if not model_config.derives_lane_centres or vector_map is None or vector_map.of_class("centerline"):
         return vector_map
-    return with_lane_centres(vector_map)
+    return with_lane_centres(vector_map, model_config.lane_config)
 
 
 def check_classes(vector_map: VectorMap | None, model_config) -> None:

@@ -36,6 +36,7 @@ from torch.nn import functional as F
 from forecasting.encoding import MAP_FEATURES
 from forecasting.rts import select_modes
 from forecasting.subgraph import PolylineSubgraph
+from vmn.lanes import LaneConfig
 from vmn.protocol import class_set
 from vmn.types import LABELS
 
@@ -52,7 +53,7 @@ MIN_GEMM_ROWS = 12
 MAP_BRANCH_FIELDS = ("map_layers", "max_polylines", "polyline_points", "map_classes", "lane_centres")
 # Fields only the BEV attention reads: a forecaster without it is the same model whatever they are.
 BEV_BRANCH_FIELDS = ("bev_ahead", "bev_across", "bev_layers", "bev_channels", "bev_gate", "bev_projection")
-LANE_CENTRES = ("none", "derived", "derived_forward")
+LANE_CENTRES = ("none", "derived", "derived_forward", "derived_connected")
 
 
 @dataclass
@@ -87,6 +88,9 @@ class ForecastModelConfig:
     # option; the CPU preset derives them. "derived_forward": derived, and each drawn in the
     # direction of the agent's heading (reversed where its end lies behind its start in the agent
     # frame), since a centre derived from undirected lines has no travel direction of its own.
+    # "derived_connected": derived, and joined through the junctions where no line bounds a lane
+    # (vmn/lane_connectors.py), which "derived" leaves without centres. It finds more of the true
+    # lanes, and the forecaster gains no more from them (BENCHMARKS.md).
     lane_centres: str = "none"
     # The mapper's BEV features (map sources pred+bev and bev): the agent-frame points each sample
     # reads them at, metres along the agent's heading x across it (6 m behind to 34 m ahead: the
@@ -117,6 +121,11 @@ class ForecastModelConfig:
     @property
     def derives_lane_centres(self) -> bool:
         return self.lane_centres != "none"
+
+    @property
+    def lane_config(self) -> LaneConfig:
+        """How this forecaster derives lane centres (when it does)."""
+        return LaneConfig(connect_ends=self.lane_centres == "derived_connected")
 
     @property
     def forward_classes(self) -> tuple[str, ...]:

@@ -9,6 +9,9 @@ away and runs roughly parallel, the midpoint is a point of a lane centre. Each l
 from both of its lines; the one that sees more of it draws it, as one polyline per unbroken
 run of stations, in that line's direction.
 
+With ``connect_ends`` the centres also run on through junctions, whose connecting lanes no
+line bounds: ``vmn.lane_connectors`` joins the ends that face each other across such a gap.
+
 The centres use nothing but the map's lines, so a forecaster that reads them still consumes
 only what the mapper drew; a map's lines that are wrong give wrong lanes.
 """
@@ -18,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vmn.lane_connectors import ConnectorConfig, connect_lane_ends
 from vmn.types import MapElement, VectorMap
 
 LINE_CLASSES = ("divider", "boundary")
@@ -30,11 +34,21 @@ class LaneConfig:
     station_spacing: float = 2.0    # m between the cross-sections along a line
     min_parallel_cos: float = 0.9   # the two lines may meet at up to ~25 degrees
     min_length: float = 4.0         # m: a shorter run of centre points is dropped
+    connect_ends: bool = False      # also join the centres' ends across junctions
+    connectors: ConnectorConfig = ConnectorConfig()
 
 
 def derive_lane_centres(vector_map: VectorMap, config: LaneConfig = LaneConfig()) -> list[MapElement]:
     """``centerline`` elements between the map's dividers and boundaries (see the module
     docstring); each scores as the less confident of its two lines."""
+    centres = _centres_between_lines(vector_map, config)
+    if not config.connect_ends:
+        return centres
+    lines = [e for e in vector_map.elements if e.label in LINE_CLASSES]
+    return centres + connect_lane_ends(centres, lines, config.connectors)
+
+
+def _centres_between_lines(vector_map: VectorMap, config: LaneConfig) -> list[MapElement]:
     lines = [e for e in vector_map.elements if e.label in LINE_CLASSES]
     if len(lines) < 2:
         return []

@@ -85,3 +85,16 @@ def test_the_closed_loop_table_shows_comfort_and_map_consistency_and_the_flicker
                                                                    "p_value": 0.6}}}
     assert "Flicker alone does not measurably move the closed-loop score" in \
         render_report({**metrics, "closed_loop_flicker": still})
+
+
+def test_the_protocol_sentence_names_how_the_forecasters_derive_lane_centres():
+    from eval.report import protocol_sentence
+
+    protocol = {"name": "paper", "classes": ["ped_crossing", "divider", "boundary"]}
+    plain = protocol_sentence({"protocol": {**protocol, "lane_centres": "none"}})
+    assert plain.startswith("Class protocol `paper`") and "lane centres" not in plain
+    derived = protocol_sentence({"protocol": {**protocol, "lane_centres": "derived"}})
+    assert "derive from each map's own dividers and boundaries (" in derived
+    connected = protocol_sentence({"protocol": {**protocol, "lane_centres": "derived_connected"}})
+    assert "boundaries and join through junctions" in connected and '"derived_connected"' in connected
+    assert protocol_sentence({}) is None

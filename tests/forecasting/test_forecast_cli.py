@@ -238,3 +238,27 @@ def test_map_gain_breakdown_groups_cover_every_agent(dataset, tmp_path, capsys):
     assert float(all_line.split("map ")[-1].split()[0]) == pytest.approx(reported, abs=5e-4)
     with pytest.raises(SystemExit):
         breakdown.main(["--data", str(dataset), str(runs["gt"] / "model.pt"), str(runs["none"] / "model.pt")])
+
+
+def test_lane_centre_coverage_counts_found_and_true_length_by_layout(tmp_path, capsys):
+    import numpy as np
+
+    from forecast_helpers import frame_with, straight_track, times
+    from vmn.types import MapElement
+
+    # A two-lane road whose true centres lie midway (found, 60 m each) and a third true centre
+    # 10 m off the road, which no line bounds (missed): recall 2/3, precision 1.
+    elements = [MapElement(label, [[-30.0, y], [30.0, y]])
+                for label, y in (("boundary", -3.5), ("divider", 0.0), ("boundary", 3.5))]
+    elements += [MapElement("centerline", [[-30.0, y], [30.0, y]]) for y in (-1.75, 1.75, 10.0)]
+    frame = frame_with([straight_track("ego", 0, 0, 0, 10.0, times(), "ego")], elements=elements,
+                       frame_id="scene-0007/000001")
+    write_frames(tmp_path / "val" / "frames.jsonl", [frame])
+    manifest = {"splits": {"val": [{"scene_id": "scene-0007", "layout": "proc_road"}]}}
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    capsys.readouterr()
+    assert _script("lane_centre_coverage").main(["--data", str(tmp_path), "--split", "val"]) == 0
+    rows = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()[1:]}
+    assert set(rows) == {"proc_road", "all"}
+    assert "true      180 m  recall  66.7%  precision 100.0%" in rows["all"]
+    assert np.isclose(float(rows["proc_road"].split("recall")[1].split("%")[0]), 66.7)

@@ -367,3 +367,21 @@ def test_coherent_cell_draws_are_uniform():
     assert abs(draws.mean() - 0.5) < 0.01 and abs(np.mean(draws < 0.3) - 0.3) < 0.01
     assert np.array_equal(draws, _hash_uniform(123, 1, cells))
     assert abs(np.corrcoef(draws, _hash_uniform(123, 2, cells))[0, 1]) < 0.03
+
+
+def test_a_connected_forecaster_joins_its_derived_lanes_through_a_junction():
+    from forecasting.map_sources import forecaster_view
+    from forecasting.model import ForecastModelConfig
+
+    # A two-lane road broken by a 20 m junction whose kerbs end at its mouths.
+    road = [MapElement(label, [[x0, y], [x1, y]]) for x0, x1 in ((-30.0, -10.0), (10.0, 30.0))
+            for label, y in (("boundary", -3.5), ("divider", 0.0), ("boundary", 3.5))]
+    vector_map = VectorMap("scene-0000/000000", road)
+    derived = forecaster_view(vector_map, ForecastModelConfig(map_classes="paper", lane_centres="derived"))
+    connected = forecaster_view(vector_map, ForecastModelConfig(map_classes="paper", lane_centres="derived_connected"))
+    assert len(derived.of_class("centerline")) == 4
+    through = connected.of_class("centerline")[4:]
+    assert through and all(c.points[:, 0].min() >= -10.0 - 1e-9 and c.points[:, 0].max() <= 10.0 + 1e-9
+                           for c in through)
+    assert ForecastModelConfig(lane_centres="derived_connected").lane_config.connect_ends
+    assert not ForecastModelConfig(lane_centres="derived").lane_config.connect_ends
