@@ -64,6 +64,8 @@ from vmn.protocol import keep_classes
 from vmn.range_ap import map_ap_by_range
 from vmn.stats import paired_comparison
 
+MAP_TRAIN_THREADS = 2   # torch CPU threads of a run's map-model training (see _map_checkpoint)
+
 METRICS_SCHEMA_VERSION = 1
 SPLITS = ("train", "val", "test")
 # (name, baseline, setting): the paired differences setting - baseline; a pair with a setting the run
@@ -282,10 +284,23 @@ def _map_checkpoint(run: RunContext) -> Path:
         run.log(f"[train-map] using the {'given' if run.bench.map_checkpoint else 'shipped'} checkpoint {given}")
         return given
     run_dir = run.out_dir / "map"
-    run.stages.run("train-map", {**tables, "data": run.data_hash, "seed": run.seed}, [run_dir / "map.pt"],
-                   lambda: train_map_model(run.config.map_model, run.config.map_train,
-                                           open_dataset(run.data_dir, "train"), open_dataset(run.data_dir, "val"),
-                                           run_dir, seed=run.seed, resume=True, device=run.bench.torch_device),
+
+    def work():
+        import torch
+
+        # A split of a reduction between threads changes its order, so the thread count is part
+        # of what the training computes: fixed here, not the machine's core count or what an
+        # earlier stage of this process left (a forecaster's training leaves 1).
+        threads = torch.get_num_threads()
+        torch.set_num_threads(MAP_TRAIN_THREADS)
+        try:
+            return train_map_model(run.config.map_model, run.config.map_train, open_dataset(run.data_dir, "train"),
+                                   open_dataset(run.data_dir, "val"), run_dir, seed=run.seed, resume=True,
+                                   device=run.bench.torch_device)
+        finally:
+            torch.set_num_threads(threads)
+
+    run.stages.run("train-map", {**tables, "data": run.data_hash, "seed": run.seed}, [run_dir / "map.pt"], work,
                    work_dir=run_dir)
     return run_dir / "map.pt"
 
