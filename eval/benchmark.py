@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from eval import figures
 from eval.benchmark_config import extra_scenes_config, pred_forecast_setup
@@ -286,8 +287,6 @@ def _map_checkpoint(run: RunContext) -> Path:
     run_dir = run.out_dir / "map"
 
     def work():
-        import torch
-
         # A split of a reduction between threads changes its order, so the thread count is part
         # of what the training computes: fixed here, not the machine's core count or what an
         # earlier stage of this process left (a forecaster's training leaves 1).

@@ -149,7 +149,7 @@ def protocol_sentence(metrics: dict) -> str | None:
     text = (f"Class protocol `{protocol['name']}`: the ground-truth, predicted and perturbed maps all carry "
             f"{classes}; trajectories only carries no map.")
     lanes = protocol.get("lane_centres")
-    if lanes in ("derived", "derived_forward", "derived_connected"):
+    if lanes not in (None, "none"):
         through = " and join through junctions" if lanes == "derived_connected" else ""
         text += (f" The map forecasters add lane centres they derive from each map's own dividers and "
                  f"boundaries{through} (`forecast_model.lane_centres = \"{lanes}\"`).")

@@ -56,7 +56,7 @@ def connect_lane_ends(centres: list[MapElement], lines: list[MapElement],
                  & (turn >= np.cos(np.radians(config.max_turn))))
     candidate &= np.triu(np.ones_like(candidate), k=1)                               # each pair once
     i_index, j_index = np.nonzero(candidate)
-    order = np.lexsort((j_index, i_index, gap[i_index, j_index]))                   # shortest chord first
+    order = np.argsort(gap[i_index, j_index], kind="stable")                         # shortest chord first
     walls = prep(MultiLineString([line.points for line in lines])) if lines else None
     kept = np.zeros(len(at), dtype=int)
     connectors = []
