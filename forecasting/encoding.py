@@ -21,6 +21,10 @@ the vertex's score, the element's instance score, and a one-hot of its label
 over ``LABELS``. Ground truth has scores 1.0; predicted maps bring their own, so
 the model can learn how far to trust an element.
 
+With ``window_sides`` each map also brings the four sides of its perception window as
+elements of no class (an all-zero one-hot, scores 0): where every line stops because the
+window ends, not because the road does.
+
 Each element is resampled to V vertices evenly spaced by arc length, and the P
 elements nearest to the agent are kept (distance from the agent to the element's
 segments, not to its vertices: a long lane drawn with two points passes right by
@@ -35,13 +39,14 @@ import torch
 
 from forecasting.samples import ForecastSample
 from forecasting.transforms import apply, check_finite
-from vmn.types import LABELS, VectorMap
+from vmn.types import LABELS, VectorMap, Window
 
 MAP_FEATURES = 6 + len(LABELS)
 # Samples whose maps ``collate`` encodes at once. A batch of up to this many is encoded exactly as
 # one call of ``encode_maps`` would; a larger one chunk by chunk, and since ``_resample`` lays a
 # call's polylines on one arc-length axis, its last bits then follow the chunks.
 MAP_CHUNK = 4096
+WINDOW_SIDE_LABEL = -1   # the label index of a window side: no class, so its one-hot stays zero
 
 
 def encode_history(states: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -50,9 +55,10 @@ def encode_history(states: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return np.where(valid[..., None], out, 0.0)
 
 
-def _flatten(maps: Sequence[VectorMap]) -> dict[str, np.ndarray]:
+def _flatten(maps: Sequence[VectorMap], window_sides: bool = False) -> dict[str, np.ndarray]:
     """Every element of every map in flat arrays: points [N, 2] with per-point element ids and
-    scores, and per element its map index, start offset, instance score and label index."""
+    scores, and per element its map index, start offset, instance score and label index (and
+    with ``window_sides`` each map's window sides after all of them)."""
     elements = [element for vector_map in maps for element in vector_map.elements]
     e = len(elements)
     owner = np.repeat(np.arange(len(maps)), [len(vector_map.elements) for vector_map in maps])
@@ -64,15 +70,41 @@ def _flatten(maps: Sequence[VectorMap]) -> dict[str, np.ndarray]:
     for i in [i for i, element in enumerate(elements) if element.point_scores is not None]:
         point_scores[start[i]:start[i] + counts[i]] = elements[i].point_scores
     label_index = {label: i for i, label in enumerate(LABELS)}
-    return {"points": np.concatenate(points) if elements else np.zeros((0, 2)),
+    flat = {"points": np.concatenate(points) if elements else np.zeros((0, 2)),
             "point_scores": point_scores, "element_of_point": np.repeat(np.arange(e), counts),
             "start": start, "count": counts, "owner": owner,
             "score": np.fromiter((element.score for element in elements), dtype=np.float64, count=e),
             "label": np.fromiter((label_index[element.label] for element in elements), dtype=np.int64, count=e)}
+    return _with_window_sides(flat, maps) if window_sides else flat
 
 
-def _flatten_in_agent_frames(samples: Sequence[ForecastSample]) -> dict[str, np.ndarray]:
-    """``_flatten([s.map for s in samples])``, to the bit, without building each agent-frame map:
+def window_side_segments(window: Window) -> np.ndarray:
+    """The four sides of ``window`` -> [4, 2, 2]: each a segment from one corner to the next."""
+    corners = np.array([[window.xmin, window.ymin], [window.xmax, window.ymin],
+                        [window.xmax, window.ymax], [window.xmin, window.ymax]])
+    return np.stack([corners, np.roll(corners, -1, axis=0)], axis=1)
+
+
+def _with_window_sides(flat: dict[str, np.ndarray], maps: Sequence[VectorMap]) -> dict[str, np.ndarray]:
+    """``flat`` with each map's window sides appended as elements (label ``WINDOW_SIDE_LABEL``,
+    scores 0). They follow all the maps' own elements; ``_encode_flat`` orders by map anyway."""
+    if not maps:
+        return flat
+    sides = np.concatenate([window_side_segments(vector_map.window) for vector_map in maps])   # [4M, 2, 2]
+    first_point, first_element = len(flat["points"]), len(flat["count"])
+    n = len(sides)
+    return {"points": np.concatenate([flat["points"], sides.reshape(-1, 2)]),
+            "point_scores": np.concatenate([flat["point_scores"], np.zeros(2 * n)]),
+            "element_of_point": np.concatenate([flat["element_of_point"], first_element + np.repeat(np.arange(n), 2)]),
+            "start": np.concatenate([flat["start"], first_point + 2 * np.arange(n)]),
+            "count": np.concatenate([flat["count"], np.full(n, 2, dtype=np.int64)]),
+            "owner": np.concatenate([flat["owner"], np.repeat(np.arange(len(maps)), 4)]),
+            "score": np.concatenate([flat["score"], np.zeros(n)]),
+            "label": np.concatenate([flat["label"], np.full(n, WINDOW_SIDE_LABEL, dtype=np.int64)])}
+
+
+def _flatten_in_agent_frames(samples: Sequence[ForecastSample], window_sides: bool = False) -> dict[str, np.ndarray]:
+    """``_flatten([s.map for s in samples], window_sides)``, to the bit, without building each agent-frame map:
     each frame's ego map (shared by its samples) is flattened once, and its points are moved
     into each sample's agent frame in one product (``apply`` on them all gives each point the
     bits it gets element by element)."""
@@ -82,7 +114,7 @@ def _flatten_in_agent_frames(samples: Sequence[ForecastSample]) -> dict[str, np.
         check_finite(sample.agent_from_ego)
         flat = flat_of.get(id(sample.ego_map))
         if flat is None:
-            flat = flat_of[id(sample.ego_map)] = _flatten([sample.ego_map])
+            flat = flat_of[id(sample.ego_map)] = _flatten([sample.ego_map], window_sides)
         parts.append(flat)
     elements = np.fromiter((len(part["count"]) for part in parts), dtype=np.int64, count=len(parts))   # [B]
     points = np.fromiter((len(part["points"]) for part in parts), dtype=np.int64, count=len(parts))    # [B]
@@ -176,7 +208,8 @@ def _encode_flat(flat: dict[str, np.ndarray], b: int, max_polylines: int, points
     chosen_features[:, :, 2:4] = direction
     chosen_features[:, :, 4] = vertex_scores
     chosen_features[:, :, 5] = flat["score"][chosen, None]
-    chosen_features[np.arange(len(chosen)), :, 6 + flat["label"][chosen]] = 1.0
+    classed = flat["label"][chosen] != WINDOW_SIDE_LABEL                                 # [C]
+    chosen_features[np.flatnonzero(classed), :, 6 + flat["label"][chosen[classed]]] = 1.0
     slot = owner * p + rank
     features.reshape(b * p, v, MAP_FEATURES)[slot] = chosen_features
     valid.reshape(b * p)[slot] = True
@@ -185,8 +218,11 @@ def _encode_flat(flat: dict[str, np.ndarray], b: int, max_polylines: int, points
 
 def collate(samples: Sequence[ForecastSample], max_neighbors: int, max_polylines: int,
             points_per_polyline: int, with_future: bool = True,
-            forward_classes: Sequence[str] = (), bev_points: np.ndarray | None = None) -> dict[str, torch.Tensor]:
-    """Stack samples into one batch (see the module docstring; ``forward_classes`` as in ``encode_maps``).
+            forward_classes: Sequence[str] = (), bev_points: np.ndarray | None = None,
+            window_sides: bool = False) -> dict[str, torch.Tensor]:
+    """Stack samples into one batch (see the module docstring; ``forward_classes`` as in
+    ``encode_maps``; ``window_sides``: each map's window sides, drawn in its ego frame and moved
+    into the agent's like its elements, join them).
 
     ``bev_points`` [T, 2]: the points the samples' BEV features were read at; given, every sample
     must carry them (``bev_tokens.with_bev``)."""
@@ -218,7 +254,8 @@ def collate(samples: Sequence[ForecastSample], max_neighbors: int, max_polylines
         for first in range(0, b, MAP_CHUNK):
             chunk = samples[first:first + MAP_CHUNK]
             features[first:first + len(chunk)], valid[first:first + len(chunk)] = _encode_flat(
-                _flatten_in_agent_frames(chunk), len(chunk), max_polylines, points_per_polyline, forward_classes)
+                _flatten_in_agent_frames(chunk, window_sides), len(chunk), max_polylines, points_per_polyline,
+                forward_classes)
         batch["map"], batch["map_valid"] = torch.from_numpy(features), torch.from_numpy(valid)
     if bev_points is not None:
         if any(s.bev is None or len(s.bev) != len(bev_points) for s in samples):

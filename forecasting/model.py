@@ -50,7 +50,7 @@ MIN_GEMM_ROWS = 12
 
 
 # Fields only the map aggregator reads: a no-map forecaster is the same model whatever they are.
-MAP_BRANCH_FIELDS = ("map_layers", "max_polylines", "polyline_points", "map_classes", "lane_centres")
+MAP_BRANCH_FIELDS = ("map_layers", "max_polylines", "polyline_points", "map_classes", "lane_centres", "window_sides")
 # Fields only the BEV attention reads: a forecaster without it is the same model whatever they are.
 BEV_BRANCH_FIELDS = ("bev_ahead", "bev_across", "bev_layers", "bev_channels", "bev_gate", "bev_projection")
 LANE_CENTRES = ("none", "derived", "derived_forward", "derived_connected")
@@ -92,6 +92,12 @@ class ForecastModelConfig:
     # (vmn/lane_connectors.py), which "derived" leaves without centres. It finds more of the true
     # lanes, and the forecaster gains no more from them (BENCHMARKS.md).
     lane_centres: str = "none"
+    # The four sides of the map's perception window as elements of no class (forecasting/encoding.py):
+    # an agent about to leave the window sees its lines stop there, and without the sides it cannot
+    # tell a line that ends from a window that does (the GT-map model does worse than the no-map one
+    # on such agents; BENCHMARKS.md). Every map source has a window, so this adds no information
+    # about the road.
+    window_sides: bool = False
     # The mapper's BEV features (map sources pred+bev and bev): the agent-frame points each sample
     # reads them at, metres along the agent's heading x across it (6 m behind to 34 m ahead: the
     # ground its 3 s future covers; the lane beside it on each side), the decoder layers that

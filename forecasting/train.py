@@ -96,7 +96,8 @@ def collate_for(model: Forecaster, samples: Sequence[ForecastSample], data_confi
                          f"{len(c.bev_points)} points a sample (forecasting/bev_tokens.py); its samples lack them "
                          f"or have another shape")
     batch = collate(samples, data_config.max_neighbors, c.max_polylines, c.polyline_points, with_future,
-                    forward_classes=c.forward_classes, bev_points=c.bev_points if model.use_bev else None)
+                    forward_classes=c.forward_classes, bev_points=c.bev_points if model.use_bev else None,
+                    window_sides=c.window_sides)
     if not model.use_map:
         batch.pop("map", None)
         batch.pop("map_valid", None)

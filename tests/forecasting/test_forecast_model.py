@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -7,7 +9,7 @@ from forecasting.map_sources import GroundTruthMap
 from forecasting.model import ForecastModelConfig, build
 from forecasting.rts import assign_regions, fit_region_centers, rts_loss, select_modes
 from forecasting.samples import extract_samples
-from vmn.types import LABELS, MapElement, VectorMap
+from vmn.types import LABELS, MapElement, VectorMap, Window
 
 TINY = ForecastModelConfig(d_model=32, feedforward=64, motion_layers=1, map_layers=1, social_layers=1,
                            subgraph_layers=2, num_regions=3, proposals_per_region=2, num_modes=3,
@@ -45,6 +47,57 @@ def test_map_encoding_features():
     assert not features[2].any()
     features, valid = encode_map(vector_map, max_polylines=1, points_per_polyline=5)
     assert valid.tolist() == [True] and features[0, 0, 0] == 0.0             # only the nearest kept
+
+
+def test_window_sides_are_classless_elements_on_the_window(samples):
+    # An empty map in a 60 x 30 m window, the agent at the ego: only the four sides, nearest
+    # first (the sides 15 m away, then those 30 m away; ties in the order bottom, right, top, left).
+    empty = replace(samples[0], ego_map=VectorMap("s/1", [], window=Window(-30.0, 30.0, -15.0, 15.0)),
+                    agent_from_ego=np.eye(3))
+    batch = collate([empty], 0, 6, 3, window_sides=True)
+    features, valid = batch["map"][0].numpy(), batch["map_valid"][0].numpy()
+    assert valid.tolist() == [True] * 4 + [False] * 2
+    np.testing.assert_allclose(features[0, :, :2], [[-30, -15], [0, -15], [30, -15]])   # bottom
+    np.testing.assert_allclose(features[0, :, 2:4], [[1, 0]] * 3)
+    np.testing.assert_allclose(features[1, :, :2], [[30, 15], [0, 15], [-30, 15]])      # top
+    np.testing.assert_allclose(features[2, :, :2], [[30, -15], [30, 0], [30, 15]])      # right
+    np.testing.assert_allclose(features[3, :, :2], [[-30, 15], [-30, 0], [-30, -15]])   # left
+    assert not features[:4, :, 4:].any()   # scores 0 and no class
+
+
+def test_window_sides_move_with_the_agent_and_leave_the_elements_as_they_were(samples):
+    sample = samples[0]
+    plain = collate([sample], 0, 40, 8)
+    sided = collate([sample], 0, 40, 8, window_sides=True)
+    plain_valid, sided_valid = plain["map_valid"][0].numpy(), sided["map_valid"][0].numpy()
+    assert sided_valid.sum() == plain_valid.sum() + 4
+    classless = sided_valid & (sided["map"][0, :, 0, 6:].sum(dim=-1) == 0).numpy()
+    assert classless.sum() == 4
+    # The map's own elements are encoded as before (the same rows, in the same nearest-first order).
+    torch.testing.assert_close(sided["map"][0][sided_valid & ~classless], plain["map"][0][plain_valid])
+    # Each side's vertices, back in the ego frame, lie on the window's boundary.
+    ego_from_agent = np.linalg.inv(sample.agent_from_ego)
+    xy = sided["map"][0][classless][..., :2].numpy().reshape(-1, 2).astype(np.float64)
+    ego = xy @ ego_from_agent[:2, :2].T + ego_from_agent[:2, 2]
+    window = sample.ego_map.window
+    to_side = np.min(np.abs(ego[:, [0, 0, 1, 1]] - [window.xmin, window.xmax, window.ymin, window.ymax]), axis=1)
+    np.testing.assert_allclose(to_side, 0.0, atol=1e-3)
+    assert window.contains(ego * 0.999).all()
+
+
+def test_a_forecaster_with_window_sides_reads_them(samples):
+    from forecasting.samples import ForecastDataConfig
+    from forecasting.train import collate_for
+
+    data = ForecastDataConfig()
+    history, future = samples[0].history.shape[0], samples[0].future.shape[0]
+    sided = build(replace(TINY, window_sides=True), history, future, use_map=True)
+    plain = build(TINY, history, future, use_map=True)
+    counts = [collate_for(model, samples[:4], data)["map_valid"].sum(dim=1) for model in (sided, plain)]
+    assert (counts[0] > counts[1]).all()
+    with torch.no_grad():
+        trajectories, _ = sided(collate_for(sided, samples[:4], data))
+    assert torch.isfinite(trajectories).all()
 
 
 def test_forward_classes_run_the_way_the_agent_drives():
