@@ -8,7 +8,8 @@ from forecasting.encoding import MAP_FEATURES, collate, encode_maps
 from forecasting.map_sources import GroundTruthMap
 from forecasting.model import ForecastModelConfig, build
 from forecasting.rts import assign_regions, fit_region_centers, rts_loss, select_modes
-from forecasting.samples import extract_samples
+from forecasting.samples import ForecastDataConfig, extract_samples
+from forecasting.train import collate_for
 from vmn.types import LABELS, MapElement, VectorMap, Window
 
 TINY = ForecastModelConfig(d_model=32, feedforward=64, motion_layers=1, map_layers=1, social_layers=1,
@@ -86,9 +87,6 @@ def test_window_sides_move_with_the_agent_and_leave_the_elements_as_they_were(sa
 
 
 def test_a_forecaster_with_window_sides_reads_them(samples):
-    from forecasting.samples import ForecastDataConfig
-    from forecasting.train import collate_for
-
     data = ForecastDataConfig()
     history, future = samples[0].history.shape[0], samples[0].future.shape[0]
     sided = build(replace(TINY, window_sides=True), history, future, use_map=True)
