@@ -2,6 +2,7 @@
 timed with 1 worker (the baseline) and with N, in the same run, on the same inputs.
 
     .venv/bin/python benchmarks/bench_workers.py [--workers 2] [--frames 120] [--settings 6] [--data DIR]
+        [--forecast-epochs 40] [--only prediction|sweep|forecasters]
 
 - map prediction: ``predict_frames`` on ``--frames`` toy frames (VectorMapNet, the default
   config's size, random weights), the baseline with torch's own choice of threads, as
@@ -14,7 +15,14 @@ timed with 1 worker (the baseline) and with N, in the same run, on the same inpu
   ``vmnbench run`` generates), else those of the quick preset with 12 test scenes, generated
   into a temporary folder.
 
-Both pairs start after a warm-up call, so that neither pays for the first imports.
+- forecaster training: the ``train-forecast-<source>`` stages of a quick-preset run
+  (``eval/forecaster_stages.py``) with ``--forecast-epochs`` epochs and 8 extra sensor-free
+  scenes: the no-map and GT-map models one after the other, then side by side in ``--workers``
+  processes; the predicted-map one after them either way. Timed from the first stage's start to
+  the last one's end, read off the run's log; the model files must be the same bytes.
+
+The first two pairs start after a warm-up call, so that neither pays for the first imports; the
+third reuses a run whose data, map model and predicted maps are already made.
 
 Wall-clock seconds; the ratio only means something on an otherwise idle machine with at
 least ``--workers`` cores. Each pair of runs must also give the same results, which is checked.
@@ -103,16 +111,61 @@ def bench_sweep(frame_count: int, setting_count: int, workers: int, data: Path |
     return alone, shared
 
 
+def bench_forecaster_training(workers: int, epochs: int) -> tuple[float, float]:
+    import shutil
+    import tempfile
+
+    from eval.benchmark import run_benchmark
+    from eval.config import load_config
+
+    with tempfile.TemporaryDirectory() as scratch:
+        root = Path(scratch)
+        config = load_config(ROOT / "configs" / "quick.toml", [
+            f"benchmark.data_root='{root / 'data'}'", f"benchmark.checkpoints='{root / 'none'}'",
+            "benchmark.closed_loop_episodes=0", "benchmark.forecast_extra_scenes=8",
+            f"forecast_train.epochs={epochs}"])
+        run_benchmark(config, root / "made", log=lambda line: None)   # data, map model, maps, extra scenes
+        seconds, models = {}, {}
+        for count in (1, workers):
+            run = root / f"workers-{count}"
+            shutil.copytree(root / "made", run)
+            for source in ("none", "gt", "pred"):
+                shutil.rmtree(run / f"forecast-{source}")
+                (run / "stages" / f"train-forecast-{source}.json").unlink()
+            log = root / f"log-{count}.txt"
+
+            def stamp(line: str, log=log) -> None:   # from forked workers too: one append each
+                with log.open("a") as handle:
+                    handle.write(f"{time.perf_counter()} {line}\n")
+
+            run_benchmark(config.with_table("benchmark", workers=count), run, log=stamp)
+            times = [float(line.split(" ", 1)[0]) for line in log.read_text().splitlines()
+                     if "[train-forecast-" in line]
+            seconds[count] = max(times) - min(times)
+            models[count] = [(run / f"forecast-{s}" / "model.pt").read_bytes() for s in ("none", "gt", "pred")]
+    alone, shared = seconds[1], seconds[workers]
+    print(f"forecaster training, quick preset, {epochs} epochs, 8 extra scenes: {alone:.1f} s with 1 process, "
+          f"{shared:.1f} s with {workers}: {alone / shared:.2f}x"
+          f"{'' if models[1] == models[workers] else '  (model files differ!)'}")
+    return alone, shared
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--frames", type=int, default=120)
     parser.add_argument("--settings", type=int, default=6)
     parser.add_argument("--data", type=Path, default=None, help="a generated dataset (default: quick, generated)")
+    parser.add_argument("--forecast-epochs", type=int, default=40)
+    parser.add_argument("--only", choices=("prediction", "sweep", "forecasters"), help="run one of the three")
     args = parser.parse_args()
     print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}")
-    bench_prediction(args.frames, args.workers)
-    bench_sweep(args.frames, args.settings, args.workers, args.data)
+    if args.only in (None, "prediction"):
+        bench_prediction(args.frames, args.workers)
+    if args.only in (None, "sweep"):
+        bench_sweep(args.frames, args.settings, args.workers, args.data)
+    if args.only in (None, "forecasters"):
+        bench_forecaster_training(args.workers, args.forecast_epochs)
 
 
 if __name__ == "__main__":

@@ -8,7 +8,8 @@ Stages (each skipped when its inputs have not changed, see ``eval/stages.py``):
    trained for this map config, or ``--pred-maps`` brings another model's maps;
 3. ``predict-map``: predicted maps for every split (``maps/pred-<split>.jsonl``), and with
    ``benchmark.bev_settings`` the map model's BEV features from the same pass (``maps/bev-<split>/``);
-4. ``train-forecast-<source>``: one forecaster per map setting (or the shipped one);
+4. ``train-forecast-<source>``: one forecaster per map setting (or the shipped one), those that
+   begin from nothing side by side (``eval/forecaster_stages.py``);
 5. ``evaluate``: map AP; every forecaster and the constant-velocity / turn-rate
    baselines on the *same* test samples; paired comparisons; gap closure; the
    sensitivity sweep (the ground-truth-map forecaster fed perturbed maps; ``eval/sensitivity.py``);
@@ -22,15 +23,17 @@ import hashlib
 import json
 import shutil
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from eval import figures
-from eval.benchmark_config import extra_scenes_config, pred_forecast_setup
+from eval.benchmark_config import extra_scenes_config
 from eval.closed_loop_settings import closed_loop_sensitivity, closed_loop_settings
 from eval.config import write_run_info
+from eval.forecaster_stages import ForecasterInputs, forecaster_checkpoints
 from eval.map_protocol import check_given_classes, protocol_classes, protocol_summary, with_protocol
 from eval.provenance import map_inference, model_tables, run_map, shipped_forecaster
 from eval.realdata import real_data_report
@@ -47,8 +50,7 @@ from forecasting.frames_io import load_split
 from forecasting.inference import load_model as load_forecaster
 from forecasting.map_sources import PREDICTED_SOURCES, NoMap, forecaster_source, reads_bev
 from forecasting.metrics import forecast_errors
-from forecasting.samples import extract_samples, extract_training_samples, with_maps
-from forecasting.train import train as train_forecaster
+from forecasting.samples import extract_samples, with_maps
 from sim.dataset import generate_dataset
 from sim.dispatch import kernels, worker_environment
 from vmn.consistency import temporal_consistency
@@ -74,9 +76,6 @@ SPLITS = ("train", "val", "test")
 PAIRED = (("pred_vs_none", "none", "pred"), ("gt_vs_none", "none", "gt"), ("pred_vs_gt", "gt", "pred"),
           ("pred_vs_pred-noscore", "pred-noscore", "pred"), ("pred+bev_vs_pred", "pred", "pred+bev"),
           ("pred+bev_vs_none", "none", "pred+bev"), ("bev_vs_none", "none", "bev"))
-# The forecaster each warm-started setting begins from ([forecast_pred] init = "gt"): its twin
-# without what it adds, the predicted-map ones from the GT-map model, bev from the no-map one.
-WARM_START_FROM = {"pred": "gt", "pred-noscore": "gt", "pred+bev": "gt", "bev": "none"}
 # The settings whose gap closure (traj - setting) / (traj - gt) the run reports beside pred's.
 BEV_GAP_SETTINGS = ("pred+bev", "bev")
 GAP_METRICS = ("minADE", "minFDE", "MR")
@@ -138,10 +137,7 @@ def _run_benchmark(config: RunConfig, out_dir: str | Path, seed: int, retrain: b
     metrics["consistency"] = temporal_consistency(pred_test, {f.frame_id: f.ego_pose for f in frames["test"]},
                                                   gt_test, classes=classes)
 
-    forecaster_paths: dict[str, Path] = {}
-    for source in bench.forecast_settings:   # gt before pred: a warm-started pred begins from it
-        forecaster_paths[source] = _forecaster(run, source, frames, pred_paths, map_pt,
-                                               forecaster_paths.get(WARM_START_FROM.get(source)))
+    forecaster_paths = forecaster_checkpoints(ForecasterInputs(run, frames, pred_paths, map_pt, _extra_frames(run)))
     metrics["run"]["forecasters"] = {source: file_hash(path) for source, path in forecaster_paths.items()}
     forecasters = {source: load_forecaster(path) for source, path in forecaster_paths.items()}
     forecasting, errors, test_samples = _evaluate_forecasters(run, forecasters, frames["test"], pred_paths)
@@ -304,57 +300,20 @@ def _map_checkpoint(run: RunContext) -> Path:
     return run_dir / "map.pt"
 
 
-def _forecaster(run: RunContext, source: str, frames: dict, pred_paths: dict, map_pt: Path | None,
-                warm_model: Path | None) -> Path:
-    """The ``source`` forecaster's checkpoint: the shipped one if it matches this run, else
-    trained (``pred`` and the BEV settings as ``[forecast_pred]`` says: from scratch or from
-    ``warm_model``, the ``WARM_START_FROM`` forecaster)."""
-    config, bench, seed = run.config, run.bench, run.seed
-    shipped = shipped_forecaster(source, config, run.stages, map_pt)
-    if shipped is not None:
-        return shipped
-    init_from = None
-    predicted, bev = source in PREDICTED_SOURCES, reads_bev(source)
-    if predicted or bev:
-        config, init = pred_forecast_setup(config)
-        init_from = warm_model if init == "gt" else None
-    features = {split: BevFeatures(pred_paths[f"bev-{split}"]) for split in ("train", "val")} if bev else {}
-    if bev:   # the attention reads as many channels as the run's map model writes
-        channels = features["train"].shape[0]
-        config = config.with_tables(forecast_model={**config.table("forecast_model"), "bev_channels": channels})
-    init_hash = file_hash(init_from) if init_from is not None else None
-    tables = {name: config.table(name) for name in ("forecast_model", "forecast_train", "forecast_data")}
-    run_dir = run.out_dir / f"forecast-{source}"
-    key = {**tables, "source": source, "data": run.data_hash, "seed": seed,
-           "pred": file_hash(pred_paths["train"]) if predicted else None}
-    if init_hash is not None:   # a model that begins from nothing keeps the key it had before warm starts
-        key["init_from"] = init_hash
-    if bev:
-        key["bev_weights"] = features["train"].fingerprint
-    extra = bench.extra_scenes(seed) if not (predicted or bev) else None
-    if extra is not None:       # without extra scenes a model keeps the key it had before them
-        key["extra_scenes"] = extra
+def _extra_frames(run: RunContext) -> Callable[[], list]:
+    """The sensor-free train scenes of ``benchmark.forecast_extra_scenes`` for the no-map and
+    GT-map forecasters, generated (or found) at the first call and kept for the next."""
+    loaded: list = []
 
-    def work():
-        model_config = config.forecast_model
-        map_source = forecaster_source(model_config, source, pred_maps=pred_paths["train"] if predicted else None)
-        val_source = forecaster_source(model_config, source, pred_maps=pred_paths["val"] if predicted else None)
-        train_frames = frames["train"]
-        if extra is not None:
-            extra_run = dataclasses.replace(run, config=extra_scenes_config(config, extra["scenes"]), seed=extra["seed"])
-            extra_dir = _generate(extra_run, ("train",), stage="generate-extra")
-            train_frames = train_frames + load_split(extra_dir, "train")
-        train_samples = extract_training_samples(train_frames, map_source, run.forecast_data)
-        val_samples = extract_samples(frames["val"], val_source, run.forecast_data)
-        if bev:
-            train_samples = with_bev(train_samples, features["train"], model_config.bev_points)
-            val_samples = with_bev(val_samples, features["val"], model_config.bev_points)
-        train_forecaster(train_samples, val_samples, model_config, config.forecast_train,
-                         run.forecast_data, run_dir, source, seed=seed, resume=True, init_from=init_from,
-                         device=bench.torch_device, bev_weights=key.get("bev_weights"))
+    def frames() -> list:
+        if not loaded:
+            extra = run.bench.extra_scenes(run.seed)
+            extra_run = dataclasses.replace(run, config=extra_scenes_config(run.config, extra["scenes"]),
+                                            seed=extra["seed"])
+            loaded.append(load_split(_generate(extra_run, ("train",), stage="generate-extra"), "train"))
+        return loaded[0]
 
-    run.stages.run(f"train-forecast-{source}", key, [run_dir / "model.pt"], work, work_dir=run_dir)
-    return run_dir / "model.pt"
+    return frames
 
 
 def _evaluate_forecasters(run: RunContext, forecasters: dict, test_frames: list, pred_paths: dict):

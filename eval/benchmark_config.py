@@ -20,7 +20,7 @@ class BenchmarkConfig:
                                       "class_flip", "truncation")
     strengths: tuple[float, ...] = (0.25, 0.5, 1.0)
     figure_frames: int = 3
-    workers: int = 1                                 # processes: generation, map prediction, sweep, closed loop
+    workers: int = 1    # processes: generation, map prediction, forecaster training, sweep, closed loop
     # Where those stages' work runs (vmn/parallel.py): "local" (`workers` processes here) or "ray"
     # (Ray tasks on the cluster at ray_address, else RAY_ADDRESS, else one started on this machine;
     # pip install "vmnbench[ray]"; workers > 1, and the cluster's free CPUs set how many run at

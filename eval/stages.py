@@ -45,13 +45,12 @@ class Stages:
         """
         digest = key_hash(key)
         stamp = self.stamp_dir / f"{name}.json"
-        if not self.force and stamp.is_file() and all(Path(p).exists() for p in outputs):
+        if self.done(name, key, outputs):
             recorded = json.loads(stamp.read_text())
-            if recorded.get("key_hash") == digest:
-                self.log(f"[{name}] inputs unchanged: skipped (took {recorded['seconds']:.1f} s when it ran)")
-                self.skipped.append(name)
-                self.timings[name] = 0.0
-                return False
+            self.log(f"[{name}] inputs unchanged: skipped (took {recorded['seconds']:.1f} s when it ran)")
+            self.skipped.append(name)
+            self.timings[name] = 0.0
+            return False
         self.log(f"[{name}] running")
         stamp.unlink(missing_ok=True)   # an interrupted rerun (e.g. under --retrain) must not pass for done
         if work_dir is not None:
@@ -66,6 +65,13 @@ class Stages:
         self.timings[name] = seconds
         self.log(f"[{name}] done in {seconds:.1f} s")
         return True
+
+    def done(self, name: str, key, outputs: list[Path]) -> bool:
+        """Whether ``run`` would skip this stage: a stamp with the same key, every output there."""
+        stamp = self.stamp_dir / f"{name}.json"
+        if self.force or not stamp.is_file() or not all(Path(p).exists() for p in outputs):
+            return False
+        return json.loads(stamp.read_text()).get("key_hash") == key_hash(key)
 
     def _prepare(self, work_dir: Path, digest: str) -> None:
         marker = work_dir / WORK_KEY_FILE

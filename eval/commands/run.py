@@ -24,11 +24,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "several files, e.g. the shards of `predict-map --shard`, are merged) "
                              "instead of the built-in VectorMapNet")
     parser.add_argument("--workers", type=positive_int,
-                        help="parallel processes for data generation, map prediction, the sensitivity sweep and "
-                             "the closed loop (sets benchmark.workers; the default config has 2)")
+                        help="parallel processes for data generation, map prediction, forecaster training, the "
+                             "sensitivity sweep and the closed loop (sets benchmark.workers; the default config has 2)")
     parser.add_argument("--executor", choices=("local", "ray"),
-                        help="where those stages run: local processes, or Ray tasks (sets benchmark.executor; "
-                             'needs pip install "vmnbench[ray]")')
+                        help="where those stages run: local processes, or Ray tasks (forecaster training stays "
+                             'local; sets benchmark.executor; needs pip install "vmnbench[ray]")')
     parser.add_argument("--ray-address", metavar="ADDRESS",
                         help="the Ray cluster to run them on, e.g. auto or ray://head:10001 (sets benchmark.executor "
                              "to ray and benchmark.ray_address; without it, RAY_ADDRESS, else a cluster started here)")

@@ -401,6 +401,46 @@ def test_a_warm_started_pred_forecaster_begins_from_the_runs_gt_one(quick_run, t
     assert shipped_forecaster("pred", other_gt, stages, map_pt) is None      # the GT model is retrained
 
 
+def retrain_forecasters(config, finished, folder) -> tuple[dict, list[str]]:
+    """``config`` run in a copy (``folder``) of the ``finished`` run's folder without its
+    forecasters: they train again, the rest is reused. Returns the metrics and the lines this
+    process logged (a forked worker's lines go to its own copy of the list)."""
+    shutil.copytree(finished, folder)
+    for source in ("none", "gt", "pred"):
+        shutil.rmtree(folder / f"forecast-{source}")
+        (folder / "stages" / f"train-forecast-{source}.json").unlink()
+    logs = []
+    return run_benchmark(config, folder, seed=0, config_path=str(QUICK), log=logs.append), logs
+
+
+@pytest.mark.slow
+def test_two_workers_train_the_forecasters_side_by_side_into_the_same_files(quick_run, tmp_path):
+    """``benchmark.workers = 2``: the no-map and GT-map forecasters train in two processes at once,
+    then the predicted-map one; each file is the same bytes as the one-process run's, the numbers
+    are the same, and the stages' timings come back from the workers. With extra sensor-free
+    scenes, those are generated once, before the two trainings."""
+    config, root, out, metrics, _ = quick_run
+    two = config.with_table("benchmark", workers=2)
+    result, logs = retrain_forecasters(two, out, tmp_path / "two")
+    for source in ("none", "gt", "pred"):
+        model = f"forecast-{source}/model.pt"
+        assert (tmp_path / "two" / model).read_bytes() == (out / model).read_bytes()
+        assert result["timings"][f"train-forecast-{source}"] > 0
+    assert result["forecasting"] == metrics["forecasting"]
+    assert result["closed_loop"] == metrics["closed_loop"]
+    assert "[train-forecast-pred] running" in logs and "[train-forecast-gt] running" not in logs   # in a worker
+
+    extra = {"forecast_extra_scenes": 2, "closed_loop_episodes": 0}
+    two, logs = retrain_forecasters(two.with_table("benchmark", **extra), out, tmp_path / "two-extra")
+    assert "[generate-extra] running" in logs    # here, not in each worker
+    one, _ = retrain_forecasters(config.with_table("benchmark", **extra), out, tmp_path / "one-extra")
+    for source in ("none", "gt"):
+        model = f"forecast-{source}/model.pt"
+        assert (tmp_path / "two-extra" / model).read_bytes() == (tmp_path / "one-extra" / model).read_bytes()
+        assert (tmp_path / "two-extra" / model).read_bytes() != (out / model).read_bytes()   # more scenes learnt
+    assert two["forecasting"] == one["forecasting"]
+
+
 @pytest.mark.slow
 def test_the_score_ablation_adds_a_forecaster_on_maps_without_scores(quick_run, tmp_path):
     """``benchmark.score_ablation``: a fourth forecaster, pred-noscore, trained and scored on the

@@ -21,6 +21,18 @@ def test_a_stage_with_unchanged_inputs_is_skipped(tmp_path):
     assert len(calls) == 4
 
 
+def test_done_says_what_run_would_skip(tmp_path):
+    out = tmp_path / "out.txt"
+    stages = Stages(tmp_path, log=lambda _: None)
+    assert not stages.done("make", {"a": 1}, [out])                  # never ran
+    stages.run("make", {"a": 1}, [out], lambda: out.write_text("x"))
+    assert stages.done("make", {"a": 1}, [out])
+    assert not stages.done("make", {"a": 2}, [out])                  # another key
+    assert not stages.done("make", {"a": 1}, [out, tmp_path / "lost"])
+    assert not Stages(tmp_path, force=True, log=lambda _: None).done("make", {"a": 1}, [out])
+    assert stages.run("make", {"a": 1}, [out], lambda: None) is False and stages.skipped == ["make"]
+
+
 def test_an_interrupted_stage_runs_again(tmp_path):
     out = tmp_path / "out.txt"
 
