@@ -33,10 +33,11 @@ from pathlib import Path
 import numpy as np
 
 from forecasting.perturb import PERTURBATIONS, perturb
+from vmn.geometry import cut_polyline
 from vmn.io import read_maps
 from vmn.lanes import with_lane_centres
 from vmn.protocol import keep_classes
-from vmn.types import LABELS, Frame, VectorMap
+from vmn.types import LABELS, Frame, MapElement, VectorMap
 
 MAP_SOURCES = ("none", "gt", "pred", "pred-noscore", "perturbed", "pred+bev", "bev")
 PREDICTED_SOURCES = ("pred", "pred-noscore", "pred+bev")   # the sources that read a predicted-map file
@@ -192,11 +193,33 @@ def forecaster_source(model_config, name: str, **options) -> ForecasterMap:
 def forecaster_view(vector_map: VectorMap | None, model_config) -> VectorMap | None:
     """One map as a forecaster of ``model_config`` reads it: cut to its class set, with the lane
     centres derived from the map's own lines when its ``lane_centres`` asks for them and the map
-    has no centerline of its own."""
+    has no centerline of its own, and its long elements cut into pieces of at most
+    ``element_length`` metres when that is set."""
     vector_map = keep_classes(vector_map, model_config.map_classes)
-    if not model_config.derives_lane_centres or vector_map is None or vector_map.of_class("centerline"):
-        return vector_map
-    return with_lane_centres(vector_map, model_config.lane_config)
+    if vector_map is None:
+        return None
+    if model_config.derives_lane_centres and not vector_map.of_class("centerline"):
+        vector_map = with_lane_centres(vector_map, model_config.lane_config)
+    if model_config.element_length > 0:
+        vector_map = cut_elements(vector_map, model_config.element_length)
+    return vector_map
+
+
+def cut_elements(vector_map: VectorMap, max_length: float) -> VectorMap:
+    """Each element of ``vector_map`` longer than ``max_length`` metres cut into equal pieces of
+    at most that length (``vmn.geometry.cut_polyline``), in its place and in its order; a piece
+    keeps its element's class and instance score and its share of the vertex scores."""
+    elements = []
+    for element in vector_map.elements:
+        scores = element.point_scores
+        columns = element.points if scores is None else np.column_stack([element.points, scores])
+        pieces = cut_polyline(columns, max_length)
+        if len(pieces) == 1:
+            elements.append(element)
+            continue
+        elements += [MapElement(element.label, piece[:, :2], element.score, None if scores is None else piece[:, 2])
+                     for piece in pieces]
+    return VectorMap(vector_map.frame_id, elements, vector_map.window)
 
 
 def check_classes(vector_map: VectorMap | None, model_config) -> None:

@@ -50,7 +50,8 @@ MIN_GEMM_ROWS = 12
 
 
 # Fields only the map aggregator reads: a no-map forecaster is the same model whatever they are.
-MAP_BRANCH_FIELDS = ("map_layers", "max_polylines", "polyline_points", "map_classes", "lane_centres", "window_sides")
+MAP_BRANCH_FIELDS = ("map_layers", "max_polylines", "polyline_points", "map_classes", "lane_centres", "window_sides",
+                     "element_length")
 # Fields only the BEV attention reads: a forecaster without it is the same model whatever they are.
 BEV_BRANCH_FIELDS = ("bev_ahead", "bev_across", "bev_layers", "bev_channels", "bev_gate", "bev_projection")
 LANE_CENTRES = ("none", "derived", "derived_forward", "derived_connected")
@@ -98,6 +99,12 @@ class ForecastModelConfig:
     # on such agents; BENCHMARKS.md). Every map source has a window, so this adds no information
     # about the road.
     window_sides: bool = False
+    # Metres: a map element longer than this is cut into equal pieces of at most this length before
+    # the nearest max_polylines are chosen (forecasting/map_sources.py cut_elements), as
+    # VectorNet-style encoders cut lanes into segments, so that each token stands for the stretch
+    # of line near it and polyline_points vertices follow a long curve closely (a 60 m boundary
+    # resampled whole to 10 vertices has them 6.7 m apart). 0 keeps every element whole.
+    element_length: float = 0.0
     # The mapper's BEV features (map sources pred+bev and bev): the agent-frame points each sample
     # reads them at, metres along the agent's heading x across it (6 m behind to 34 m ahead: the
     # ground its 3 s future covers; the lane beside it on each side), the decoder layers that
@@ -152,6 +159,9 @@ class ForecastModelConfig:
                 or not np.isfinite(self.bev_points).all()):
             raise ValueError("forecast_model: bev_ahead and bev_across need finite points, bev_layers and "
                              "bev_channels at least 1")
+        if not (np.isfinite(self.element_length) and self.element_length >= 0):
+            raise ValueError(f"forecast_model.element_length: expected 0 (whole elements) or a positive number of "
+                             f"metres, got {self.element_length}")
         if self.bev_gate and self.bev_projection:
             raise ValueError("forecast_model: bev_projection replaces the scalar gate; set bev_gate = false with it")
         if self.d_model % self.num_heads or self.d_model % 2:

@@ -68,6 +68,25 @@ def resample_polylines(polylines: Sequence[np.ndarray], n: int = 100) -> np.ndar
     return out
 
 
+def cut_polyline(vertices: np.ndarray, max_length: float) -> list[np.ndarray]:
+    """A polyline cut into the fewest pieces of equal arc length, each at most ``max_length``
+    metres. ``vertices`` [N, 2 + k]: x, y, then any per-vertex values (e.g. confidences), which
+    are interpolated along with the coordinates. Each piece is the interpolated point at its
+    start, the vertices strictly inside it, and the one at its end, which is the next piece's
+    start. A polyline no longer than ``max_length`` (or without length) is its one piece."""
+    if not max_length > 0:
+        raise ValueError(f"max_length: expected a positive number of metres, got {max_length}")
+    vertices = np.asarray(vertices, dtype=np.float64)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(vertices[:, :2], axis=0), axis=1))])
+    count = int(np.ceil(arc[-1] / max_length - 1e-9))
+    if count <= 1:
+        return [vertices.copy()]
+    bounds = np.linspace(0.0, arc[-1], count + 1)
+    cuts = np.stack([np.interp(bounds, arc, column) for column in vertices.T], axis=1)   # [count + 1, 2 + k]
+    return [np.concatenate([cuts[i:i + 1], vertices[(arc > bounds[i]) & (arc < bounds[i + 1])], cuts[i + 1:i + 2]])
+            for i in range(count)]
+
+
 def simplify_rdp(points: np.ndarray, tolerance: float = 0.2) -> np.ndarray:
     """Ramer–Douglas–Peucker simplification (shapely); endpoints, hence closure, are kept."""
     points = as_points(points)

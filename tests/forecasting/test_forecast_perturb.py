@@ -385,3 +385,32 @@ def test_a_connected_forecaster_joins_its_derived_lanes_through_a_junction():
                            for c in through)
     assert ForecastModelConfig(lane_centres="derived_connected").lane_config.connect_ends
     assert not ForecastModelConfig(lane_centres="derived").lane_config.connect_ends
+
+
+def test_element_length_cuts_long_elements_after_the_lanes_are_derived():
+    from forecasting.map_sources import forecaster_view
+    from forecasting.model import ForecastModelConfig
+
+    # A 60 m road (kerbs and a divider) with a predicted crossing of 8 m and vertex scores.
+    road = [MapElement(label, [[-30.0, y], [30.0, y]]) for label, y in
+            (("boundary", -3.5), ("divider", 0.0), ("boundary", 3.5))]
+    crossing = MapElement("ped_crossing", [[5.0, -3.0], [5.0, 3.0], [7.0, 3.0]], 0.7, [0.2, 0.4, 0.6])
+    vector_map = VectorMap("scene-0000/000000", road + [crossing])
+    whole = forecaster_view(vector_map, ForecastModelConfig(map_classes="paper", lane_centres="derived"))
+    cut = forecaster_view(vector_map, ForecastModelConfig(map_classes="paper", lane_centres="derived",
+                                                          element_length=25.0))
+    for label in ("boundary", "divider", "centerline"):   # 60 m lines -> 3 pieces of 20 m each
+        assert len(cut.of_class(label)) == 3 * len(whole.of_class(label)) > 0
+        assert all(abs(np.linalg.norm(np.diff(e.points, axis=0), axis=1).sum() - 20.0) < 1e-6
+                   for e in cut.of_class(label))
+    assert cut.of_class("ped_crossing") == [crossing]     # short enough: left whole, scores and all
+    halves = forecaster_view(vector_map, ForecastModelConfig(map_classes="paper", element_length=4.0))
+    first, second = halves.of_class("ped_crossing")
+    assert first.score == second.score == 0.7
+    np.testing.assert_allclose(first.points, [[5.0, -3.0], [5.0, 1.0]])
+    np.testing.assert_allclose(first.point_scores, [0.2, 0.4 * 4 / 6 + 0.2 * 2 / 6])
+    np.testing.assert_allclose(second.point_scores, [first.point_scores[-1], 0.4, 0.6])
+    assert halves.window == vector_map.window and halves.frame_id == vector_map.frame_id
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="forecast_model.element_length"):
+            ForecastModelConfig(element_length=bad)

@@ -6,6 +6,7 @@ from hypothesis.extra.numpy import arrays
 
 from vmn.geometry import (
     clip_polyline,
+    cut_polyline,
     keypoints,
     polyline_length,
     resample_polyline,
@@ -30,6 +31,33 @@ def test_resampling_preserves_endpoints_and_length(points, n):
     # Evenly spaced samples lie on the polyline, so the resampled length cannot exceed it,
     # and with many samples it approaches it.
     assert polyline_length(out) <= polyline_length(points) + 1e-7
+
+
+@given(polylines, st.floats(0.5, 80))
+def test_cut_pieces_are_short_equal_chained_and_as_few_as_can_be(points, max_length):
+    pieces = cut_polyline(points, max_length)
+    lengths = np.array([polyline_length(piece) for piece in pieces])
+    total = polyline_length(points)
+    assert len(pieces) == max(int(np.ceil(total / max_length - 1e-9)), 1)
+    assert np.all(lengths <= max_length + 1e-7)
+    np.testing.assert_allclose(lengths.sum(), total, rtol=1e-9, atol=1e-7)   # on the line, nothing left out
+    np.testing.assert_allclose(lengths, total / len(pieces), atol=1e-7)       # equal shares
+    np.testing.assert_array_equal(pieces[0][0], points[0])
+    np.testing.assert_allclose(pieces[-1][-1], points[-1], atol=1e-9)
+    for piece, following in zip(pieces, pieces[1:]):
+        np.testing.assert_array_equal(piece[-1], following[0])
+
+
+def test_cut_by_hand_with_a_value_column():
+    # An L of 10 + 5 m with a confidence per vertex, cut into pieces of at most 6 m: 3 of 5 m.
+    vertices = np.array([[0.0, 0.0, 1.0], [10.0, 0.0, 0.0], [10.0, 5.0, 0.5]])
+    pieces = cut_polyline(vertices, 6.0)
+    np.testing.assert_allclose(pieces[0], [[0, 0, 1.0], [5, 0, 0.5]])
+    np.testing.assert_allclose(pieces[1], [[5, 0, 0.5], [10, 0, 0.0]])   # the corner is a cut, not a vertex inside
+    np.testing.assert_allclose(pieces[2], [[10, 0, 0.0], [10, 5, 0.5]])
+    assert len(cut_polyline(vertices, 15.0)) == 1 and len(cut_polyline(vertices[[0, 0]], 1.0)) == 1
+    with pytest.raises(ValueError, match="max_length"):
+        cut_polyline(vertices, 0.0)
 
 
 def test_resampling_is_even_by_arc_length():
