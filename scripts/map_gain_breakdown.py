@@ -73,12 +73,17 @@ def main(argv=None) -> int:
     parser.add_argument("map_model", type=Path, help="a forecaster trained with a map, scored with the GT map")
     parser.add_argument("--data", type=Path, required=True, help="dataset root (what `vmnbench generate` wrote)")
     parser.add_argument("--train-frames", type=int, default=600, help="about this many training frames (default 600)")
+    parser.add_argument("--split", action="append", choices=("test", "train"),
+                        help="a split to break down (repeatable; default: test, then a sample of train)")
     args = parser.parse_args(argv)
     none_model, map_model = load_model(args.none_model), load_model(args.map_model)
     if none_model.uses_map or not map_model.uses_map:
         parser.error("give a no-map forecaster first, then a map forecaster")
-    for split in ("test", "train"):
-        frames = load_split(args.data, split)
+    for split in args.split or ("test", "train"):
+        try:
+            frames = load_split(args.data, split)
+        except ValueError as err:   # e.g. a tracks-only test split without its train split
+            parser.exit(2, f"error: {err}\n")
         if split == "train":
             frames = frames[::max(1, len(frames) // args.train_frames)]
         print(f"{split} ({len(frames)} frames)")

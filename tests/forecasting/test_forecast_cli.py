@@ -238,6 +238,13 @@ def test_map_gain_breakdown_groups_cover_every_agent(dataset, tmp_path, capsys):
     assert float(all_line.split("map ")[-1].split()[0]) == pytest.approx(reported, abs=5e-4)
     with pytest.raises(SystemExit):
         breakdown.main(["--data", str(dataset), str(runs["gt"] / "model.pt"), str(runs["none"] / "model.pt")])
+    capsys.readouterr()
+    models = [str(runs["none"] / "model.pt"), str(runs["gt"] / "model.pt")]
+    assert breakdown.main(["--data", str(dataset), "--split", "test", *models]) == 0
+    assert not any(line.startswith("train") for line in capsys.readouterr().out.splitlines())
+    with pytest.raises(SystemExit) as stopped:   # a split that is not there: one line, exit 2
+        breakdown.main(["--data", str(tmp_path / "nowhere"), *models])
+    assert stopped.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
 def test_lane_centre_coverage_counts_found_and_true_length_by_layout(tmp_path, capsys):
