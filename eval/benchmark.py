@@ -19,6 +19,7 @@ Stages (each skipped when its inputs have not changed, see ``eval/stages.py``):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import shutil
@@ -303,15 +304,12 @@ def _map_checkpoint(run: RunContext) -> Path:
 def _extra_frames(run: RunContext) -> Callable[[], list]:
     """The sensor-free train scenes of ``benchmark.forecast_extra_scenes`` for the no-map and
     GT-map forecasters, generated (or found) at the first call and kept for the next."""
-    loaded: list = []
 
+    @functools.cache
     def frames() -> list:
-        if not loaded:
-            extra = run.bench.extra_scenes(run.seed)
-            extra_run = dataclasses.replace(run, config=extra_scenes_config(run.config, extra["scenes"]),
-                                            seed=extra["seed"])
-            loaded.append(load_split(_generate(extra_run, ("train",), stage="generate-extra"), "train"))
-        return loaded[0]
+        extra = run.bench.extra_scenes(run.seed)
+        extra_run = dataclasses.replace(run, config=extra_scenes_config(run.config, extra["scenes"]), seed=extra["seed"])
+        return load_split(_generate(extra_run, ("train",), stage="generate-extra"), "train")
 
     return frames
 

@@ -56,7 +56,6 @@ class _Training:
     init_from: Path | None
     features: dict                        # split -> BevFeatures, for the BEV settings
     uses_extra: bool
-    bev_weights: str | None
     out_dir: Path
 
     def __call__(self) -> None:
@@ -74,18 +73,21 @@ class _Training:
             val_samples = with_bev(val_samples, self.features["val"], model_config.bev_points)
         train_forecaster(train_samples, val_samples, model_config, self.config.forecast_train,
                          run.forecast_data, self.out_dir, self.source, seed=run.seed, resume=True,
-                         init_from=self.init_from, device=run.bench.torch_device, bev_weights=self.bev_weights)
+                         init_from=self.init_from, device=run.bench.torch_device,
+                         bev_weights=self.features["train"].fingerprint if self.features else None)
 
 
 @dataclass(frozen=True)
 class _Stage:
     """One setting's training stage, ready to run (or to be skipped by its key)."""
 
-    source: str
     name: str
     key: dict
-    model: Path                           # <run>/forecast-<source>/model.pt
     training: _Training                   # the stage's work
+
+    @property
+    def model(self) -> Path:
+        return self.training.out_dir / "model.pt"
 
 
 def forecaster_checkpoints(inputs: ForecasterInputs) -> dict[str, Path]:
@@ -159,6 +161,5 @@ def _stage(inputs: ForecasterInputs, source: str, warm_model: Path | None) -> _S
     if extra is not None:       # without extra scenes a model keeps the key it had before them
         key["extra_scenes"] = extra
     out_dir = run.out_dir / f"forecast-{source}"
-    training = _Training(inputs, source, config, init_from, features, uses_extra=extra is not None,
-                         bev_weights=key.get("bev_weights"), out_dir=out_dir)
-    return _Stage(source, f"train-forecast-{source}", key, out_dir / "model.pt", training)
+    training = _Training(inputs, source, config, init_from, features, uses_extra=extra is not None, out_dir=out_dir)
+    return _Stage(f"train-forecast-{source}", key, training)

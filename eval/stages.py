@@ -45,8 +45,8 @@ class Stages:
         """
         digest = key_hash(key)
         stamp = self.stamp_dir / f"{name}.json"
-        if self.done(name, key, outputs):
-            recorded = json.loads(stamp.read_text())
+        recorded = self._stamp_if_done(name, key, outputs)
+        if recorded is not None:
             self.log(f"[{name}] inputs unchanged: skipped (took {recorded['seconds']:.1f} s when it ran)")
             self.skipped.append(name)
             self.timings[name] = 0.0
@@ -68,10 +68,15 @@ class Stages:
 
     def done(self, name: str, key, outputs: list[Path]) -> bool:
         """Whether ``run`` would skip this stage: a stamp with the same key, every output there."""
+        return self._stamp_if_done(name, key, outputs) is not None
+
+    def _stamp_if_done(self, name: str, key, outputs: list[Path]) -> dict | None:
+        """The stage's stamp when ``run`` would skip it, else None."""
         stamp = self.stamp_dir / f"{name}.json"
         if self.force or not stamp.is_file() or not all(Path(p).exists() for p in outputs):
-            return False
-        return json.loads(stamp.read_text()).get("key_hash") == key_hash(key)
+            return None
+        recorded = json.loads(stamp.read_text())
+        return recorded if recorded.get("key_hash") == key_hash(key) else None
 
     def _prepare(self, work_dir: Path, digest: str) -> None:
         marker = work_dir / WORK_KEY_FILE
